@@ -1,0 +1,1 @@
+//! Volume file readers (placeholder until the readers land).

@@ -1,0 +1,1 @@
+//! The bricked store (placeholder until the store lands).

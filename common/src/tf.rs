@@ -1,0 +1,414 @@
+//! Transfer functions: piecewise-linear opacity and colour over voxel values.
+//!
+//! Opacity control points give opacity *per voxel of path length*; renderers
+//! correct it for their step with `1 - (1 - a)^(dt)` (opacity correction).
+//!
+//! Invariants:
+//! - control points are finite, sorted by value (equal values make a step:
+//!   a zero-width ramp), opacities and colours lie in `[0, 1]`; checked by
+//!   [`TransferFunction::validate`] before any renderer sees the function;
+//! - a value maps to opacity exactly 0 through the lookup table only if the
+//!   table entries around it are all 0, so [`Lut::is_transparent`] proves that
+//!   every sample in a value range contributes nothing, and skipping such a
+//!   cell changes no bit of any pixel.
+
+use serde::{Deserialize, Serialize};
+
+use crate::volume::ValueRange;
+
+/// Entries of a lookup table.
+pub const LUT_SIZE: usize = 4096;
+
+/// Errors in a transfer function.
+#[derive(Debug, thiserror::Error, PartialEq)]
+#[non_exhaustive]
+pub enum TfError {
+    /// The TOML text could not be parsed.
+    #[error("transfer function is not valid TOML: {0}")]
+    Toml(String),
+    /// A list of control points is empty.
+    #[error("transfer function field `{0}` needs at least one control point")]
+    Empty(&'static str),
+    /// Control points are out of order or out of range.
+    #[error("transfer function field `{field}`, point {index}: {reason}")]
+    BadPoint {
+        /// `opacity` or `color`.
+        field: &'static str,
+        /// Index of the point.
+        index: usize,
+        /// What is wrong.
+        reason: String,
+    },
+    /// No preset has this name.
+    #[error("unknown transfer-function preset `{0}` (known: {1})")]
+    UnknownPreset(String, String),
+}
+
+/// A piecewise-linear transfer function.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TransferFunction {
+    /// `[value, opacity]` control points, opacity per voxel length.
+    pub opacity: Vec<[f32; 2]>,
+    /// `[value, r, g, b]` control points.
+    pub color: Vec<[f32; 4]>,
+}
+
+impl TransferFunction {
+    /// Parses the TOML form:
+    /// ```toml
+    /// opacity = [[0, 0.0], [60, 0.0], [120, 0.05]]
+    /// color = [[0, 1.0, 0.8, 0.6], [255, 1.0, 1.0, 1.0]]
+    /// ```
+    pub fn from_toml(text: &str) -> Result<TransferFunction, TfError> {
+        let tf: TransferFunction =
+            toml::from_str(text).map_err(|e| TfError::Toml(e.to_string()))?;
+        tf.validate()?;
+        Ok(tf)
+    }
+
+    /// The TOML form.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("invariant: a transfer function serialises")
+    }
+
+    /// A ramp of constant colour: transparent below `lo`, rising linearly to
+    /// `alpha` at `hi` and staying there.
+    pub fn ramp(lo: f32, hi: f32, alpha: f32, rgb: [f32; 3]) -> TransferFunction {
+        TransferFunction {
+            opacity: vec![[lo, 0.0], [hi, alpha]],
+            color: vec![[lo, rgb[0], rgb[1], rgb[2]]],
+        }
+    }
+
+    /// Checks every control point.
+    pub fn validate(&self) -> Result<(), TfError> {
+        if self.opacity.is_empty() {
+            return Err(TfError::Empty("opacity"));
+        }
+        if self.color.is_empty() {
+            return Err(TfError::Empty("color"));
+        }
+        let bad = |field, index, reason: &str| TfError::BadPoint {
+            field,
+            index,
+            reason: reason.to_string(),
+        };
+        for (i, p) in self.opacity.iter().enumerate() {
+            if !p.iter().all(|x| x.is_finite()) {
+                return Err(bad("opacity", i, "values must be finite"));
+            }
+            if !(0.0..=1.0).contains(&p[1]) {
+                return Err(bad("opacity", i, "opacity must lie in [0, 1]"));
+            }
+            if i > 0 && p[0] < self.opacity[i - 1][0] {
+                return Err(bad("opacity", i, "points must be sorted by value"));
+            }
+        }
+        for (i, p) in self.color.iter().enumerate() {
+            if !p.iter().all(|x| x.is_finite()) {
+                return Err(bad("color", i, "values must be finite"));
+            }
+            if !p[1..].iter().all(|c| (0.0..=1.0).contains(c)) {
+                return Err(bad("color", i, "colour components must lie in [0, 1]"));
+            }
+            if i > 0 && p[0] < self.color[i - 1][0] {
+                return Err(bad("color", i, "points must be sorted by value"));
+            }
+        }
+        Ok(())
+    }
+
+    /// Exact opacity at `v` (per voxel length), in f64, for the reference.
+    pub fn opacity_at(&self, v: f64) -> f64 {
+        pwl(&self.opacity, v, |p| [f64::from(p[1])])[0]
+    }
+
+    /// Exact colour at `v`, in f64, for the reference.
+    pub fn color_at(&self, v: f64) -> [f64; 3] {
+        pwl(&self.color, v, |p| {
+            [f64::from(p[1]), f64::from(p[2]), f64::from(p[3])]
+        })
+    }
+
+    /// Smallest and largest control-point value.
+    pub fn domain(&self) -> (f32, f32) {
+        let xs = self
+            .opacity
+            .iter()
+            .map(|p| p[0])
+            .chain(self.color.iter().map(|p| p[0]));
+        let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+        for x in xs {
+            lo = lo.min(x);
+            hi = hi.max(x);
+        }
+        (lo, hi)
+    }
+
+    /// True when no value at all gets opacity.
+    pub fn is_all_transparent(&self) -> bool {
+        self.opacity.iter().all(|p| p[1] == 0.0)
+    }
+}
+
+/// Evaluates a piecewise-linear function through sorted points, holding the
+/// end values outside; at a step (two points at one value) the upper side
+/// wins.
+fn pwl<P, const N: usize>(points: &[P], v: f64, value: impl Fn(&P) -> [f64; N]) -> [f64; N]
+where
+    P: AsRef<[f32]>,
+{
+    let x = |p: &P| f64::from(p.as_ref()[0]);
+    let first = &points[0];
+    if v < x(first) {
+        return value(first);
+    }
+    // The last point at or below v.
+    let idx = points.partition_point(|p| x(p) <= v);
+    let lower = &points[idx - 1];
+    match points.get(idx) {
+        None => value(lower),
+        Some(upper) => {
+            let (x0, x1) = (x(lower), x(upper));
+            let t = (v - x0) / (x1 - x0);
+            let (a, b) = (value(lower), value(upper));
+            std::array::from_fn(|i| a[i] + (b[i] - a[i]) * t)
+        }
+    }
+}
+
+/// A transfer function sampled for one step length: colour and corrected
+/// opacity at [`LUT_SIZE`] evenly spaced values, linearly interpolated.
+#[derive(Clone, Debug)]
+pub struct Lut {
+    lo: f32,
+    inv_step: f32,
+    /// `[r, g, b, alpha]` per entry; alpha corrected for the step.
+    entries: Vec<[f32; 4]>,
+    /// Smallest index at or after `i` with non-zero opacity (or LUT_SIZE).
+    next_opaque: Vec<u32>,
+}
+
+impl Lut {
+    /// Samples `tf` for a step of `step_voxels` voxel lengths.
+    pub fn new(tf: &TransferFunction, step_voxels: f32) -> Lut {
+        let (lo, hi) = tf.domain();
+        let span = if hi > lo { hi - lo } else { 1.0 };
+        let step = f64::from(span) / (LUT_SIZE - 1) as f64;
+        let exponent = f64::from(step_voxels);
+        let entries: Vec<[f32; 4]> = (0..LUT_SIZE)
+            .map(|i| {
+                let v = f64::from(lo) + step * i as f64;
+                let a = tf.opacity_at(v).clamp(0.0, 1.0);
+                let corrected = if a == 0.0 {
+                    0.0
+                } else {
+                    1.0 - (1.0 - a).powf(exponent)
+                };
+                let c = tf.color_at(v);
+                [c[0] as f32, c[1] as f32, c[2] as f32, corrected as f32]
+            })
+            .collect();
+        let mut next_opaque = vec![LUT_SIZE as u32; LUT_SIZE + 1];
+        for i in (0..LUT_SIZE).rev() {
+            next_opaque[i] = if entries[i][3] > 0.0 {
+                i as u32
+            } else {
+                next_opaque[i + 1]
+            };
+        }
+        Lut {
+            lo,
+            inv_step: ((LUT_SIZE - 1) as f64 / f64::from(span)) as f32,
+            entries,
+            next_opaque,
+        }
+    }
+
+    /// Position of `v` in entry units, clamped into the table.
+    #[inline]
+    fn position(&self, v: f32) -> f32 {
+        ((v - self.lo) * self.inv_step).clamp(0.0, (LUT_SIZE - 1) as f32)
+    }
+
+    /// Colour and corrected opacity at `v`.
+    #[inline]
+    pub fn lookup(&self, v: f32) -> [f32; 4] {
+        let u = self.position(v);
+        let i = (u as usize).min(LUT_SIZE - 2);
+        let f = u - i as f32;
+        let a = self.entries[i];
+        let b = self.entries[i + 1];
+        std::array::from_fn(|c| a[c] + (b[c] - a[c]) * f)
+    }
+
+    /// Corrected opacity only at `v` (same arithmetic as [`Lut::lookup`]).
+    #[inline]
+    pub fn alpha(&self, v: f32) -> f32 {
+        let u = self.position(v);
+        let i = (u as usize).min(LUT_SIZE - 2);
+        let f = u - i as f32;
+        let a = self.entries[i][3];
+        let b = self.entries[i + 1][3];
+        a + (b - a) * f
+    }
+
+    /// True when every value in `range` (widened by one entry each side for
+    /// rounding) maps to opacity exactly 0.
+    pub fn is_transparent(&self, range: ValueRange) -> bool {
+        let lo = (self.position(range.min) as usize).saturating_sub(1);
+        let hi = (self.position(range.max) as usize + 2).min(LUT_SIZE - 1);
+        self.next_opaque[lo] as usize > hi
+    }
+}
+
+/// Names of the built-in presets.
+pub const PRESETS: &[&str] = &["simple", "capsid", "density", "head", "bone", "soft"];
+
+/// A preset by name. `range` is the data's value range, used by the
+/// presets that scale to the data (`bone`, `soft`, and as fall-back).
+pub fn preset(name: &str, range: ValueRange) -> Result<TransferFunction, TfError> {
+    let (lo, hi) = (range.min, range.max.max(range.min + 1e-6));
+    let at = |frac: f32| lo + (hi - lo) * frac;
+    let tf = match name {
+        // Table 3.1: simple128 and capsid256 use opacity 0.01 per occupied voxel.
+        "simple" => TransferFunction {
+            opacity: vec![[0.0, 0.0], [40.0, 0.0], [128.0, 0.01], [255.0, 0.01]],
+            color: vec![
+                [0.0, 0.9, 0.6, 0.3],
+                [128.0, 1.0, 0.85, 0.5],
+                [255.0, 1.0, 1.0, 0.9],
+            ],
+        },
+        "capsid" => TransferFunction {
+            opacity: vec![[0.0, 0.0], [40.0, 0.0], [128.0, 0.01], [255.0, 0.01]],
+            color: vec![
+                [0.0, 0.3, 0.5, 1.0],
+                [128.0, 0.6, 0.8, 1.0],
+                [255.0, 1.0, 1.0, 1.0],
+            ],
+        },
+        "density" => TransferFunction {
+            opacity: vec![
+                [at(0.0), 0.0],
+                [at(0.35), 0.0],
+                [at(0.6), 0.08],
+                [at(1.0), 0.4],
+            ],
+            color: vec![
+                [at(0.0), 0.2, 0.3, 0.9],
+                [at(0.5), 0.3, 0.9, 0.5],
+                [at(1.0), 1.0, 0.9, 0.3],
+            ],
+        },
+        "head" | "bone" => TransferFunction {
+            opacity: vec![
+                [at(0.0), 0.0],
+                [at(0.12), 0.0],
+                [at(0.2), 0.03],
+                [at(0.55), 0.06],
+                [at(0.7), 0.9],
+                [at(1.0), 1.0],
+            ],
+            color: vec![
+                [at(0.0), 0.6, 0.3, 0.2],
+                [at(0.25), 0.9, 0.6, 0.45],
+                [at(0.7), 1.0, 0.97, 0.9],
+                [at(1.0), 1.0, 1.0, 1.0],
+            ],
+        },
+        "soft" => TransferFunction {
+            opacity: vec![
+                [at(0.0), 0.0],
+                [at(0.15), 0.0],
+                [at(0.4), 0.04],
+                [at(1.0), 0.2],
+            ],
+            color: vec![[at(0.0), 0.8, 0.5, 0.4], [at(1.0), 1.0, 0.95, 0.85]],
+        },
+        _ => return Err(TfError::UnknownPreset(name.to_string(), PRESETS.join(", "))),
+    };
+    tf.validate()?;
+    Ok(tf)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_and_rejects_toml() {
+        let tf =
+            TransferFunction::from_toml("opacity = [[0, 0.0], [10, 0.5]]\ncolor = [[0, 1, 1, 1]]")
+                .unwrap();
+        assert_eq!(tf.opacity_at(5.0), 0.25);
+        assert_eq!(TransferFunction::from_toml(&tf.to_toml()).unwrap(), tf);
+        let err =
+            TransferFunction::from_toml("opacity = [[10, 0.0], [0, 0.5]]\ncolor = [[0,1,1,1]]")
+                .unwrap_err();
+        assert!(
+            err.to_string().contains("point 1: points must be sorted"),
+            "{err}"
+        );
+        let err =
+            TransferFunction::from_toml("opacity = [[0, 2.0]]\ncolor = [[0,1,1,1]]").unwrap_err();
+        assert!(err.to_string().contains("[0, 1]"), "{err}");
+        assert!(matches!(
+            TransferFunction::from_toml("opacity = ["),
+            Err(TfError::Toml(_))
+        ));
+        assert!(matches!(
+            TransferFunction::from_toml("opacity = []\ncolor = [[0,1,1,1]]"),
+            Err(TfError::Empty("opacity"))
+        ));
+    }
+
+    #[test]
+    fn zero_width_ramp_is_a_step() {
+        let tf = TransferFunction {
+            opacity: vec![[0.0, 0.0], [50.0, 0.0], [50.0, 1.0], [100.0, 1.0]],
+            color: vec![[0.0, 1.0, 1.0, 1.0]],
+        };
+        tf.validate().unwrap();
+        assert_eq!(tf.opacity_at(49.999), 0.0);
+        assert_eq!(tf.opacity_at(50.0), 1.0);
+        assert_eq!(tf.opacity_at(75.0), 1.0);
+        let lut = Lut::new(&tf, 1.0);
+        assert!(lut.is_transparent(ValueRange::new(0.0, 49.0)));
+        assert!(!lut.is_transparent(ValueRange::new(0.0, 50.0)));
+    }
+
+    #[test]
+    fn lut_transparency_is_conservative() {
+        let tf = preset("capsid", ValueRange::new(0.0, 255.0)).unwrap();
+        let lut = Lut::new(&tf, 1.0);
+        assert!(lut.is_transparent(ValueRange::new(0.0, 39.0)));
+        assert!(!lut.is_transparent(ValueRange::new(0.0, 41.0)));
+        // Every value the table calls transparent really has alpha 0.
+        for i in 0..=400 {
+            let v = i as f32 * 0.1;
+            if lut.is_transparent(ValueRange::new(v, v)) {
+                assert_eq!(lut.alpha(v), 0.0, "value {v}");
+            }
+        }
+    }
+
+    #[test]
+    fn opacity_correction_matches_step() {
+        let tf = TransferFunction::ramp(0.0, 1.0, 0.5, [1.0, 1.0, 1.0]);
+        let half = Lut::new(&tf, 0.5).alpha(1.0);
+        let one = Lut::new(&tf, 1.0).alpha(1.0);
+        // Two half steps compose to one full step.
+        let two_halves = 1.0 - (1.0 - half) * (1.0 - half);
+        assert!((two_halves - one).abs() < 1e-6, "{two_halves} vs {one}");
+    }
+
+    #[test]
+    fn presets_are_valid() {
+        for name in PRESETS {
+            preset(name, ValueRange::new(0.0, 4095.0)).unwrap();
+        }
+        assert!(preset("nope", ValueRange::new(0.0, 1.0)).is_err());
+    }
+}
