@@ -1,1 +1,21 @@
-fn main() {}
+//! `paravol`: one binary for every role. This file parses arguments and
+//! dispatches; each command lives in `cmd/`.
+
+mod cmd;
+mod output;
+
+use std::process::ExitCode;
+
+use clap::Parser;
+
+fn main() -> ExitCode {
+    let cli = cmd::Cli::parse();
+    output::init_tracing(cli.verbose);
+    match cmd::run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(err) => {
+            output::error(&err);
+            ExitCode::FAILURE
+        }
+    }
+}

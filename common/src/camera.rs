@@ -291,7 +291,11 @@ impl ViewPath {
         }
     }
 
-    /// Cameras for every frame of the path around a volume.
+    /// Cameras for every frame of the path around a volume, framing the
+    /// sphere inscribed in its bounding box (scientific volumes keep their
+    /// subject near the centre; `zoom` below 1 widens the view). The framing
+    /// depends only on dims and spacing, never on cells or the transfer
+    /// function, so every renderer derives the same cameras.
     pub fn cameras(
         &self,
         dims: UVec3,
@@ -299,16 +303,36 @@ impl ViewPath {
         projection: Projection,
         zoom: f32,
     ) -> Vec<Camera> {
+        let inscribed = (dims.as_vec3() * spacing).max_element() * 0.5;
+        self.cameras_fit(dims, spacing, projection, zoom, inscribed)
+    }
+
+    /// As [`ViewPath::cameras`], framing a sphere of `fit_radius` (world
+    /// units) about the centre. Eye distances stay in units of the bounding
+    /// radius.
+    pub fn cameras_fit(
+        &self,
+        dims: UVec3,
+        spacing: Vec3,
+        projection: Projection,
+        zoom: f32,
+        fit_radius: f32,
+    ) -> Vec<Camera> {
         let radius = bounding_radius(dims, spacing);
+        let fit = if fit_radius.is_finite() && fit_radius > 0.0 {
+            fit_radius.min(radius)
+        } else {
+            radius
+        };
         self.poses()
             .into_iter()
             .map(|(eye, target, up)| {
                 let eye = eye * radius;
                 let target = target * radius;
                 let dist = (eye - target).length().max(1e-6);
-                // Fit the bounding sphere: a little margin around it.
-                let half_angle = (radius / dist).clamp(-1.0, 1.0).asin();
-                let fov = if dist > radius {
+                // Fit the sphere: a little margin around it.
+                let half_angle = (fit / dist).clamp(-1.0, 1.0).asin();
+                let fov = if dist > fit {
                     (2.0 * half_angle).to_degrees() * 1.08 / zoom
                 } else {
                     90.0 / zoom
@@ -319,7 +343,7 @@ impl ViewPath {
                     target,
                     up,
                     fov_y_deg: fov.clamp(0.01, 170.0),
-                    ortho_height: 2.0 * radius * 1.02 / zoom,
+                    ortho_height: 2.0 * fit * 1.02 / zoom,
                 }
             })
             .collect()
@@ -385,7 +409,7 @@ impl RaySetup {
     /// Integer voxel holding sample `k`.
     #[inline(always)]
     pub fn voxel(&self, k: u32, dt: f32) -> IVec3 {
-        self.position(k, dt).floor().as_ivec3()
+        crate::render::sample::floor_ivec3(self.position(k, dt))
     }
 
     /// Number of samples.
@@ -395,6 +419,16 @@ impl RaySetup {
 }
 
 impl FrameGeometry {
+    /// The view direction in voxel space (orthographic rays' direction).
+    pub fn voxel_forward(&self) -> Vec3 {
+        self.forward_voxel
+    }
+
+    /// The eye in voxel space (perspective rays' origin).
+    pub fn voxel_eye(&self) -> Vec3 {
+        self.origin
+    }
+
     /// Derives the frame's ray geometry. `step_voxels` is the sampling step in
     /// voxel lengths of the smallest spacing.
     pub fn new(
@@ -500,7 +534,7 @@ impl FrameGeometry {
         }
         let k_first = (t0 / self.dt).ceil();
         let k_last = (t1 / self.dt).floor();
-        if !(k_first <= k_last) || k_last > 16_000_000.0 {
+        if k_first.partial_cmp(&k_last).is_none_or(|o| o.is_gt()) || k_last > 16_000_000.0 {
             return None;
         }
         Some(RaySetup {

@@ -6,7 +6,7 @@
 //!   composited over the background and `a` the ray's opacity;
 //! - metrics compare displayed colour clamped to `[0, 1]`; PSNR uses peak 1.
 
-use std::io::Cursor;
+use std::io::{Cursor, Write};
 
 use serde::{Deserialize, Serialize};
 
@@ -158,31 +158,71 @@ pub fn compare(image: &Image, reference: &Image) -> Result<ImageDiff, ImageError
     })
 }
 
-/// Encodes frames as an endlessly looping animated GIF (`delay_cs`
-/// hundredths of a second per frame).
+/// Writes an endlessly looping animated GIF frame by frame, so a long
+/// animation never sits in memory whole.
+pub struct GifWriter<W: Write> {
+    encoder: gif::Encoder<W>,
+    width: u32,
+    height: u32,
+    delay_cs: u16,
+}
+
+impl<W: Write> std::fmt::Debug for GifWriter<W> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "GifWriter({}x{})", self.width, self.height)
+    }
+}
+
+impl<W: Write> GifWriter<W> {
+    /// Starts a GIF of `width x height` frames shown `delay_cs` hundredths
+    /// of a second each.
+    pub fn new(out: W, width: u32, height: u32, delay_cs: u16) -> Result<GifWriter<W>, ImageError> {
+        let too_big = || ImageError::Gif(format!("{width}x{height} is larger than a GIF allows"));
+        let gw = u16::try_from(width).map_err(|_| too_big())?;
+        let gh = u16::try_from(height).map_err(|_| too_big())?;
+        let mut encoder =
+            gif::Encoder::new(out, gw, gh, &[]).map_err(|e| ImageError::Gif(e.to_string()))?;
+        encoder
+            .set_repeat(gif::Repeat::Infinite)
+            .map_err(|e| ImageError::Gif(e.to_string()))?;
+        Ok(GifWriter {
+            encoder,
+            width,
+            height,
+            delay_cs,
+        })
+    }
+
+    /// Appends a frame (quantised to 256 colours).
+    pub fn add(&mut self, img: &Image) -> Result<(), ImageError> {
+        if img.width != self.width || img.height != self.height {
+            return Err(ImageError::SizeMismatch(
+                img.width,
+                img.height,
+                self.width,
+                self.height,
+            ));
+        }
+        let mut rgba = img.to_rgba8();
+        let mut frame =
+            gif::Frame::from_rgba_speed(self.width as u16, self.height as u16, &mut rgba, 20);
+        frame.delay = self.delay_cs;
+        self.encoder
+            .write_frame(&frame)
+            .map_err(|e| ImageError::Gif(e.to_string()))
+    }
+}
+
+/// Encodes frames as an animated GIF in memory.
 pub fn encode_gif(frames: &[Image], delay_cs: u16) -> Result<Vec<u8>, ImageError> {
     let Some(first) = frames.first() else {
         return Err(ImageError::Gif("no frames".into()));
     };
-    let (w, h) = (first.width, first.height);
-    let too_big = || ImageError::Gif(format!("{w}x{h} is larger than a GIF allows"));
-    let gw = u16::try_from(w).map_err(|_| too_big())?;
-    let gh = u16::try_from(h).map_err(|_| too_big())?;
     let mut out = Vec::new();
     {
-        let mut enc =
-            gif::Encoder::new(&mut out, gw, gh, &[]).map_err(|e| ImageError::Gif(e.to_string()))?;
-        enc.set_repeat(gif::Repeat::Infinite)
-            .map_err(|e| ImageError::Gif(e.to_string()))?;
+        let mut writer = GifWriter::new(&mut out, first.width, first.height, delay_cs)?;
         for img in frames {
-            if img.width != w || img.height != h {
-                return Err(ImageError::SizeMismatch(img.width, img.height, w, h));
-            }
-            let mut rgba = img.to_rgba8();
-            let mut frame = gif::Frame::from_rgba_speed(gw, gh, &mut rgba, 10);
-            frame.delay = delay_cs;
-            enc.write_frame(&frame)
-                .map_err(|e| ImageError::Gif(e.to_string()))?;
+            writer.add(img)?;
         }
     }
     Ok(out)

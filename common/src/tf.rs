@@ -281,8 +281,10 @@ pub fn preset(name: &str, range: ValueRange) -> Result<TransferFunction, TfError
                 [255.0, 1.0, 1.0, 0.9],
             ],
         },
+        // The seed renders capsid256 at 0.01 per voxel (`paravol bench` does
+        // too); the preset is a little denser so a single frame reads well.
         "capsid" => TransferFunction {
-            opacity: vec![[0.0, 0.0], [40.0, 0.0], [128.0, 0.01], [255.0, 0.01]],
+            opacity: vec![[0.0, 0.0], [40.0, 0.0], [128.0, 0.03], [255.0, 0.03]],
             color: vec![
                 [0.0, 0.3, 0.5, 1.0],
                 [128.0, 0.6, 0.8, 1.0],
@@ -302,7 +304,29 @@ pub fn preset(name: &str, range: ValueRange) -> Result<TransferFunction, TfError
                 [at(1.0), 1.0, 0.9, 0.3],
             ],
         },
-        "head" | "bone" => TransferFunction {
+        // The head phantom (scene `head`, CT-like units 0..3000): faint brain,
+        // brighter lesions, a translucent skull.
+        "head" => TransferFunction {
+            opacity: vec![
+                [0.0, 0.0],
+                [350.0, 0.0],
+                [600.0, 0.002],
+                [760.0, 0.002],
+                [900.0, 0.02],
+                [1100.0, 0.02],
+                [1500.0, 0.0],
+                [2200.0, 0.02],
+                [3000.0, 0.06],
+            ],
+            color: vec![
+                [0.0, 0.8, 0.4, 0.3],
+                [600.0, 0.95, 0.55, 0.5],
+                [900.0, 1.0, 0.85, 0.3],
+                [1500.0, 0.9, 0.8, 0.7],
+                [3000.0, 1.0, 1.0, 0.97],
+            ],
+        },
+        "bone" => TransferFunction {
             opacity: vec![
                 [at(0.0), 0.0],
                 [at(0.12), 0.0],

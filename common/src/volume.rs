@@ -144,7 +144,7 @@ impl VoxelData {
     /// Decodes little-endian bytes; `bytes.len()` must be a multiple of the
     /// voxel size (`None` otherwise).
     pub fn from_le_bytes(ty: VoxelType, bytes: &[u8]) -> Option<VoxelData> {
-        if bytes.len() % ty.size_bytes() != 0 {
+        if !bytes.len().is_multiple_of(ty.size_bytes()) {
             return None;
         }
         Some(match ty {

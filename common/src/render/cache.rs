@@ -15,6 +15,7 @@ use std::sync::{Arc, Mutex};
 use crate::cell::CellId;
 use crate::render::sample::PreparedCell;
 use crate::source::{CellSource, SourceError};
+use crate::tf::Lut;
 
 /// A fast hasher for small integer keys (cell ids).
 #[derive(Default, Clone, Copy, Debug)]
@@ -70,23 +71,19 @@ struct Inner {
 #[derive(Debug)]
 pub struct CellCache {
     budget_bytes: usize,
-    gradients: bool,
+    lut: Option<Arc<Lut>>,
     inner: Mutex<Inner>,
 }
 
 impl CellCache {
-    /// A cache of at most `budget_bytes`, preparing gradients if asked.
-    pub fn new(budget_bytes: usize, gradients: bool) -> CellCache {
+    /// A cache of at most `budget_bytes`; cells get occupancy masks for
+    /// `lut` when one is given.
+    pub fn new(budget_bytes: usize, lut: Option<Arc<Lut>>) -> CellCache {
         CellCache {
             budget_bytes,
-            gradients,
+            lut,
             inner: Mutex::new(Inner::default()),
         }
-    }
-
-    /// Whether cells carry gradients.
-    pub fn gradients(&self) -> bool {
-        self.gradients
     }
 
     /// The counters so far.
@@ -121,7 +118,7 @@ impl CellCache {
         }
         // Load outside the lock so other threads keep rendering.
         let raw = source.load_cell(id)?;
-        let cell = Arc::new(PreparedCell::new(&raw, self.gradients));
+        let cell = Arc::new(PreparedCell::new(&raw, self.lut.as_deref()));
         let size = cell.size_bytes() as u64;
         let mut inner = self.lock();
         inner.stats.loads += 1;
@@ -161,8 +158,8 @@ mod tests {
         let dims = UVec3::splat(16);
         let vol = Volume::new(dims, Vec3::ONE, VoxelData::U8(vec![7; 4096])).unwrap();
         let src = VolumeSource::new(Arc::new(vol), 4, "t").unwrap();
-        let one = PreparedCell::new(&src.load_cell(CellId(0)).unwrap(), false).size_bytes();
-        let cache = CellCache::new(one * 3, false);
+        let one = PreparedCell::new(&src.load_cell(CellId(0)).unwrap(), None).size_bytes();
+        let cache = CellCache::new(one * 3, None);
         for i in 0..10 {
             cache.get(&src, CellId(i)).unwrap();
             assert!(cache.stats().bytes <= (one * 3) as u64);
@@ -173,7 +170,7 @@ mod tests {
         cache.get(&src, CellId(0)).unwrap();
         assert_eq!(cache.stats().loads, 11);
         // A budget below one cell still works.
-        let tiny = CellCache::new(1, false);
+        let tiny = CellCache::new(1, None);
         tiny.get(&src, CellId(3)).unwrap();
         tiny.get(&src, CellId(4)).unwrap();
         assert_eq!(tiny.stats().evictions, 1);

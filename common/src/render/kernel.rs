@@ -16,11 +16,11 @@
 //!   stopping at the first sample where `A >= threshold` (a threshold of 1 or
 //!   more never stops early).
 
-use glam::{UVec3, Vec3};
+use glam::{IVec3, UVec3, Vec3};
 use serde::{Deserialize, Serialize};
 
 use crate::camera::{FrameGeometry, RaySetup};
-use crate::cell::CellGrid;
+use crate::cell::{CellGrid, CellId};
 use crate::render::sample::{Interp, PreparedCell};
 use crate::tf::Lut;
 
@@ -148,10 +148,25 @@ impl FrameShading {
         let mut spec = 0.0;
         for i in 0..self.n_lights {
             diff += n.dot(self.lights[i]).abs();
-            spec += n.dot(self.halfway[i]).abs().powi(self.shininess);
+            spec += powi(n.dot(self.halfway[i]).abs(), self.shininess);
         }
         rgb * (self.ambient + self.diffuse * diff) + Vec3::splat(self.specular * spec)
     }
+}
+
+/// `x^n` by repeated squaring (no library call; the same operations on
+/// every machine).
+#[inline(always)]
+pub fn powi(mut x: f32, mut n: i32) -> f32 {
+    let mut acc = 1.0f32;
+    while n > 0 {
+        if n & 1 == 1 {
+            acc *= x;
+        }
+        x *= x;
+        n >>= 1;
+    }
+    acc
 }
 
 /// The compositing state of one ray.
@@ -206,93 +221,226 @@ impl MarchStats {
     }
 }
 
-/// What a ray does after a cell.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Step {
-    /// Continues in the cell at these grid coordinates.
-    Next(UVec3),
-    /// Finished: left the volume or terminated early.
-    Done,
+/// How a ray finds its cells: voxel-to-cell tables, per-cell emptiness for
+/// the transfer function, and a Chebyshev distance field over the cell grid
+/// that lets rays leap across empty space.
+#[derive(Clone, Debug)]
+pub struct Traversal {
+    grid: CellGrid,
+    to_cell: [Vec<u32>; 3],
+    empty: Vec<bool>,
+    /// Chebyshev distance, in cells, to the nearest non-empty cell (0 for a
+    /// non-empty cell, `u16::MAX` when every cell is empty).
+    distance: Vec<u16>,
 }
 
-/// The cell holding sample `k`.
-#[inline]
-pub fn cell_at(setup: &RaySetup, k: u32, dt: f32, grid: &CellGrid) -> UVec3 {
-    grid.cell_of_voxel(setup.voxel(k, dt))
-}
-
-/// The first sample index after `k` that is not in cell `c` (or `k_end`);
-/// sample `k` must be in `c`.
-pub fn segment_end(setup: &RaySetup, k: u32, c: UVec3, dt: f32, grid: &CellGrid) -> u32 {
-    let s = grid.cell_size() as f32;
-    let counts = grid.counts();
-    let mut t_exit = f32::INFINITY;
-    for a in 0..3 {
-        let d = setup.dir[a];
-        if d > 0.0 && c[a] + 1 < counts[a] {
-            t_exit = t_exit.min(((c[a] + 1) as f32 * s - setup.origin[a]) / d);
-        } else if d < 0.0 && c[a] > 0 {
-            t_exit = t_exit.min((c[a] as f32 * s - setup.origin[a]) / d);
+impl Traversal {
+    /// Builds the tables for `grid` with per-cell emptiness `empty`.
+    pub fn new(grid: CellGrid, empty: Vec<bool>) -> Traversal {
+        let dims = grid.dims();
+        let s = grid.cell_size();
+        let to_cell = [0, 1, 2].map(|a| (0..dims[a]).map(|v| v / s).collect());
+        let distance = chebyshev_distance(&grid, &empty);
+        Traversal {
+            grid,
+            to_cell,
+            empty,
+            distance,
         }
     }
-    let mut end = if t_exit.is_finite() {
-        let est = (t_exit / dt).ceil();
-        if est >= setup.k_end as f32 {
-            setup.k_end
+
+    /// The cell grid.
+    pub fn grid(&self) -> &CellGrid {
+        &self.grid
+    }
+
+    /// Per-cell emptiness.
+    pub fn empty_mask(&self) -> &[bool] {
+        &self.empty
+    }
+
+    /// Whether a cell is empty for the transfer function.
+    #[inline]
+    pub fn is_empty(&self, id: CellId) -> bool {
+        self.empty[id.0 as usize]
+    }
+
+    /// The cell holding integer voxel `v` (clamped into the grid).
+    #[inline(always)]
+    pub fn cell_of_voxel(&self, v: IVec3) -> UVec3 {
+        let max = self.grid.dims().as_ivec3() - IVec3::ONE;
+        let c = v.clamp(IVec3::ZERO, max);
+        UVec3::new(
+            self.to_cell[0][c.x as usize],
+            self.to_cell[1][c.y as usize],
+            self.to_cell[2][c.z as usize],
+        )
+    }
+
+    /// The cell holding sample `k`.
+    #[inline(always)]
+    pub fn cell_at(&self, setup: &RaySetup, k: u32, dt: f32) -> UVec3 {
+        self.cell_of_voxel(setup.voxel(k, dt))
+    }
+
+    /// The first sample index after `k` that is not in cell `c` (or
+    /// `k_end`); sample `k` must be in `c`.
+    pub fn segment_end(&self, setup: &RaySetup, k: u32, c: UVec3, dt: f32) -> u32 {
+        let s = self.grid.cell_size() as f32;
+        let counts = self.grid.counts();
+        let mut t_exit = f32::INFINITY;
+        for a in 0..3 {
+            let d = setup.dir[a];
+            if d > 0.0 && c[a] + 1 < counts[a] {
+                t_exit = t_exit.min(((c[a] + 1) as f32 * s - setup.origin[a]) / d);
+            } else if d < 0.0 && c[a] > 0 {
+                t_exit = t_exit.min((c[a] as f32 * s - setup.origin[a]) / d);
+            }
+        }
+        let mut end = if t_exit.is_finite() {
+            let est = (t_exit / dt).ceil();
+            if est >= setup.k_end as f32 {
+                setup.k_end
+            } else {
+                (est as u32).max(k + 1)
+            }
         } else {
-            (est as u32).max(k + 1)
+            setup.k_end
+        };
+        // Exact fix-up with the membership predicate (membership is a
+        // contiguous run, see the module docs).
+        let inside = |k: u32| self.cell_at(setup, k, dt) == c;
+        while end > k + 1 && !inside(end - 1) {
+            end -= 1;
         }
-    } else {
-        setup.k_end
-    };
-    // Exact fix-up with the membership predicate (membership is a
-    // contiguous run, see the module docs).
-    let inside = |k: u32| cell_at(setup, k, dt, grid) == c;
-    while end > k + 1 && !inside(end - 1) {
-        end -= 1;
+        while end < setup.k_end && inside(end) {
+            end += 1;
+        }
+        end
     }
-    while end < setup.k_end && inside(end) {
-        end += 1;
+
+    /// Moves `ray` forward over empty cells to the first sample in a
+    /// non-empty cell and returns that cell, or `None` when the ray leaves
+    /// the volume first. Skipped samples are exactly transparent.
+    #[inline]
+    pub fn next_cell(
+        &self,
+        ray: &mut RayState,
+        setup: &RaySetup,
+        dt: f32,
+        stats: &mut MarchStats,
+    ) -> Option<(UVec3, CellId)> {
+        let step = setup.dir.abs().max_element() * dt;
+        let s = self.grid.cell_size() as f32;
+        while ray.k < setup.k_end {
+            let c = self.cell_at(setup, ray.k, dt);
+            let id = self.grid.id(c);
+            let d = self.distance[id.0 as usize];
+            if d == 0 {
+                return Some((c, id));
+            }
+            stats.empty_segments += 1;
+            let from = ray.k;
+            // Every point within (d - 1) cells (Chebyshev) of this cell lies in
+            // an empty cell, so samples that move at most that far are skipped.
+            let reach = f32::from(d.saturating_sub(1)) * s - 0.01;
+            let leap = if d == u16::MAX {
+                setup.k_end - ray.k
+            } else if reach > 0.0 && step > 0.0 {
+                (reach / step).min((setup.k_end - ray.k) as f32) as u32
+            } else {
+                0
+            };
+            ray.k = if leap > 0 {
+                ray.k + leap
+            } else {
+                self.segment_end(setup, ray.k, c, dt)
+            };
+            stats.samples_skipped += u64::from(ray.k - from);
+        }
+        None
     }
-    end
 }
 
-/// Advances `ray` through cell `c`. `cell` is `None` when the cell is empty
-/// for the transfer function; its samples are then skipped unread.
+/// Chebyshev (26-neighbour) distance transform from the non-empty cells.
+fn chebyshev_distance(grid: &CellGrid, empty: &[bool]) -> Vec<u16> {
+    let n = grid.n_cells() as usize;
+    let mut dist = vec![u16::MAX; n];
+    let mut frontier: Vec<u32> = Vec::new();
+    for (i, &e) in empty.iter().enumerate() {
+        if !e {
+            dist[i] = 0;
+            frontier.push(i as u32);
+        }
+    }
+    let counts = grid.counts().as_ivec3();
+    let mut level = 0u16;
+    while !frontier.is_empty() && level < u16::MAX - 1 {
+        level += 1;
+        let mut next = Vec::new();
+        for &i in &frontier {
+            let c = grid.coords(CellId(i)).as_ivec3();
+            for dz in -1..=1 {
+                for dy in -1..=1 {
+                    for dx in -1..=1 {
+                        let q = c + IVec3::new(dx, dy, dz);
+                        if q.cmplt(IVec3::ZERO).any() || q.cmpge(counts).any() {
+                            continue;
+                        }
+                        let j = grid.id(q.as_uvec3()).0 as usize;
+                        if dist[j] == u16::MAX {
+                            dist[j] = level;
+                            next.push(j as u32);
+                        }
+                    }
+                }
+            }
+        }
+        frontier = next;
+    }
+    dist
+}
+
+/// Advances `ray` through non-empty cell `c`; returns whether it goes on.
 #[inline]
 pub fn march(
     ray: &mut RayState,
     setup: &RaySetup,
     c: UVec3,
-    cell: Option<&PreparedCell>,
-    grid: &CellGrid,
+    cell: &PreparedCell,
+    traversal: &Traversal,
     params: &KernelParams<'_>,
     stats: &mut MarchStats,
-) -> Step {
-    let dt = params.dt;
-    let end = segment_end(setup, ray.k, c, dt, grid);
-    match cell {
-        None => {
-            stats.empty_segments += 1;
-            stats.samples_skipped += u64::from(end - ray.k);
-            ray.k = end;
-        }
-        Some(cell) => {
-            stats.segments += 1;
-            let start = ray.k;
-            let terminated_at = match params.shade {
-                None => composite(ray, setup, cell, params, end),
-                Some(ref shade) => composite_shaded(ray, setup, cell, params, shade, end),
-            };
-            let stop = terminated_at.unwrap_or(end);
-            stats.samples += u64::from(stop - start);
+) -> bool {
+    let end = traversal.segment_end(setup, ray.k, c, params.dt);
+    stats.segments += 1;
+    let start = ray.k;
+    let terminated_at = match params.shade {
+        None => composite(ray, setup, cell, params, end),
+        Some(ref shade) => composite_shaded(ray, setup, cell, params, shade, end),
+    };
+    stats.samples += u64::from(terminated_at.unwrap_or(end) - start);
+    !(ray.terminated || ray.k >= setup.k_end)
+}
+
+/// Casts one ray to completion, asking `get` for each non-empty cell it
+/// enters: the traversal loop shared by every renderer that owns whole rays.
+#[inline]
+pub fn cast<E>(
+    ray: &mut RayState,
+    setup: &RaySetup,
+    traversal: &Traversal,
+    params: &KernelParams<'_>,
+    stats: &mut MarchStats,
+    mut get: impl FnMut(CellId) -> Result<std::sync::Arc<PreparedCell>, E>,
+) -> Result<(), E> {
+    while let Some((c, id)) = traversal.next_cell(ray, setup, params.dt, stats) {
+        let cell = get(id)?;
+        if !march(ray, setup, c, &cell, traversal, params, stats) {
+            break;
         }
     }
-    if ray.terminated || ray.k >= setup.k_end {
-        Step::Done
-    } else {
-        Step::Next(cell_at(setup, ray.k, dt, grid))
-    }
+    Ok(())
 }
 
 /// Composites samples `[ray.k, end)` without shading; returns the index one
@@ -311,8 +459,10 @@ fn composite(
     while k < end {
         let pos = setup.position(k, params.dt);
         k += 1;
-        let v = cell.sample(pos, params.interp).x;
-        let e = params.lut.lookup(v);
+        if !cell.maybe_opaque(pos) {
+            continue;
+        }
+        let e = params.lut.lookup(cell.value(pos, params.interp));
         if e[3] <= 0.0 {
             continue;
         }
@@ -347,12 +497,17 @@ fn composite_shaded(
     while k < end {
         let pos = setup.position(k, params.dt);
         k += 1;
-        let r = cell.sample(pos, params.interp);
-        let e = params.lut.lookup(r.x);
+        if !cell.maybe_opaque(pos) {
+            continue;
+        }
+        let e = params.lut.lookup(cell.value(pos, params.interp));
         if e[3] <= 0.0 {
             continue;
         }
-        let c = shade.shade(Vec3::new(e[0], e[1], e[2]), Vec3::new(r.y, r.z, r.w));
+        let c = shade.shade(
+            Vec3::new(e[0], e[1], e[2]),
+            cell.gradient(pos, params.interp),
+        );
         let w = (1.0 - alpha) * e[3];
         rgb += c * w;
         alpha += w;

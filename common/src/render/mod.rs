@@ -9,6 +9,7 @@
 //! - ray casting runs on rayon, one tile per task.
 
 pub mod cache;
+pub mod front;
 pub mod kernel;
 pub mod reference;
 pub mod sample;
@@ -19,14 +20,13 @@ use glam::{UVec3, Vec3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::camera::{Camera, CameraError, FrameGeometry, RaySetup};
-use crate::cell::{CellGrid, CellId};
+use crate::camera::{Camera, CameraError, FrameGeometry};
+use crate::cell::CellId;
 use crate::image::Image;
-use crate::render::cache::{CacheStats, CellCache, IdMap};
-use crate::render::kernel::{
-    FrameShading, KernelParams, MarchStats, RayState, Shading, Step, cell_at, march,
-};
-use crate::render::sample::{Interp, PreparedCell};
+use crate::render::cache::{CacheStats, CellCache};
+use crate::render::front::{FtbOrder, RayFront};
+use crate::render::kernel::{FrameShading, KernelParams, MarchStats, RayState, Shading, Traversal};
+use crate::render::sample::Interp;
 use crate::source::{CellSource, SourceError};
 use crate::tf::{Lut, TfError, TransferFunction};
 use crate::tile::{TileGrid, TileOrder, TileRect};
@@ -204,50 +204,14 @@ pub fn empty_cells(source: &dyn CellSource, lut: &Lut) -> Vec<bool> {
         .collect()
 }
 
-/// Casts one ray to completion, asking `get` for each non-empty cell it
-/// enters. The one traversal loop shared by every renderer that owns whole
-/// rays locally.
-pub fn cast_ray<E>(
-    setup: &RaySetup,
-    ctx: &FrameContext<'_>,
-    grid: &CellGrid,
-    empty: &[bool],
-    stats: &mut MarchStats,
-    mut get: impl FnMut(CellId) -> Result<Arc<PreparedCell>, E>,
-) -> Result<[f32; 4], E> {
-    let mut ray = RayState::start(setup);
-    let mut c = cell_at(setup, ray.k, ctx.params.dt, grid);
-    loop {
-        let id = grid.id(c);
-        let cell = if empty[id.0 as usize] {
-            None
-        } else {
-            Some(get(id)?)
-        };
-        match march(
-            &mut ray,
-            setup,
-            c,
-            cell.as_deref(),
-            grid,
-            &ctx.params,
-            stats,
-        ) {
-            Step::Done => break,
-            Step::Next(next) => c = next,
-        }
-    }
-    Ok(ray.pixel(ctx.background))
-}
-
 /// Renders whole frames in one process: tiles in parallel on rayon, cells
 /// from a shared cache.
 #[derive(Debug)]
 pub struct FrameRenderer {
     source: Arc<dyn CellSource>,
     settings: RenderSettings,
-    lut: Lut,
-    empty: Vec<bool>,
+    lut: Arc<Lut>,
+    traversal: Traversal,
     cache: CellCache,
     tile_size: u32,
     order: TileOrder,
@@ -265,15 +229,15 @@ impl FrameRenderer {
     ) -> Result<FrameRenderer, RenderError> {
         tf.validate()?;
         settings.validate()?;
-        let lut = Lut::new(tf, settings.step_voxels);
-        let empty = empty_cells(source.as_ref(), &lut);
-        let gradients = settings.shading.is_some();
+        let lut = Arc::new(Lut::new(tf, settings.step_voxels));
+        let cache = CellCache::new(cache_bytes, Some(Arc::clone(&lut)));
+        let traversal = Traversal::new(source.grid(), empty_cells(source.as_ref(), &lut));
         Ok(FrameRenderer {
             source,
             settings,
             lut,
-            empty,
-            cache: CellCache::new(cache_bytes, gradients),
+            traversal,
+            cache,
             tile_size: tile_size.max(1),
             order: TileOrder::Hilbert,
         })
@@ -291,7 +255,7 @@ impl FrameRenderer {
 
     /// Per-cell emptiness for the transfer function.
     pub fn empty_mask(&self) -> &[bool] {
-        &self.empty
+        self.traversal.empty_mask()
     }
 
     /// Cache counters so far.
@@ -322,7 +286,7 @@ impl FrameRenderer {
             .par_iter()
             .map(|&id| {
                 let rect = tiles.rect(id);
-                let (pixels, stats) = self.render_tile(&ctx, &grid, &rect)?;
+                let (pixels, stats) = self.render_tile(&ctx, &rect)?;
                 Ok((rect, pixels, stats))
             })
             .collect::<Result<_, RenderError>>()?;
@@ -340,29 +304,45 @@ impl FrameRenderer {
     fn render_tile(
         &self,
         ctx: &FrameContext<'_>,
-        grid: &CellGrid,
         rect: &TileRect,
     ) -> Result<(Vec<[f32; 4]>, FrameStats), RenderError> {
-        let mut memo: IdMap<CellId, Arc<PreparedCell>> = IdMap::default();
+        let grid = self.traversal.grid();
+        let order = FtbOrder::for_frame(&ctx.geometry, grid);
         let mut stats = FrameStats::default();
-        let mut pixels = Vec::with_capacity(rect.n_pixels());
-        for (x, y) in rect.pixels() {
-            let Some(setup) = ctx.geometry.ray(x, y) else {
-                pixels.push(ctx.background_pixel());
-                continue;
-            };
-            stats.rays += 1;
-            let px = cast_ray(&setup, ctx, grid, &self.empty, &mut stats.march, |id| {
-                if let Some(c) = memo.get(&id) {
-                    return Ok::<_, RenderError>(Arc::clone(c));
-                }
-                stats.cell_requests += 1;
-                let c = self.cache.get(self.source.as_ref(), id)?;
-                memo.insert(id, Arc::clone(&c));
-                Ok(c)
-            })?;
-            pixels.push(px);
+        let mut front = RayFront::new();
+        for (i, (x, y)) in rect.pixels().enumerate() {
+            if let Some(setup) = ctx.geometry.ray(x, y) {
+                stats.rays += 1;
+                front.add(
+                    setup,
+                    i as u64,
+                    &order,
+                    &self.traversal,
+                    ctx.params.dt,
+                    &mut stats.march,
+                );
+            }
+        }
+        // Cells front to back: each is fetched once per tile and stays hot
+        // while every ray of the tile crosses it.
+        while let Some(id) = front.peek() {
+            let cell = self.cache.get(self.source.as_ref(), id)?;
+            stats.cell_requests += 1;
+            front.activate(
+                &cell,
+                &order,
+                &self.traversal,
+                &ctx.params,
+                &mut stats.march,
+            );
+        }
+        let mut pixels = vec![ctx.background_pixel(); rect.n_pixels()];
+        for ray in front.rays() {
+            pixels[ray.tag as usize] = ray.state.pixel(ctx.background);
         }
         Ok((pixels, stats))
     }
 }
+
+#[cfg(test)]
+mod tests;

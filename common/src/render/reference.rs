@@ -17,7 +17,7 @@ use glam::{DVec3, DVec4, IVec3};
 use crate::camera::{Camera, FrameGeometry};
 use crate::image::Image;
 use crate::render::cache::CellCache;
-use crate::render::sample::{PreparedCell, PreparedData};
+use crate::render::sample::PreparedCell;
 use crate::render::{RenderError, RenderSettings};
 use crate::source::CellSource;
 use crate::tf::TransferFunction;
@@ -62,7 +62,7 @@ pub fn render_reference(
             max_opacity_in(tf, f64::from(r.min), f64::from(r.max)) == 0.0
         })
         .collect();
-    let cache = CellCache::new(512 << 20, true);
+    let cache = CellCache::new(512 << 20, None);
     let shade = settings.shading.clone();
     let lights: Vec<(DVec3, DVec3)> = match &settings.shading {
         None => Vec::new(),
@@ -189,22 +189,21 @@ fn interval(o: DVec3, d: DVec3, size: DVec3) -> Option<(f64, f64)> {
     (t0 <= t1).then_some((t0, t1))
 }
 
-/// Trilinear value and gradient in f64 from a prepared cell with records.
+/// Trilinear value and central-difference gradient in f64.
 fn sample_f64(cell: &PreparedCell, p: DVec3) -> DVec4 {
     let q = p - DVec3::splat(0.5);
     let fl = q.floor();
     let f = q - fl;
-    let local =
-        (fl.as_ivec3() - cell.origin).clamp(IVec3::ZERO, IVec3::splat(cell.side as i32 - 2));
-    let s = cell.side as usize;
-    let idx = |dx: usize, dy: usize, dz: usize| {
-        ((local.z as usize + dz) * s + local.y as usize + dy) * s + local.x as usize + dx
-    };
-    let at = |dx, dy, dz| -> DVec4 {
-        match &cell.data {
-            PreparedData::Records(r) => r[idx(dx, dy, dz)].as_dvec4(),
-            PreparedData::Values(v) => DVec4::new(f64::from(v[idx(dx, dy, dz)]), 0.0, 0.0, 0.0),
-        }
+    let i = fl.as_ivec3();
+    let v = |x: i32, y: i32, z: i32| f64::from(cell.voxel(IVec3::new(x, y, z)));
+    let at = |dx: i32, dy: i32, dz: i32| -> DVec4 {
+        let (x, y, z) = (i.x + dx, i.y + dy, i.z + dz);
+        DVec4::new(
+            v(x, y, z),
+            (v(x + 1, y, z) - v(x - 1, y, z)) * 0.5,
+            (v(x, y + 1, z) - v(x, y - 1, z)) * 0.5,
+            (v(x, y, z + 1) - v(x, y, z - 1)) * 0.5,
+        )
     };
     let l = |a: DVec4, b: DVec4, t: f64| a + (b - a) * t;
     let c00 = l(at(0, 0, 0), at(1, 0, 0), f.x);

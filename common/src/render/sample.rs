@@ -7,14 +7,17 @@
 //!   cell sample equals the whole-volume sample bit for bit wherever the
 //!   position's voxel lies in the cell (the apron proptest checks it);
 //! - a record is `(value, gx, gy, gz)`: the voxel value and its central
-//!   difference `(v[+1] - v[-1]) / 2` on each axis under clamp-to-edge.
+//!   difference `(v[+1] - v[-1]) / 2` on each axis under clamp-to-edge;
+//!   channels are interpolated independently, so computing the value alone
+//!   or the gradient alone gives the same bits as the whole record.
 
 use std::ops::{Add, Mul, Sub};
 
-use glam::{IVec3, UVec3, Vec3, Vec4};
+use glam::{IVec3, UVec3, Vec3, Vec3A, Vec4};
 use serde::{Deserialize, Serialize};
 
 use crate::cell::{APRON, CellData, CellId};
+use crate::tf::Lut;
 use crate::volume::{ValueRange, Volume};
 
 /// How values between voxel centres are found.
@@ -28,13 +31,27 @@ pub enum Interp {
     Trilinear,
 }
 
+/// `floor(x)` as an integer without a libm call; exact for |x| < 2^24,
+/// which every voxel-space position satisfies.
+#[inline(always)]
+pub fn floor_i32(x: f32) -> i32 {
+    let t = x as i32;
+    t - i32::from((t as f32) > x)
+}
+
+/// [`floor_i32`] on each component.
+#[inline(always)]
+pub fn floor_ivec3(v: Vec3) -> IVec3 {
+    IVec3::new(floor_i32(v.x), floor_i32(v.y), floor_i32(v.z))
+}
+
 /// Splits a voxel-space position into the lower trilinear corner and the
 /// fractional offsets (voxel centres sit at `i + 0.5`).
 #[inline(always)]
 pub fn split(pos: Vec3) -> (IVec3, Vec3) {
     let q = pos - Vec3::splat(0.5);
-    let fl = q.floor();
-    (fl.as_ivec3(), q - fl)
+    let fl = floor_ivec3(q);
+    (fl, q - fl.as_vec3())
 }
 
 /// `a + (b - a) * t`, the one lerp every sampler uses.
@@ -69,129 +86,182 @@ pub fn record(v: f32, xm: f32, xp: f32, ym: f32, yp: f32, zm: f32, zp: f32) -> V
     Vec4::new(v, (xp - xm) * 0.5, (yp - ym) * 0.5, (zp - zm) * 0.5)
 }
 
-/// A cell ready for sampling: f32 values (and gradients when shading) over
-/// its footprint `[base - 1, base + S]`.
+/// Edge of an occupancy sub-block, in voxels.
+pub const SUB_BLOCK: u32 = 4;
+
+/// A cell ready for sampling: f32 values over its whole stored block (apron
+/// included) and, when a lookup table was given, a bit per 4³ sub-block of
+/// its core that is set unless every sample there is transparent.
+///
+/// Gradients are central differences computed on the fly, only for samples
+/// that are not transparent, from the same values with the same arithmetic
+/// as [`sample_volume`], so they match it bit for bit.
 #[derive(Clone, Debug)]
 pub struct PreparedCell {
     /// Which cell.
     pub id: CellId,
     /// Grid coordinates.
     pub coords: UVec3,
-    /// Voxel coordinate of the footprint's first voxel (`base - 1`).
+    /// Voxel coordinate of the block's first voxel (`base - APRON`).
     pub origin: IVec3,
-    /// Footprint edge (`S + 2`).
+    /// Voxel coordinate of the core's first voxel.
+    pub base: IVec3,
+    /// Block edge (`S + 2 APRON`).
     pub side: u32,
     /// Footprint value range.
     pub range: ValueRange,
-    /// Values or records, `side^3`, x fastest.
-    pub data: PreparedData,
-}
-
-/// The sample data of a prepared cell.
-#[derive(Clone, Debug)]
-pub enum PreparedData {
-    /// Values only (no shading).
-    Values(Vec<f32>),
-    /// `(value, gradient)` records (shading).
-    Records(Vec<Vec4>),
+    values: Vec<f32>,
+    sub_per_axis: u32,
+    occupancy: Vec<u64>,
 }
 
 impl PreparedCell {
-    /// Prepares a cell; `gradients` adds central differences for shading.
-    pub fn new(cell: &CellData, gradients: bool) -> PreparedCell {
-        let side = cell.cell_size + 2;
+    /// Prepares a cell. With a lookup table, sub-blocks whose footprint maps
+    /// to zero opacity are marked so their samples are skipped unread.
+    pub fn new(cell: &CellData, lut: Option<&Lut>) -> PreparedCell {
+        let side = cell.side();
         let n = (side * side * side) as usize;
-        // Footprint voxel (x, y, z) is block voxel (x + 1, y + 1, z + 1).
-        let off = APRON - 1;
-        let data = if gradients {
-            let mut recs = Vec::with_capacity(n);
-            for z in 0..side {
-                for y in 0..side {
-                    for x in 0..side {
-                        let (bx, by, bz) = (x + off, y + off, z + off);
-                        let at = |x, y, z| cell.local_f32(x, y, z);
-                        recs.push(record(
-                            at(bx, by, bz),
-                            at(bx - 1, by, bz),
-                            at(bx + 1, by, bz),
-                            at(bx, by - 1, bz),
-                            at(bx, by + 1, bz),
-                            at(bx, by, bz - 1),
-                            at(bx, by, bz + 1),
-                        ));
+        let values: Vec<f32> = (0..n).map(|i| cell.voxels.get_f32(i)).collect();
+        let s = cell.cell_size;
+        let sub_per_axis = s.div_ceil(SUB_BLOCK);
+        let n_sub = (sub_per_axis * sub_per_axis * sub_per_axis) as usize;
+        let mut occupancy = vec![u64::MAX; n_sub.div_ceil(64)];
+        if let Some(lut) = lut {
+            let at = |x: u32, y: u32, z: u32| values[((z * side + y) * side + x) as usize];
+            for bz in 0..sub_per_axis {
+                for by in 0..sub_per_axis {
+                    for bx in 0..sub_per_axis {
+                        // Core voxels [APRON + 4b, APRON + 4b + 4) read corners
+                        // from one voxel below to one past the top.
+                        let lo = UVec3::new(bx, by, bz) * SUB_BLOCK + UVec3::splat(APRON - 1);
+                        let hi = (lo + UVec3::splat(SUB_BLOCK + 1)).min(UVec3::splat(APRON + s));
+                        let (mut min, mut max) = (f32::INFINITY, f32::NEG_INFINITY);
+                        for z in lo.z..=hi.z {
+                            for y in lo.y..=hi.y {
+                                for x in lo.x..=hi.x {
+                                    let v = at(x, y, z);
+                                    min = min.min(v);
+                                    max = max.max(v);
+                                }
+                            }
+                        }
+                        if lut.is_transparent(ValueRange::new(min, max)) {
+                            let b = ((bz * sub_per_axis + by) * sub_per_axis + bx) as usize;
+                            occupancy[b / 64] &= !(1u64 << (b % 64));
+                        }
                     }
                 }
             }
-            PreparedData::Records(recs)
-        } else {
-            let mut vals = Vec::with_capacity(n);
-            for z in 0..side {
-                for y in 0..side {
-                    for x in 0..side {
-                        vals.push(cell.local_f32(x + off, y + off, z + off));
-                    }
-                }
-            }
-            PreparedData::Values(vals)
-        };
+        }
+        let origin = cell.origin();
         PreparedCell {
             id: cell.id,
             coords: cell.coords,
-            origin: cell.origin() + IVec3::splat(off as i32),
+            origin,
+            base: origin + IVec3::splat(APRON as i32),
             side,
             range: cell.range,
-            data,
+            values,
+            sub_per_axis,
+            occupancy,
         }
     }
 
     /// Bytes held.
     pub fn size_bytes(&self) -> usize {
-        std::mem::size_of::<PreparedCell>()
-            + match &self.data {
-                PreparedData::Values(v) => v.len() * 4,
-                PreparedData::Records(r) => r.len() * 16,
-            }
+        std::mem::size_of::<PreparedCell>() + self.values.len() * 4 + self.occupancy.len() * 8
     }
 
-    /// Footprint-local linear index of voxel `v`, clamped so the trilinear
-    /// corner `v + 1` stays inside.
+    /// Value of block voxel `l` (block-local coordinates).
     #[inline(always)]
-    pub fn local_index(&self, v: IVec3) -> usize {
-        let l = (v - self.origin).clamp(IVec3::ZERO, IVec3::splat(self.side as i32 - 2));
-        let s = self.side as usize;
-        (l.z as usize * s + l.y as usize) * s + l.x as usize
+    fn at(&self, x: i32, y: i32, z: i32) -> f32 {
+        let s = self.side as i32;
+        self.values[((z * s + y) * s + x) as usize]
     }
 
-    /// The interpolated record (or value in `.x`) at voxel-space `pos`.
+    /// False when the sample at `pos` is certainly transparent.
     #[inline(always)]
-    pub fn sample(&self, pos: Vec3, interp: Interp) -> Vec4 {
-        let s = self.side as usize;
+    pub fn maybe_opaque(&self, pos: Vec3) -> bool {
+        let max = (self.sub_per_axis * SUB_BLOCK - 1) as i32;
+        let l = (floor_ivec3(pos) - self.base)
+            .clamp(IVec3::ZERO, IVec3::splat(max))
+            .as_uvec3()
+            / SUB_BLOCK;
+        let b = ((l.z * self.sub_per_axis + l.y) * self.sub_per_axis + l.x) as usize;
+        self.occupancy[b / 64] >> (b % 64) & 1 == 1
+    }
+
+    /// Block-local lower trilinear corner and fractions at `pos`, clamped so
+    /// every neighbour a gradient needs is inside the block.
+    #[inline(always)]
+    fn corner(&self, pos: Vec3) -> (IVec3, Vec3) {
+        let (i, f) = split(pos);
+        let l = (i - self.origin).clamp(IVec3::ONE, IVec3::splat(self.side as i32 - 3));
+        (l, f)
+    }
+
+    /// The block-local voxel holding `pos` (nearest sampling).
+    #[inline(always)]
+    fn nearest(&self, pos: Vec3) -> IVec3 {
+        (floor_ivec3(pos) - self.origin).clamp(IVec3::ONE, IVec3::splat(self.side as i32 - 2))
+    }
+
+    /// The interpolated value at voxel-space `pos`.
+    #[inline(always)]
+    pub fn value(&self, pos: Vec3, interp: Interp) -> f32 {
         match interp {
             Interp::Nearest => {
-                let v = pos.floor().as_ivec3();
-                let l = (v - self.origin).clamp(IVec3::ZERO, IVec3::splat(self.side as i32 - 1));
-                let idx = (l.z as usize * s + l.y as usize) * s + l.x as usize;
-                match &self.data {
-                    PreparedData::Values(vals) => Vec4::new(vals[idx], 0.0, 0.0, 0.0),
-                    PreparedData::Records(recs) => recs[idx],
-                }
+                let l = self.nearest(pos);
+                self.at(l.x, l.y, l.z)
             }
             Interp::Trilinear => {
-                let (i, f) = split(pos);
-                let base = self.local_index(i);
-                match &self.data {
-                    PreparedData::Values(vals) => {
-                        let corner = &vals[base..base + s * s + s + 2];
-                        let v = trilinear(|dx, dy, dz| corner[dz * s * s + dy * s + dx], f);
-                        Vec4::new(v, 0.0, 0.0, 0.0)
-                    }
-                    PreparedData::Records(recs) => {
-                        let corner = &recs[base..base + s * s + s + 2];
-                        trilinear(|dx, dy, dz| corner[dz * s * s + dy * s + dx], f)
-                    }
-                }
+                let (l, f) = self.corner(pos);
+                let s = self.side as usize;
+                let base = (l.z as usize * s + l.y as usize) * s + l.x as usize;
+                let c = &self.values[base..base + s * s + s + 2];
+                trilinear(|dx, dy, dz| c[dz * s * s + dy * s + dx], f)
             }
         }
+    }
+
+    /// Central-difference gradient of block voxel `(x, y, z)`.
+    #[inline(always)]
+    fn voxel_gradient(&self, x: i32, y: i32, z: i32) -> Vec3A {
+        Vec3A::new(
+            (self.at(x + 1, y, z) - self.at(x - 1, y, z)) * 0.5,
+            (self.at(x, y + 1, z) - self.at(x, y - 1, z)) * 0.5,
+            (self.at(x, y, z + 1) - self.at(x, y, z - 1)) * 0.5,
+        )
+    }
+
+    /// The interpolated gradient at `pos` (voxel units).
+    #[inline(always)]
+    pub fn gradient(&self, pos: Vec3, interp: Interp) -> Vec3 {
+        match interp {
+            Interp::Nearest => {
+                let l = self.nearest(pos);
+                self.voxel_gradient(l.x, l.y, l.z).into()
+            }
+            Interp::Trilinear => {
+                let (l, f) = self.corner(pos);
+                let g = |dx: usize, dy: usize, dz: usize| {
+                    self.voxel_gradient(l.x + dx as i32, l.y + dy as i32, l.z + dz as i32)
+                };
+                trilinear(g, f).into()
+            }
+        }
+    }
+
+    /// Value and gradient as one record (the form of [`sample_volume`]).
+    pub fn sample(&self, pos: Vec3, interp: Interp) -> Vec4 {
+        let g = self.gradient(pos, interp);
+        Vec4::new(self.value(pos, interp), g.x, g.y, g.z)
+    }
+
+    /// Value of the voxel at global coordinates `v` (clamped into the block).
+    pub fn voxel(&self, v: IVec3) -> f32 {
+        let l = (v - self.origin).clamp(IVec3::ZERO, IVec3::splat(self.side as i32 - 1));
+        self.at(l.x, l.y, l.z)
     }
 }
 
@@ -216,7 +286,7 @@ pub fn sample_volume(volume: &Volume, pos: Vec3, interp: Interp, gradients: bool
         }
     };
     match interp {
-        Interp::Nearest => at(pos.floor().as_ivec3()),
+        Interp::Nearest => at(floor_ivec3(pos)),
         Interp::Trilinear => {
             let (i, f) = split(pos);
             if gradients {
@@ -283,8 +353,8 @@ mod tests {
                 let coords = grid.coords(id);
                 let lo = grid.base(coords).as_vec3();
                 let hi = (lo + Vec3::splat(cell_size as f32)).min(dims.as_vec3());
+                let cell = PreparedCell::new(&raw, None);
                 for gradients in [false, true] {
-                    let cell = PreparedCell::new(&raw, gradients);
                     for &(ox, oy, oz) in &offsets {
                         let mut pos = lo + (hi - lo) * Vec3::new(ox, oy, oz);
                         // Exercise the exact faces and corners too.
@@ -292,7 +362,11 @@ mod tests {
                         if oy < 0.1 { pos.y = lo.y; }
                         if oz > 0.9 { pos.z = hi.z.min(dims.z as f32) - 1e-3; }
                         for interp in [Interp::Nearest, Interp::Trilinear] {
-                            let a = cell.sample(pos, interp);
+                            let a = if gradients {
+                                cell.sample(pos, interp)
+                            } else {
+                                Vec4::new(cell.value(pos, interp), 0.0, 0.0, 0.0)
+                            };
                             let b = sample_volume(&vol, pos, interp, gradients);
                             let bits = |v: Vec4| v.to_array().map(f32::to_bits);
                             prop_assert_eq!(bits(a), bits(b), "cell {:?} pos {} {:?}", coords, pos, interp);
@@ -300,6 +374,15 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    #[test]
+    fn floor_matches_libm() {
+        for x in [
+            -3.5f32, -1.0, -0.5, -1e-7, 0.0, 1e-7, 0.5, 0.99999994, 1.0, 255.5, 4095.999, -0.0,
+        ] {
+            assert_eq!(floor_i32(x), x.floor() as i32, "{x}");
         }
     }
 

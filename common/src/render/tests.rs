@@ -1,0 +1,397 @@
+//! Renderer tests: determinism across execution parameters, agreement with
+//! whole-volume sampling, analytic volumes, convergence and empty cells.
+
+use std::sync::Arc;
+
+use glam::{UVec3, Vec3};
+
+use super::kernel::{FrameShading, Shading};
+use super::reference::render_reference;
+use super::sample::{Interp, sample_volume};
+use super::*;
+use crate::camera::{Axis, Projection, ViewPath};
+use crate::image::compare;
+use crate::scene::{SceneSource, make_scene, scene_volume};
+use crate::source::VolumeSource;
+use crate::tf::preset;
+use crate::volume::{ValueRange, Volume, VoxelData, voxel_count};
+
+fn cameras(dims: UVec3, projection: Projection, n: u32) -> Vec<Camera> {
+    let path = ViewPath::Orbit {
+        axis: Axis::Y,
+        start_deg: 17.0,
+        step_deg: 41.0,
+        frames: n,
+        distance: 2.2,
+        elevation_deg: 23.0,
+    };
+    path.cameras(dims, Vec3::ONE, projection, 1.0)
+}
+
+fn settings(interp: Interp, shaded: bool) -> RenderSettings {
+    RenderSettings {
+        interp,
+        shading: shaded.then(Shading::default),
+        // Terminates some rays early so that path is exercised too.
+        early_termination: 0.95,
+        ..RenderSettings::default()
+    }
+}
+
+/// A deliberately simple renderer: every sample of every ray read from the
+/// whole volume, no cells, no skipping. It defines what the cell renderer
+/// must reproduce bit for bit.
+fn render_whole_volume(
+    volume: &Volume,
+    tf: &TransferFunction,
+    settings: &RenderSettings,
+    camera: &Camera,
+    width: u32,
+    height: u32,
+) -> Image {
+    let lut = Lut::new(tf, settings.step_voxels);
+    let geometry = FrameGeometry::new(
+        camera,
+        width,
+        height,
+        volume.dims(),
+        volume.spacing(),
+        settings.step_voxels,
+    )
+    .unwrap();
+    let shade = settings
+        .shading
+        .as_ref()
+        .map(|s| FrameShading::new(s, &geometry, volume.spacing()));
+    let threshold = settings.kernel_threshold();
+    let bg = Vec3::from(settings.background);
+    let mut img = Image::new(width, height, [0.0; 4]);
+    for y in 0..height {
+        for x in 0..width {
+            let mut ray = RayState::default();
+            if let Some(setup) = geometry.ray(x, y) {
+                for k in setup.k_first..setup.k_end {
+                    let pos = setup.position(k, geometry.dt);
+                    let r = sample_volume(volume, pos, settings.interp, shade.is_some());
+                    let e = lut.lookup(r.x);
+                    if e[3] <= 0.0 {
+                        continue;
+                    }
+                    let base = Vec3::new(e[0], e[1], e[2]);
+                    let c = match &shade {
+                        None => base,
+                        Some(s) => s.shade(base, Vec3::new(r.y, r.z, r.w)),
+                    };
+                    let w = (1.0 - ray.alpha) * e[3];
+                    ray.rgb += c * w;
+                    ray.alpha += w;
+                    if ray.alpha >= threshold {
+                        break;
+                    }
+                }
+            }
+            img.pixels[(y * width + x) as usize] = ray.pixel(bg);
+        }
+    }
+    img
+}
+
+fn render_with(
+    source: Arc<dyn CellSource>,
+    tf: &TransferFunction,
+    s: &RenderSettings,
+    tile: u32,
+    cam: &Camera,
+    w: u32,
+    h: u32,
+) -> Image {
+    let r = FrameRenderer::new(source, tf, s.clone(), tile, 64 << 20).unwrap();
+    r.render(cam, w, h).unwrap().0
+}
+
+/// Determinism: the same frames bit for bit for tile sizes 1, 7, 16, 64 and
+/// cell sizes 8, 16, 32, 13, nearest and trilinear, shaded and not, both
+/// projections; and all of them equal the whole-volume renderer.
+#[test]
+fn frames_do_not_depend_on_tile_or_cell_size() {
+    let scene = make_scene("capsid", 40).unwrap();
+    let volume = Arc::new(scene_volume(scene.as_ref()));
+    let tf = preset("capsid", ValueRange::new(0.0, 255.0)).unwrap();
+    // Stronger opacity so shading and early termination matter.
+    let tf = TransferFunction {
+        opacity: tf
+            .opacity
+            .iter()
+            .map(|p| [p[0], (p[1] * 30.0).min(1.0)])
+            .collect(),
+        ..tf
+    };
+    let (w, h) = (37, 29);
+    for projection in [Projection::Orthographic, Projection::Perspective] {
+        for cam in cameras(volume.dims(), projection, 2) {
+            for interp in [Interp::Nearest, Interp::Trilinear] {
+                for shaded in [false, true] {
+                    let s = settings(interp, shaded);
+                    let truth = render_whole_volume(&volume, &tf, &s, &cam, w, h);
+                    assert!(
+                        truth.pixels.iter().any(|p| p[3] > 0.1),
+                        "the view must show something"
+                    );
+                    for cell in [8, 16, 32, 13] {
+                        let from_scene: Arc<dyn CellSource> =
+                            Arc::new(SceneSource::new(scene.clone(), cell).unwrap());
+                        let from_volume: Arc<dyn CellSource> =
+                            Arc::new(VolumeSource::new(volume.clone(), cell, "v").unwrap());
+                        for tile in [1, 7, 16, 64] {
+                            let src = if tile % 2 == 0 {
+                                &from_scene
+                            } else {
+                                &from_volume
+                            };
+                            let img = render_with(src.clone(), &tf, &s, tile, &cam, w, h);
+                            assert_eq!(
+                                img.bits(),
+                                truth.bits(),
+                                "{projection:?} {interp:?} shaded {shaded} cell {cell} tile {tile}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Early termination at 1.0 is off: the result equals a huge threshold.
+#[test]
+fn early_termination_of_one_is_off() {
+    let s = RenderSettings {
+        early_termination: 1.0,
+        ..RenderSettings::default()
+    };
+    assert_eq!(s.kernel_threshold(), f32::INFINITY);
+}
+
+fn constant_volume(dims: UVec3, value: u8) -> Arc<Volume> {
+    Arc::new(
+        Volume::new(
+            dims,
+            Vec3::ONE,
+            VoxelData::U8(vec![value; voxel_count(dims)]),
+        )
+        .unwrap(),
+    )
+}
+
+/// A constant-density slab: opacity along a ray of length L is
+/// `1 - exp(-sigma L)` with `sigma = -ln(1 - a)`, within one sample.
+#[test]
+fn constant_slab_matches_beer_lambert() {
+    let dims = UVec3::new(24, 24, 64);
+    let vol = constant_volume(dims, 200);
+    let a = 0.02f32;
+    let tf = TransferFunction {
+        opacity: vec![[0.0, a], [255.0, a]],
+        color: vec![[0.0, 1.0, 1.0, 1.0]],
+    };
+    let sigma = -(1.0 - f64::from(a)).ln();
+    for step in [1.0f32, 0.5, 0.25] {
+        let s = RenderSettings {
+            step_voxels: step,
+            shading: None,
+            early_termination: 1.0,
+            ..RenderSettings::default()
+        };
+        // Looking straight down z: the path length is the depth, 64 voxels.
+        let cam = Camera {
+            projection: Projection::Orthographic,
+            eye: Vec3::new(0.0, 0.0, 100.0),
+            target: Vec3::ZERO,
+            up: Vec3::Y,
+            fov_y_deg: 30.0,
+            ortho_height: 16.0,
+        };
+        let src: Arc<dyn CellSource> =
+            Arc::new(VolumeSource::new(vol.clone(), 16, "slab").unwrap());
+        let img = render_with(src, &tf, &s, 16, &cam, 8, 8);
+        let length = 64.0f64;
+        let want = 1.0 - (-sigma * length).exp();
+        // One sample more or less changes the opacity by at most this.
+        let dt = f64::from(step);
+        let tolerance = (-sigma * (length - dt)).exp() - (-sigma * length).exp() + 1e-5;
+        for p in &img.pixels {
+            let got = f64::from(p[3]);
+            assert!(
+                (got - want).abs() <= tolerance,
+                "step {step}: alpha {got} vs {want} ± {tolerance}"
+            );
+            // White, unshaded, over black: colour equals opacity.
+            assert!((f64::from(p[0]) - got).abs() < 1e-5);
+        }
+    }
+}
+
+/// A sphere's silhouette covers pi r^2 pixels within one ring of pixels.
+#[test]
+fn sphere_silhouette_area() {
+    let n = 64u32;
+    let radius = 20.0f32;
+    let centre = Vec3::splat(n as f32 * 0.5);
+    let data: Vec<u8> = (0..voxel_count(UVec3::splat(n)))
+        .map(|i| {
+            let (x, y, z) = (i as u32 % n, (i as u32 / n) % n, i as u32 / (n * n));
+            let p = UVec3::new(x, y, z).as_vec3() + 0.5;
+            if p.distance(centre) <= radius { 255 } else { 0 }
+        })
+        .collect();
+    let vol = Arc::new(Volume::new(UVec3::splat(n), Vec3::ONE, VoxelData::U8(data)).unwrap());
+    let tf = TransferFunction {
+        opacity: vec![[0.0, 0.0], [127.0, 0.0], [128.0, 1.0]],
+        color: vec![[0.0, 1.0, 1.0, 1.0]],
+    };
+    let s = RenderSettings {
+        shading: None,
+        step_voxels: 0.25,
+        ..RenderSettings::default()
+    };
+    // One pixel per voxel: the view is n voxels high.
+    let cam = Camera {
+        projection: Projection::Orthographic,
+        eye: Vec3::new(0.3, 0.2, 100.0),
+        target: Vec3::ZERO,
+        up: Vec3::Y,
+        fov_y_deg: 30.0,
+        ortho_height: n as f32,
+    };
+    let src: Arc<dyn CellSource> = Arc::new(VolumeSource::new(vol, 16, "sphere").unwrap());
+    let img = render_with(src, &tf, &s, 16, &cam, n, n);
+    let covered = img.pixels.iter().filter(|p| p[3] > 0.5).count() as f64;
+    let r = f64::from(radius);
+    let area = std::f64::consts::PI * r * r;
+    let ring = 2.0 * std::f64::consts::PI * r;
+    assert!(
+        (covered - area).abs() <= ring,
+        "covered {covered} vs {area:.1} ± {ring:.1}"
+    );
+}
+
+/// Error against the reference falls as the step shrinks.
+#[test]
+fn error_falls_as_the_step_shrinks() {
+    let scene = make_scene("simple", 48).unwrap();
+    let src: Arc<dyn CellSource> = Arc::new(SceneSource::new(scene.clone(), 16).unwrap());
+    let tf = TransferFunction {
+        opacity: vec![[0.0, 0.0], [40.0, 0.0], [128.0, 0.08], [255.0, 0.08]],
+        ..scene.preset()
+    };
+    let cam = cameras(UVec3::splat(48), Projection::Orthographic, 1)[0];
+    let base = RenderSettings {
+        early_termination: 1.0,
+        ..RenderSettings::default()
+    };
+    let reference = render_reference(src.as_ref(), &tf, &base, &cam, 48, 48, 1.0 / 16.0).unwrap();
+    let mut last = 0.0;
+    for step in [2.0f32, 1.0, 0.5, 0.25] {
+        let s = RenderSettings {
+            step_voxels: step,
+            ..base.clone()
+        };
+        let img = render_with(src.clone(), &tf, &s, 16, &cam, 48, 48);
+        let e = compare(&img, &reference).unwrap();
+        assert!(
+            e.psnr_db > last,
+            "step {step}: {:.2} dB is not above {last:.2} dB",
+            e.psnr_db
+        );
+        last = e.psnr_db;
+    }
+    assert!(last > 40.0, "finest step reaches only {last:.2} dB");
+}
+
+/// A transfer function that makes everything transparent renders the
+/// background without touching a single voxel.
+#[test]
+fn transparent_tf_touches_no_voxel() {
+    let scene = make_scene("capsid", 64).unwrap();
+    let src: Arc<dyn CellSource> = Arc::new(SceneSource::new(scene, 16).unwrap());
+    let tf = TransferFunction {
+        opacity: vec![[0.0, 0.0], [255.0, 0.0]],
+        color: vec![[0.0, 1.0, 1.0, 1.0]],
+    };
+    let s = RenderSettings {
+        background: [0.1, 0.2, 0.3],
+        ..RenderSettings::default()
+    };
+    let r = FrameRenderer::new(src, &tf, s, 16, 64 << 20).unwrap();
+    let cam = cameras(UVec3::splat(64), Projection::Perspective, 1)[0];
+    let (img, stats) = r.render(&cam, 32, 32).unwrap();
+    assert_eq!(stats.march.samples, 0);
+    assert!(stats.march.samples_skipped > 0);
+    assert_eq!(r.cache_stats().loads, 0, "no cell may be made or loaded");
+    assert!(r.empty_mask().iter().all(|e| *e));
+    assert!(img.pixels.iter().all(|p| *p == [0.1, 0.2, 0.3, 0.0]));
+}
+
+/// A source that records which cells were loaded.
+#[derive(Debug)]
+struct Recording {
+    inner: Arc<dyn CellSource>,
+    loaded: std::sync::Mutex<std::collections::BTreeSet<CellId>>,
+}
+
+impl CellSource for Recording {
+    fn grid(&self) -> crate::cell::CellGrid {
+        self.inner.grid()
+    }
+    fn voxel_type(&self) -> crate::volume::VoxelType {
+        self.inner.voxel_type()
+    }
+    fn spacing(&self) -> Vec3 {
+        self.inner.spacing()
+    }
+    fn cell_range(&self, id: CellId) -> ValueRange {
+        self.inner.cell_range(id)
+    }
+    fn load_cell(&self, id: CellId) -> Result<crate::cell::CellData, crate::source::SourceError> {
+        self.loaded.lock().unwrap().insert(id);
+        self.inner.load_cell(id)
+    }
+    fn describe(&self) -> String {
+        self.inner.describe()
+    }
+}
+
+/// Empty-cell skipping is exact: the cells the transfer function empties are
+/// never loaded.
+#[test]
+fn only_non_empty_cells_are_loaded() {
+    let scene = make_scene("capsid", 128).unwrap();
+    let inner: Arc<dyn CellSource> = Arc::new(SceneSource::new(scene.clone(), 8).unwrap());
+    let recording = Arc::new(Recording {
+        inner,
+        loaded: Default::default(),
+    });
+    let tf = scene.preset();
+    let r = FrameRenderer::new(
+        recording.clone(),
+        &tf,
+        RenderSettings::default(),
+        16,
+        1 << 30,
+    )
+    .unwrap();
+    let cam = cameras(UVec3::splat(128), Projection::Orthographic, 1)[0];
+    let (_, stats) = r.render(&cam, 64, 64).unwrap();
+    let loaded = recording.loaded.lock().unwrap().clone();
+    assert!(!loaded.is_empty());
+    for id in &loaded {
+        assert!(
+            !r.empty_mask()[id.0 as usize],
+            "{id} is empty but was loaded"
+        );
+    }
+    assert!(stats.march.empty_segments > 0);
+    // The capsid is hollow: most cells are empty.
+    let non_empty = r.empty_mask().iter().filter(|e| !**e).count();
+    assert!(non_empty * 2 < r.empty_mask().len(), "{non_empty}");
+}

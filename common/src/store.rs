@@ -1,1 +1,0 @@
-//! The bricked store (placeholder until the store lands).

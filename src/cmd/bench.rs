@@ -1,0 +1,175 @@
+//! `paravol bench`: benchmarks that print figures (never timed assertions).
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::{Args, Subcommand};
+use paravol_common::camera::{Axis, Projection, ViewPath};
+use paravol_common::render::kernel::Shading;
+use paravol_common::render::sample::Interp;
+use paravol_common::render::{FrameRenderer, RenderSettings};
+use paravol_common::scene::{SceneSource, make_scene};
+use paravol_common::tf::TransferFunction;
+use serde::Serialize;
+
+use super::render::Spread;
+use crate::output;
+
+/// Benchmarks.
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Single-process frame times for the DESIGN §7 cases.
+    Render(BenchRenderArgs),
+}
+
+/// Arguments of `paravol bench render`.
+#[derive(Debug, Args)]
+pub struct BenchRenderArgs {
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    /// Measured frames per case (after warm-up).
+    #[arg(long, default_value_t = 24)]
+    pub frames: u32,
+    /// Warm-up frames per case.
+    #[arg(long, default_value_t = 3)]
+    pub warmup: u32,
+}
+
+/// One benchmark case.
+#[derive(Debug, Clone, Serialize)]
+struct Case {
+    name: String,
+    scene: &'static str,
+    size: u32,
+    image: u32,
+    alpha: f32,
+    interp: Interp,
+    shading: bool,
+}
+
+/// The figures of one case.
+#[derive(Debug, Serialize)]
+struct CaseResult {
+    case: Case,
+    ms_per_frame: Spread,
+    samples_per_frame: f64,
+    samples_per_second: f64,
+    rays_per_frame: f64,
+    threads: usize,
+}
+
+/// The capsid/simple transfer function with opacity `alpha` per occupied voxel.
+fn seed_tf(alpha: f32, colour: [f32; 3]) -> TransferFunction {
+    TransferFunction {
+        opacity: vec![[0.0, 0.0], [40.0, 0.0], [128.0, alpha], [255.0, alpha]],
+        color: vec![
+            [0.0, colour[0] * 0.5, colour[1] * 0.5, colour[2] * 0.5],
+            [255.0, colour[0], colour[1], colour[2]],
+        ],
+    }
+}
+
+fn run_case(case: &Case, frames: u32, warmup: u32) -> Result<CaseResult> {
+    let scene = make_scene(case.scene, case.size)?;
+    let source = Arc::new(SceneSource::new(scene, 16)?);
+    let tf = seed_tf(case.alpha, [0.6, 0.8, 1.0]);
+    let settings = RenderSettings {
+        interp: case.interp,
+        shading: case.shading.then(Shading::default),
+        ..RenderSettings::default()
+    };
+    let renderer =
+        FrameRenderer::new(source.clone(), &tf, settings, 16, 1 << 30).context("renderer")?;
+    let path = ViewPath::Orbit {
+        axis: Axis::Y,
+        start_deg: 0.0,
+        step_deg: 1.0,
+        frames: frames.max(1),
+        distance: 2.5,
+        elevation_deg: 20.0,
+    };
+    let grid = source.grid();
+    use paravol_common::source::CellSource;
+    let cameras = path.cameras(grid.dims(), source.spacing(), Projection::Orthographic, 1.0);
+    for camera in cameras.iter().take(warmup as usize) {
+        renderer.render(camera, case.image, case.image)?;
+    }
+    let mut times = Vec::new();
+    let mut samples = 0u64;
+    let mut rays = 0u64;
+    for camera in &cameras {
+        let t = Instant::now();
+        let (_, stats) = renderer.render(camera, case.image, case.image)?;
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+        samples += stats.march.samples;
+        rays += stats.rays;
+    }
+    let spread = Spread::of(&times);
+    let n = cameras.len() as f64;
+    let total_s: f64 = times.iter().sum::<f64>() / 1e3;
+    Ok(CaseResult {
+        case: case.clone(),
+        ms_per_frame: spread,
+        samples_per_frame: samples as f64 / n,
+        samples_per_second: samples as f64 / total_s,
+        rays_per_frame: rays as f64 / n,
+        threads: rayon::current_num_threads(),
+    })
+}
+
+/// Runs a benchmark.
+pub fn run(cmd: BenchCommand) -> Result<()> {
+    match cmd {
+        BenchCommand::Render(args) => bench_render(&args),
+    }
+}
+
+fn bench_render(args: &BenchRenderArgs) -> Result<()> {
+    let case = |name: &str, scene, size, alpha| Case {
+        name: name.to_string(),
+        scene,
+        size,
+        image: size,
+        alpha,
+        interp: Interp::Trilinear,
+        shading: true,
+    };
+    let cases = [
+        case("capsid256 a0.01 trilinear+shading", "capsid", 256, 0.01),
+        case("capsid256 a1.0 trilinear+shading", "capsid", 256, 1.0),
+        case("simple128 a0.01 trilinear+shading", "simple", 128, 0.01),
+    ];
+    let mut results = Vec::new();
+    for c in &cases {
+        tracing::info!(case = %c.name, "benchmarking");
+        results.push(run_case(c, args.frames, args.warmup)?);
+    }
+    if args.json {
+        output::line(&serde_json::to_string_pretty(&results)?);
+        return Ok(());
+    }
+    output::line(&format!(
+        "{:<36} {:>9} {:>9} {:>9} {:>12} {:>10}",
+        "case (image = volume side)", "median ms", "p10 ms", "p90 ms", "Msamples/fr", "Msamples/s"
+    ));
+    for r in &results {
+        output::line(&format!(
+            "{:<36} {:>9.2} {:>9.2} {:>9.2} {:>12.2} {:>10.1}",
+            r.case.name,
+            r.ms_per_frame.median,
+            r.ms_per_frame.p10,
+            r.ms_per_frame.p90,
+            r.samples_per_frame / 1e6,
+            r.samples_per_second / 1e6
+        ));
+    }
+    output::line(&format!(
+        "{} frames per case after {} warm-up, {} rayon threads, orthographic orbit about y (1 deg steps, 20 deg elevation)",
+        args.frames,
+        args.warmup,
+        rayon::current_num_threads()
+    ));
+    Ok(())
+}

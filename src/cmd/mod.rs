@@ -1,0 +1,43 @@
+//! Command-line interface: argument types and dispatch.
+
+mod bench;
+mod convert;
+mod info;
+mod input;
+mod render;
+
+use clap::{Parser, Subcommand};
+
+/// paravol: a parallel volume renderer for clusters of workstations.
+#[derive(Debug, Parser)]
+#[command(name = "paravol", version, about, long_about = None)]
+pub struct Cli {
+    /// More log output (debug level).
+    #[arg(short, long, global = true)]
+    pub verbose: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Render a scene or a volume file to PNG frames and an animated GIF, in one process.
+    Render(render::RenderArgs),
+    /// Print a volume file's dims, voxel type, spacing, value range and checksum.
+    Info(info::InfoArgs),
+    /// Convert a volume file (or a scene) into the bricked store (.pvs).
+    Convert(convert::ConvertArgs),
+    /// Benchmarks that print figures.
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
+}
+
+/// Runs a parsed command line.
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Render(args) => render::run(args),
+        Command::Info(args) => info::run(args),
+        Command::Convert(args) => convert::run(args),
+        Command::Bench(cmd) => bench::run(cmd),
+    }
+}

@@ -1,0 +1,178 @@
+//! The `paravol` binary end to end: real processes, real files.
+#![allow(clippy::print_stderr)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn paravol(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_paravol"))
+        .args(args)
+        .env("PARAVOL_LOG", "warn")
+        .output()
+        .expect("paravol runs")
+}
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("paravol-cli-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    dir
+}
+
+fn text(out: &Output) -> (String, String) {
+    (
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+fn shared_data() -> Option<PathBuf> {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data");
+    if dir.is_dir() {
+        Some(dir)
+    } else {
+        eprintln!("note: ../shared/data is absent; skipping the shared-data checks");
+        None
+    }
+}
+
+#[test]
+fn render_writes_frames_gif_and_summary() {
+    let dir = temp_dir("render");
+    let out = paravol(&[
+        "render",
+        "--scene",
+        "simple",
+        "--size",
+        "32",
+        "--frames",
+        "3",
+        "--image",
+        "40x30",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    let (stdout, stderr) = text(&out);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stdout.contains("rendered 3 frames 40x30"), "{stdout}");
+    assert!(stdout.contains("ms/frame median"), "{stdout}");
+    for i in 0..3 {
+        let png = std::fs::read(dir.join(format!("frame_{i:04}.png"))).unwrap();
+        assert_eq!(&png[1..4], b"PNG");
+    }
+    let gif = std::fs::read(dir.join("animation.gif")).unwrap();
+    assert_eq!(&gif[..6], b"GIF89a");
+}
+
+#[test]
+fn a_store_renders_the_same_pixels_as_its_scene() {
+    let dir = temp_dir("store");
+    let store = dir.join("capsid.pvs");
+    let out = paravol(&[
+        "convert",
+        "--scene",
+        "capsid",
+        "--size",
+        "48",
+        "--cell",
+        "8",
+        store.to_str().unwrap(),
+        "--verify",
+    ]);
+    let (stdout, stderr) = text(&out);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stdout.contains("verified"), "{stdout}");
+    let a = dir.join("a");
+    let b = dir.join("b");
+    let common = ["--frames", "2", "--no-gif", "--projection", "perspective"];
+    let run = |extra: &[&str], outdir: &Path| {
+        let mut args = vec!["render"];
+        args.extend_from_slice(extra);
+        args.extend_from_slice(&common);
+        args.extend_from_slice(&["--out", outdir.to_str().unwrap()]);
+        let o = paravol(&args);
+        assert!(o.status.success(), "{}", text(&o).1);
+    };
+    run(
+        &[
+            "--scene", "capsid", "--size", "48", "--cell", "13", "--tile", "5", "--tf", "capsid",
+        ],
+        &a,
+    );
+    run(&["--input", store.to_str().unwrap(), "--tf", "capsid"], &b);
+    for i in 0..2 {
+        let name = format!("frame_{i:04}.png");
+        assert_eq!(
+            std::fs::read(a.join(&name)).unwrap(),
+            std::fs::read(b.join(&name)).unwrap(),
+            "{name}"
+        );
+    }
+}
+
+#[test]
+fn bad_input_gets_a_clear_error() {
+    let dir = temp_dir("bad");
+    let bogus = dir.join("bogus.nii");
+    std::fs::write(&bogus, b"this is not a NIfTI file").unwrap();
+    let out = paravol(&["info", bogus.to_str().unwrap()]);
+    let (_, stderr) = text(&out);
+    assert!(!out.status.success());
+    assert!(stderr.contains("bogus.nii"), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+
+    let out = paravol(&["render", "--scene", "nope", "--out", dir.to_str().unwrap()]);
+    let (_, stderr) = text(&out);
+    assert!(!out.status.success());
+    assert!(stderr.contains("unknown scene `nope`"), "{stderr}");
+
+    let out = paravol(&[
+        "render",
+        "--scene",
+        "simple",
+        "--size",
+        "16",
+        "--step",
+        "0",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    let (_, stderr) = text(&out);
+    assert!(!out.status.success());
+    assert!(stderr.contains("step"), "{stderr}");
+
+    let out = paravol(&[
+        "render",
+        "--input",
+        dir.join("missing.raw").to_str().unwrap(),
+    ]);
+    let (_, stderr) = text(&out);
+    assert!(!out.status.success());
+    assert!(stderr.contains("missing"), "{stderr}");
+}
+
+#[test]
+fn info_reproduces_the_shared_checksums() {
+    let Some(data) = shared_data() else { return };
+    let cases = [
+        (
+            "unc_mrbrain_small_128x128x84_u8.raw",
+            "fc152775a71953ec853c18c76c19c5865309163f78f0930ea7f6ca671e8db207",
+        ),
+        (
+            "colin27_t1_head.nii.gz",
+            "38e1383cfd10824abc62dd61c9597f83ff899c82e2a84eb37737bdc83bfc9d7d",
+        ),
+        (
+            "pdb1jzv_density.ccp4",
+            "fbce240d2a62981cbcc3118d7dee280479dea44ff3910ca66f86433ebf7ab8e7",
+        ),
+    ];
+    for (file, sha) in cases {
+        let out = paravol(&["info", data.join(file).to_str().unwrap(), "--json"]);
+        let (stdout, stderr) = text(&out);
+        assert!(out.status.success(), "{file}: {stderr}");
+        let v: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+        assert_eq!(v["sha256"], sha, "{file}");
+    }
+}
