@@ -56,6 +56,8 @@ struct CaseResult {
     ms_per_frame: Spread,
     samples_per_frame: f64,
     samples_per_second: f64,
+    /// Kernel counters summed over the measured frames.
+    march: paravol_common::render::kernel::MarchStats,
     rays_per_frame: f64,
     threads: usize,
 }
@@ -92,19 +94,28 @@ fn run_case(case: &Case, frames: u32, warmup: u32) -> Result<CaseResult> {
     };
     let grid = source.grid();
     use paravol_common::source::CellSource;
-    let cameras = path.cameras(grid.dims(), source.spacing(), Projection::Orthographic, 1.0);
+    // One pixel per voxel, as the seed's screens (Table 3.1): the default
+    // framing shows 1.02 volume sides, so zoom by 1.02.
+    let cameras = path.cameras(
+        grid.dims(),
+        source.spacing(),
+        Projection::Orthographic,
+        1.02,
+    );
     for camera in cameras.iter().take(warmup as usize) {
         renderer.render(camera, case.image, case.image)?;
     }
     let mut times = Vec::new();
     let mut samples = 0u64;
     let mut rays = 0u64;
+    let mut march = paravol_common::render::kernel::MarchStats::default();
     for camera in &cameras {
         let t = Instant::now();
         let (_, stats) = renderer.render(camera, case.image, case.image)?;
         times.push(t.elapsed().as_secs_f64() * 1e3);
         samples += stats.march.samples;
         rays += stats.rays;
+        march.add(&stats.march);
     }
     let spread = Spread::of(&times);
     let n = cameras.len() as f64;
@@ -114,6 +125,7 @@ fn run_case(case: &Case, frames: u32, warmup: u32) -> Result<CaseResult> {
         ms_per_frame: spread,
         samples_per_frame: samples as f64 / n,
         samples_per_second: samples as f64 / total_s,
+        march,
         rays_per_frame: rays as f64 / n,
         threads: rayon::current_num_threads(),
     })
@@ -166,7 +178,7 @@ fn bench_render(args: &BenchRenderArgs) -> Result<()> {
         ));
     }
     output::line(&format!(
-        "{} frames per case after {} warm-up, {} rayon threads, orthographic orbit about y (1 deg steps, 20 deg elevation)",
+        "{} frames per case after {} warm-up, {} rayon threads, orthographic orbit about y (1 deg steps, 20 deg elevation), one pixel per voxel",
         args.frames,
         args.warmup,
         rayon::current_num_threads()

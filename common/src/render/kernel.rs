@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::camera::{FrameGeometry, RaySetup};
 use crate::cell::{CellGrid, CellId};
-use crate::render::sample::{Interp, PreparedCell};
+use crate::render::sample::{Interp, PreparedCell, floor_i32};
 use crate::tf::Lut;
 
 /// Phong shading with up to three directional lights.
@@ -201,8 +201,12 @@ impl RayState {
 /// Work counters of the kernel.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct MarchStats {
-    /// Samples evaluated (voxels read).
+    /// Sample positions taken in non-empty cells.
     pub samples: u64,
+    /// Of those, samples that read voxels (not in a transparent sub-block).
+    pub samples_read: u64,
+    /// Of those, samples with non-zero opacity (shaded and composited).
+    pub samples_composited: u64,
     /// Samples stepped over in empty cells.
     pub samples_skipped: u64,
     /// Ray segments through non-empty cells.
@@ -215,6 +219,8 @@ impl MarchStats {
     /// Adds another set of counters.
     pub fn add(&mut self, o: &MarchStats) {
         self.samples += o.samples;
+        self.samples_read += o.samples_read;
+        self.samples_composited += o.samples_composited;
         self.samples_skipped += o.samples_skipped;
         self.segments += o.segments;
         self.empty_segments += o.empty_segments;
@@ -283,37 +289,49 @@ impl Traversal {
         self.cell_of_voxel(setup.voxel(k, dt))
     }
 
-    /// The first sample index after `k` that is not in cell `c` (or
-    /// `k_end`); sample `k` must be in `c`.
-    pub fn segment_end(&self, setup: &RaySetup, k: u32, c: UVec3, dt: f32) -> u32 {
+    /// Whether sample `k` lies in the box of cells `lo..=hi`.
+    #[inline(always)]
+    fn in_box(&self, setup: &RaySetup, k: u32, dt: f32, lo: UVec3, hi: UVec3) -> bool {
+        let c = self.cell_at(setup, k, dt);
+        c.cmpge(lo).all() && c.cmple(hi).all()
+    }
+
+    /// A first guess of the first sample after `k` outside the box of cells
+    /// `lo..=hi` (exact up to rounding; callers fix it up), at most `k_end`.
+    #[inline(always)]
+    fn box_exit_guess(&self, setup: &RaySetup, k: u32, dt: f32, lo: UVec3, hi: UVec3) -> u32 {
         let s = self.grid.cell_size() as f32;
         let counts = self.grid.counts();
         let mut t_exit = f32::INFINITY;
         for a in 0..3 {
             let d = setup.dir[a];
-            if d > 0.0 && c[a] + 1 < counts[a] {
-                t_exit = t_exit.min(((c[a] + 1) as f32 * s - setup.origin[a]) / d);
-            } else if d < 0.0 && c[a] > 0 {
-                t_exit = t_exit.min((c[a] as f32 * s - setup.origin[a]) / d);
+            // Faces on the grid's border are not exits: positions rounded
+            // past them still belong to the border cell.
+            if d > 0.0 && hi[a] + 1 < counts[a] {
+                t_exit = t_exit.min(((hi[a] + 1) as f32 * s - setup.origin[a]) / d);
+            } else if d < 0.0 && lo[a] > 0 {
+                t_exit = t_exit.min((lo[a] as f32 * s - setup.origin[a]) / d);
             }
         }
-        let mut end = if t_exit.is_finite() {
-            let est = (t_exit / dt).ceil();
-            if est >= setup.k_end as f32 {
-                setup.k_end
-            } else {
-                (est as u32).max(k + 1)
-            }
-        } else {
-            setup.k_end
-        };
+        let est = t_exit / dt;
+        if !(est < setup.k_end as f32) {
+            return setup.k_end;
+        }
+        // ceil without a libm call
+        let up = -floor_i32(-est);
+        (up.max(0) as u32).max(k + 1)
+    }
+
+    /// The first sample index after `k` that is not in cell `c` (or
+    /// `k_end`); sample `k` must be in `c`.
+    pub fn segment_end(&self, setup: &RaySetup, k: u32, c: UVec3, dt: f32) -> u32 {
+        let mut end = self.box_exit_guess(setup, k, dt, c, c);
         // Exact fix-up with the membership predicate (membership is a
         // contiguous run, see the module docs).
-        let inside = |k: u32| self.cell_at(setup, k, dt) == c;
-        while end > k + 1 && !inside(end - 1) {
+        while end > k + 1 && !self.in_box(setup, end - 1, dt, c, c) {
             end -= 1;
         }
-        while end < setup.k_end && inside(end) {
+        while end < setup.k_end && self.in_box(setup, end, dt, c, c) {
             end += 1;
         }
         end
@@ -330,8 +348,7 @@ impl Traversal {
         dt: f32,
         stats: &mut MarchStats,
     ) -> Option<(UVec3, CellId)> {
-        let step = setup.dir.abs().max_element() * dt;
-        let s = self.grid.cell_size() as f32;
+        let max = self.grid.counts() - UVec3::ONE;
         while ray.k < setup.k_end {
             let c = self.cell_at(setup, ray.k, dt);
             let id = self.grid.id(c);
@@ -341,21 +358,21 @@ impl Traversal {
             }
             stats.empty_segments += 1;
             let from = ray.k;
-            // Every point within (d - 1) cells (Chebyshev) of this cell lies in
-            // an empty cell, so samples that move at most that far are skipped.
-            let reach = f32::from(d.saturating_sub(1)) * s - 0.01;
-            let leap = if d == u16::MAX {
-                setup.k_end - ray.k
-            } else if reach > 0.0 && step > 0.0 {
-                (reach / step).min((setup.k_end - ray.k) as f32) as u32
+            if d == u16::MAX {
+                ray.k = setup.k_end;
             } else {
-                0
-            };
-            ray.k = if leap > 0 {
-                ray.k + leap
-            } else {
-                self.segment_end(setup, ray.k, c, dt)
-            };
+                // Every cell within d - 1 (Chebyshev) of this one is empty:
+                // leap to where the ray leaves that box. Samples up to the
+                // exit are inside the box, so skipping them is exact.
+                let r = UVec3::splat(u32::from(d - 1));
+                let lo = c.saturating_sub(r);
+                let hi = (c + r).min(max);
+                let mut end = self.box_exit_guess(setup, ray.k, dt, lo, hi);
+                while end > ray.k + 1 && !self.in_box(setup, end - 1, dt, lo, hi) {
+                    end -= 1;
+                }
+                ray.k = end;
+            }
             stats.samples_skipped += u64::from(ray.k - from);
         }
         None
@@ -416,8 +433,8 @@ pub fn march(
     stats.segments += 1;
     let start = ray.k;
     let terminated_at = match params.shade {
-        None => composite(ray, setup, cell, params, end),
-        Some(ref shade) => composite_shaded(ray, setup, cell, params, shade, end),
+        None => composite::<false>(ray, setup, cell, params, None, end, stats),
+        Some(ref shade) => composite::<true>(ray, setup, cell, params, Some(shade), end, stats),
     };
     stats.samples += u64::from(terminated_at.unwrap_or(end) - start);
     !(ray.terminated || ray.k >= setup.k_end)
@@ -443,71 +460,51 @@ pub fn cast<E>(
     Ok(())
 }
 
-/// Composites samples `[ray.k, end)` without shading; returns the index one
-/// past the terminating sample if the ray terminated.
+/// Composites samples `[ray.k, end)` of one cell, shading them when `SHADE`
+/// (then `shade` must be `Some`); returns the index one past the
+/// terminating sample if the ray terminated.
 #[inline(always)]
-fn composite(
+fn composite<const SHADE: bool>(
     ray: &mut RayState,
     setup: &RaySetup,
     cell: &PreparedCell,
     params: &KernelParams<'_>,
+    shade: Option<&FrameShading>,
     end: u32,
+    stats: &mut MarchStats,
 ) -> Option<u32> {
     let (mut rgb, mut alpha) = (ray.rgb, ray.alpha);
     let mut k = ray.k;
     let mut result = None;
+    let (mut read, mut composited) = (0u64, 0u64);
     while k < end {
         let pos = setup.position(k, params.dt);
         k += 1;
-        if !cell.maybe_opaque(pos) {
+        let (l, f) = cell.corner(pos);
+        if !cell.occupied(l) {
             continue;
         }
-        let e = params.lut.lookup(cell.value(pos, params.interp));
+        read += 1;
+        let value = match params.interp {
+            Interp::Trilinear => cell.trilinear_value(l, f),
+            Interp::Nearest => cell.value(pos, Interp::Nearest),
+        };
+        let e = params.lut.lookup(value);
         if e[3] <= 0.0 {
             continue;
         }
-        let w = (1.0 - alpha) * e[3];
-        rgb += Vec3::new(e[0], e[1], e[2]) * w;
-        alpha += w;
-        if alpha >= params.threshold {
-            ray.terminated = true;
-            result = Some(k);
-            break;
-        }
-    }
-    ray.rgb = rgb;
-    ray.alpha = alpha;
-    ray.k = k;
-    result
-}
-
-/// As [`composite`], with Phong shading.
-#[inline(always)]
-fn composite_shaded(
-    ray: &mut RayState,
-    setup: &RaySetup,
-    cell: &PreparedCell,
-    params: &KernelParams<'_>,
-    shade: &FrameShading,
-    end: u32,
-) -> Option<u32> {
-    let (mut rgb, mut alpha) = (ray.rgb, ray.alpha);
-    let mut k = ray.k;
-    let mut result = None;
-    while k < end {
-        let pos = setup.position(k, params.dt);
-        k += 1;
-        if !cell.maybe_opaque(pos) {
-            continue;
-        }
-        let e = params.lut.lookup(cell.value(pos, params.interp));
-        if e[3] <= 0.0 {
-            continue;
-        }
-        let c = shade.shade(
-            Vec3::new(e[0], e[1], e[2]),
-            cell.gradient(pos, params.interp),
-        );
+        composited += 1;
+        let base = Vec3::new(e[0], e[1], e[2]);
+        let c = match shade {
+            Some(shade) if SHADE => {
+                let g = match params.interp {
+                    Interp::Trilinear => cell.trilinear_gradient(l, f),
+                    Interp::Nearest => cell.gradient(pos, Interp::Nearest),
+                };
+                shade.shade(base, g)
+            }
+            _ => base,
+        };
         let w = (1.0 - alpha) * e[3];
         rgb += c * w;
         alpha += w;
@@ -520,5 +517,7 @@ fn composite_shaded(
     ray.rgb = rgb;
     ray.alpha = alpha;
     ray.k = k;
+    stats.samples_read += read;
+    stats.samples_composited += composited;
     result
 }

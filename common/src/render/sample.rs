@@ -87,7 +87,7 @@ pub fn record(v: f32, xm: f32, xp: f32, ym: f32, yp: f32, zm: f32, zp: f32) -> V
 }
 
 /// Edge of an occupancy sub-block, in voxels.
-pub const SUB_BLOCK: u32 = 4;
+pub const SUB_BLOCK: u32 = 2;
 
 /// A cell ready for sampling: f32 values over its whole stored block (apron
 /// included) and, when a lookup table was given, a bit per 4³ sub-block of
@@ -131,10 +131,18 @@ impl PreparedCell {
             for bz in 0..sub_per_axis {
                 for by in 0..sub_per_axis {
                     for bx in 0..sub_per_axis {
-                        // Core voxels [APRON + 4b, APRON + 4b + 4) read corners
-                        // from one voxel below to one past the top.
-                        let lo = UVec3::new(bx, by, bz) * SUB_BLOCK + UVec3::splat(APRON - 1);
-                        let hi = (lo + UVec3::splat(SUB_BLOCK + 1)).min(UVec3::splat(APRON + s));
+                        // Samples whose lower trilinear corner is `base + 4b - 1`
+                        // .. `base + 4b + 2` belong to sub-block b (the last one
+                        // takes every corner above), so they read voxels
+                        // `4b - 1 ..= 4b + 3` (the last: up to `S`).
+                        let b3 = UVec3::new(bx, by, bz);
+                        let lo = b3 * SUB_BLOCK + UVec3::splat(APRON - 1);
+                        let last = b3.cmpeq(UVec3::splat(sub_per_axis - 1));
+                        let hi = UVec3::select(
+                            last,
+                            UVec3::splat(APRON + s),
+                            lo + UVec3::splat(SUB_BLOCK),
+                        );
                         let (mut min, mut max) = (f32::INFINITY, f32::NEG_INFINITY);
                         for z in lo.z..=hi.z {
                             for y in lo.y..=hi.y {
@@ -172,32 +180,30 @@ impl PreparedCell {
         std::mem::size_of::<PreparedCell>() + self.values.len() * 4 + self.occupancy.len() * 8
     }
 
-    /// Value of block voxel `l` (block-local coordinates).
+    /// The block-local lower trilinear corner and the fractions at `pos`,
+    /// clamped so every neighbour a gradient needs is inside the block.
     #[inline(always)]
-    fn at(&self, x: i32, y: i32, z: i32) -> f32 {
-        let s = self.side as i32;
-        self.values[((z * s + y) * s + x) as usize]
+    pub fn corner(&self, pos: Vec3) -> (IVec3, Vec3) {
+        let (i, f) = split(pos);
+        let l = (i - self.origin).clamp(IVec3::ONE, IVec3::splat(self.side as i32 - 3));
+        (l, f)
+    }
+
+    /// False when a sample with block-local lower corner `l` is certainly
+    /// transparent (its sub-block's footprint maps to zero opacity).
+    #[inline(always)]
+    pub fn occupied(&self, l: IVec3) -> bool {
+        let max = self.sub_per_axis - 1;
+        let b =
+            ((l - IVec3::splat(APRON as i32 - 1)).as_uvec3() / SUB_BLOCK).min(UVec3::splat(max));
+        let bit = ((b.z * self.sub_per_axis + b.y) * self.sub_per_axis + b.x) as usize;
+        self.occupancy[bit / 64] >> (bit % 64) & 1 == 1
     }
 
     /// False when the sample at `pos` is certainly transparent.
     #[inline(always)]
     pub fn maybe_opaque(&self, pos: Vec3) -> bool {
-        let max = (self.sub_per_axis * SUB_BLOCK - 1) as i32;
-        let l = (floor_ivec3(pos) - self.base)
-            .clamp(IVec3::ZERO, IVec3::splat(max))
-            .as_uvec3()
-            / SUB_BLOCK;
-        let b = ((l.z * self.sub_per_axis + l.y) * self.sub_per_axis + l.x) as usize;
-        self.occupancy[b / 64] >> (b % 64) & 1 == 1
-    }
-
-    /// Block-local lower trilinear corner and fractions at `pos`, clamped so
-    /// every neighbour a gradient needs is inside the block.
-    #[inline(always)]
-    fn corner(&self, pos: Vec3) -> (IVec3, Vec3) {
-        let (i, f) = split(pos);
-        let l = (i - self.origin).clamp(IVec3::ONE, IVec3::splat(self.side as i32 - 3));
-        (l, f)
+        self.occupied(self.corner(pos).0)
     }
 
     /// The block-local voxel holding `pos` (nearest sampling).
@@ -206,31 +212,62 @@ impl PreparedCell {
         (floor_ivec3(pos) - self.origin).clamp(IVec3::ONE, IVec3::splat(self.side as i32 - 2))
     }
 
+    #[inline(always)]
+    fn index(&self, l: IVec3) -> usize {
+        let s = self.side as usize;
+        (l.z as usize * s + l.y as usize) * s + l.x as usize
+    }
+
+    /// Trilinear value from corner `l` with fractions `f`.
+    #[inline(always)]
+    pub fn trilinear_value(&self, l: IVec3, f: Vec3) -> f32 {
+        let s = self.side as usize;
+        let base = self.index(l);
+        let c = &self.values[base..base + s * s + s + 2];
+        trilinear(|dx, dy, dz| c[dz * s * s + dy * s + dx], f)
+    }
+
+    /// Trilinear interpolation of the corners' central differences, from
+    /// corner `l` with fractions `f`.
+    #[inline(always)]
+    pub fn trilinear_gradient(&self, l: IVec3, f: Vec3) -> Vec3 {
+        let s = self.side as usize;
+        let (sy, sz) = (s, s * s);
+        let base = self.index(l);
+        // Every voxel the eight corners' differences need lies within one
+        // voxel of the 2x2x2 corner block.
+        let v = &self.values[base - sz - sy - 1..base + 2 * sz + 2 * sy + 3];
+        let o = sz + sy + 1;
+        let g = |d: usize| corner_gradient(v, o + d, sy, sz);
+        let c00 = lerp(g(0), g(1), f.x);
+        let c10 = lerp(g(sy), g(sy + 1), f.x);
+        let c01 = lerp(g(sz), g(sz + 1), f.x);
+        let c11 = lerp(g(sz + sy), g(sz + sy + 1), f.x);
+        let c0 = lerp(c00, c10, f.y);
+        let c1 = lerp(c01, c11, f.y);
+        lerp(c0, c1, f.z).into()
+    }
+
     /// The interpolated value at voxel-space `pos`.
     #[inline(always)]
     pub fn value(&self, pos: Vec3, interp: Interp) -> f32 {
         match interp {
-            Interp::Nearest => {
-                let l = self.nearest(pos);
-                self.at(l.x, l.y, l.z)
-            }
+            Interp::Nearest => self.values[self.index(self.nearest(pos))],
             Interp::Trilinear => {
                 let (l, f) = self.corner(pos);
-                let s = self.side as usize;
-                let base = (l.z as usize * s + l.y as usize) * s + l.x as usize;
-                let c = &self.values[base..base + s * s + s + 2];
-                trilinear(|dx, dy, dz| c[dz * s * s + dy * s + dx], f)
+                self.trilinear_value(l, f)
             }
         }
     }
 
-    /// Central-difference gradient of block voxel `(x, y, z)`.
+    /// Central-difference gradient of block voxel `l`.
     #[inline(always)]
-    fn voxel_gradient(&self, x: i32, y: i32, z: i32) -> Vec3A {
-        Vec3A::new(
-            (self.at(x + 1, y, z) - self.at(x - 1, y, z)) * 0.5,
-            (self.at(x, y + 1, z) - self.at(x, y - 1, z)) * 0.5,
-            (self.at(x, y, z + 1) - self.at(x, y, z - 1)) * 0.5,
+    fn voxel_gradient(&self, l: IVec3) -> Vec3 {
+        let at = |x: i32, y: i32, z: i32| self.values[self.index(l + IVec3::new(x, y, z))];
+        Vec3::new(
+            (at(1, 0, 0) - at(-1, 0, 0)) * 0.5,
+            (at(0, 1, 0) - at(0, -1, 0)) * 0.5,
+            (at(0, 0, 1) - at(0, 0, -1)) * 0.5,
         )
     }
 
@@ -238,16 +275,10 @@ impl PreparedCell {
     #[inline(always)]
     pub fn gradient(&self, pos: Vec3, interp: Interp) -> Vec3 {
         match interp {
-            Interp::Nearest => {
-                let l = self.nearest(pos);
-                self.voxel_gradient(l.x, l.y, l.z).into()
-            }
+            Interp::Nearest => self.voxel_gradient(self.nearest(pos)),
             Interp::Trilinear => {
                 let (l, f) = self.corner(pos);
-                let g = |dx: usize, dy: usize, dz: usize| {
-                    self.voxel_gradient(l.x + dx as i32, l.y + dy as i32, l.z + dz as i32)
-                };
-                trilinear(g, f).into()
+                self.trilinear_gradient(l, f)
             }
         }
     }
@@ -261,8 +292,18 @@ impl PreparedCell {
     /// Value of the voxel at global coordinates `v` (clamped into the block).
     pub fn voxel(&self, v: IVec3) -> f32 {
         let l = (v - self.origin).clamp(IVec3::ZERO, IVec3::splat(self.side as i32 - 1));
-        self.at(l.x, l.y, l.z)
+        self.values[self.index(l)]
     }
+}
+
+/// Central differences at index `i` of a block with strides 1, `sy`, `sz`.
+#[inline(always)]
+fn corner_gradient(v: &[f32], i: usize, sy: usize, sz: usize) -> Vec3A {
+    Vec3A::new(
+        (v[i + 1] - v[i - 1]) * 0.5,
+        (v[i + sy] - v[i - sy]) * 0.5,
+        (v[i + sz] - v[i - sz]) * 0.5,
+    )
 }
 
 /// Whole-volume sampling with the same arithmetic as [`PreparedCell::sample`]:
