@@ -15,6 +15,8 @@ pub mod format;
 pub mod image;
 pub mod render;
 pub mod scene;
+pub mod schedule;
+pub mod sim;
 pub mod source;
 pub mod store;
 pub mod tf;

@@ -129,8 +129,9 @@ impl RayFront {
         RayFront::default()
     }
 
-    /// Adds a ray; it is queued at its first non-empty cell, or finished at
-    /// once if it meets none.
+    /// Adds a ray; it is queued at its first non-empty cell and `true` is
+    /// returned, or it is finished at once (it meets no non-empty cell) and
+    /// `false` is returned.
     pub fn add(
         &mut self,
         setup: RaySetup,
@@ -139,13 +140,17 @@ impl RayFront {
         traversal: &Traversal,
         dt: f32,
         stats: &mut MarchStats,
-    ) {
+    ) -> bool {
         let mut state = RayState::start(&setup);
         let idx = self.rays.len() as u32;
         let next = traversal.next_cell(&mut state, &setup, dt, stats);
         self.rays.push(FrontRay { setup, state, tag });
-        if let Some((c, id)) = next {
-            self.enqueue(idx, c, id, order, traversal.grid());
+        match next {
+            Some((c, id)) => {
+                self.enqueue(idx, c, id, order, traversal.grid());
+                true
+            }
+            None => false,
         }
     }
 
@@ -176,15 +181,19 @@ impl RayFront {
     }
 
     /// Activates the next cell with its data: every ray waiting there is
-    /// advanced through it and queued at its next non-empty cell.
+    /// advanced through it with `params[param_of(tag)]` and queued at its
+    /// next non-empty cell; rays that finish are pushed to `finished`.
     /// Returns the activated cell, or `None` when the front is done.
+    #[allow(clippy::too_many_arguments)]
     pub fn activate(
         &mut self,
         cell: &PreparedCell,
         order: &FtbOrder,
         traversal: &Traversal,
-        params: &KernelParams<'_>,
+        params: &[KernelParams<'_>],
+        param_of: impl Fn(u64) -> usize,
         stats: &mut MarchStats,
+        finished: &mut Vec<u32>,
     ) -> Option<CellId> {
         let Reverse((_, id)) = self.heap.pop()?;
         debug_assert_eq!(id, cell.id, "activate must be given the peeked cell");
@@ -194,12 +203,19 @@ impl RayFront {
         for &r in &queue {
             let ray = &mut self.rays[r as usize];
             let setup = ray.setup;
-            if !march(&mut ray.state, &setup, c, cell, traversal, params, stats) {
+            let p = &params[param_of(ray.tag)];
+            if !march(&mut ray.state, &setup, c, cell, traversal, p, stats) {
+                finished.push(r);
                 continue;
             }
-            if let Some((nc, nid)) = traversal.next_cell(&mut ray.state, &setup, params.dt, stats) {
-                debug_assert!(order.rank(nc, traversal.grid()) > order.rank(c, traversal.grid()));
-                self.enqueue(r, nc, nid, order, traversal.grid());
+            match traversal.next_cell(&mut ray.state, &setup, p.dt, stats) {
+                Some((nc, nid)) => {
+                    debug_assert!(
+                        order.rank(nc, traversal.grid()) > order.rank(c, traversal.grid())
+                    );
+                    self.enqueue(r, nc, nid, order, traversal.grid());
+                }
+                None => finished.push(r),
             }
         }
         queue.clear();

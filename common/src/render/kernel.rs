@@ -314,7 +314,7 @@ impl Traversal {
             }
         }
         let est = t_exit / dt;
-        if !(est < setup.k_end as f32) {
+        if est.is_nan() || est >= setup.k_end as f32 {
             return setup.k_end;
         }
         // ceil without a libm call

@@ -325,15 +325,19 @@ impl FrameRenderer {
         }
         // Cells front to back: each is fetched once per tile and stays hot
         // while every ray of the tile crosses it.
+        let mut finished = Vec::new();
         while let Some(id) = front.peek() {
             let cell = self.cache.get(self.source.as_ref(), id)?;
             stats.cell_requests += 1;
+            finished.clear();
             front.activate(
                 &cell,
                 &order,
                 &self.traversal,
-                &ctx.params,
+                std::slice::from_ref(&ctx.params),
+                |_| 0,
                 &mut stats.march,
+                &mut finished,
             );
         }
         let mut pixels = vec![ctx.background_pixel(); rect.n_pixels()];

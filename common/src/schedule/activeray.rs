@@ -1,0 +1,182 @@
+//! ActiveRay (§4.1–4.3) on one node for one phase: cache-only memory with
+//! the distributed directory, a ray list in which a ray that needs a
+//! missing cell goes inactive while the node moves on, and messages handled
+//! between chunks of rays.
+//!
+//! Frames are rendered one after another; the cache persists across frames
+//! (temporal coherence). Rays waiting for a cell are parked on that cell and
+//! return to the ray list when it arrives, so a pass over the ray list only
+//! visits rays that can move.
+//!
+//! Invariants:
+//! - a node asks for a missing cell once, and every ray waiting for it is
+//!   reactivated when it arrives, so no ray waits forever;
+//! - serving, forwarding and invalidation are message handling, which never
+//!   blocks, so no cycle of waiting nodes can form (no deadlock), even with a
+//!   cache smaller than one frame's working set: cells then come and go
+//!   (LRU from 80%, return-to-home from 95%) but each arrival lets its
+//!   waiting rays advance at least one cell.
+
+use std::collections::VecDeque;
+
+use crate::cell::CellId;
+use crate::render::cache::IdMap;
+use crate::render::kernel::{FrameShading, MarchStats};
+use crate::schedule::cells::Policy;
+use crate::schedule::{
+    Action, Ctx, LocalRay, Phase, PhasePoll, RayOutcome, TileSink, Work, background, frame_params,
+    frame_rays, kernel_params,
+};
+
+/// The ActiveRay state of one phase on one node.
+#[derive(Debug)]
+pub struct ActiveRayPhase {
+    frames: Vec<u32>,
+    frame_i: usize,
+    tiles: Vec<u32>,
+    sink: TileSink,
+    rays: Vec<LocalRay>,
+    runnable: VecDeque<(u32, Option<CellId>)>,
+    waiting: IdMap<CellId, Vec<u32>>,
+    /// Cells pinned until the rays their arrival reactivated have run.
+    reactivated: IdMap<CellId, u32>,
+    left: usize,
+    pass_left: usize,
+    frame: Option<(f32, Option<FrameShading>)>,
+}
+
+impl ActiveRayPhase {
+    /// Sets up the phase.
+    pub fn new(phase: &Phase, ctx: &mut Ctx<'_>, _out: &mut [Action]) -> ActiveRayPhase {
+        ctx.cells.set_policy(Policy::Directory);
+        let tiles = ctx.plan.tiles.tiles_of(ctx.me);
+        let sink = TileSink::new(
+            phase.frames.clone(),
+            tiles.clone(),
+            false,
+            ctx.plan,
+            background(ctx.plan),
+        );
+        ActiveRayPhase {
+            frames: phase.frames.clone(),
+            frame_i: 0,
+            tiles,
+            sink,
+            rays: Vec::new(),
+            runnable: VecDeque::new(),
+            waiting: IdMap::default(),
+            reactivated: IdMap::default(),
+            left: 0,
+            pass_left: 0,
+            frame: None,
+        }
+    }
+
+    /// Cells arrived: their waiting rays become active again, and the cell
+    /// stays pinned until each of them has run (so every arrival lets its
+    /// rays advance, however small the cache: no livelock).
+    pub fn cells_arrived(
+        &mut self,
+        cells: &[CellId],
+        manager: &mut crate::schedule::cells::CellManager,
+    ) {
+        for id in cells {
+            if let Some(rays) = self.waiting.remove(id) {
+                *self.reactivated.entry(*id).or_default() += rays.len() as u32;
+                manager.pin(*id);
+                self.runnable
+                    .extend(rays.into_iter().map(|r| (r, Some(*id))));
+            }
+        }
+    }
+
+    /// Advances up to `rays_per_chunk` rays.
+    pub fn poll(&mut self, ctx: &mut Ctx<'_>, out: &mut Vec<Action>) -> PhasePoll {
+        let plan = ctx.plan;
+        if self.frame.is_none() {
+            if self.frame_i >= self.frames.len() {
+                return PhasePoll::Finished;
+            }
+            let f = self.frames[self.frame_i];
+            self.frame = Some(frame_params(plan, f));
+            self.rays = frame_rays(
+                plan,
+                f,
+                self.frame_i,
+                &self.tiles,
+                false,
+                None,
+                &mut self.sink,
+            );
+            self.left = self.rays.len();
+            self.runnable = (0..self.rays.len() as u32).map(|r| (r, None)).collect();
+            self.pass_left = self.runnable.len();
+            self.waiting.clear();
+            self.sink.flush_empty(Some(self.frame_i), out);
+            ctx.stats.ray_list_passes += 1;
+            return PhasePoll::Worked(Work {
+                rays: self.rays.len() as u64,
+                ..Work::default()
+            });
+        }
+        if self.left == 0 {
+            self.frame = None;
+            self.frame_i += 1;
+            return self.poll(ctx, out);
+        }
+        let Some((dt, shade)) = self.frame else {
+            return PhasePoll::Blocked;
+        };
+        let params = kernel_params(plan, dt, shade);
+        let mut march = MarchStats::default();
+        let bg = glam::Vec3::from(plan.settings.background);
+        let mut done_any = false;
+        for _ in 0..plan.params.rays_per_chunk.max(1) {
+            let Some((r, woken_by)) = self.runnable.pop_front() else {
+                break;
+            };
+            if self.pass_left == 0 {
+                ctx.stats.ray_list_passes += 1;
+                self.pass_left = self.runnable.len() + 1;
+            }
+            self.pass_left -= 1;
+            done_any = true;
+            let ray = &mut self.rays[r as usize];
+            let outcome = ray.advance(ctx.cells, ctx.traversal, &params, &mut march);
+            if let Some(cell) = woken_by
+                && let Some(count) = self.reactivated.get_mut(&cell)
+            {
+                *count -= 1;
+                if *count == 0 {
+                    self.reactivated.remove(&cell);
+                    ctx.cells.unpin(cell);
+                }
+            }
+            match outcome {
+                RayOutcome::Finished => {
+                    self.left -= 1;
+                    self.sink.finish(
+                        ray.slot as usize,
+                        ray.pixel as usize,
+                        ray.state.pixel(bg),
+                        out,
+                    );
+                }
+                RayOutcome::Needs(cell) => {
+                    ctx.stats.postponed_rays += 1;
+                    self.waiting.entry(cell).or_default().push(r);
+                    ctx.cells.request(cell, true, out);
+                    // A tracked request for a cell held only as a serving copy
+                    // elsewhere may be answered at once; nothing to do here.
+                }
+            }
+        }
+        if !done_any {
+            return PhasePoll::Blocked;
+        }
+        PhasePoll::Worked(Work {
+            march,
+            ..Work::default()
+        })
+    }
+}

@@ -1,0 +1,253 @@
+//! CellFlow (§3.1–3.4) on one node for one phase, generalised from
+//! y-rotation to any view path known ahead.
+//!
+//! The screen is cut into full-width stripes dealt cyclically. A node's
+//! *padding* for a phase is every non-empty cell its stripes' rays enter in
+//! any frame of the phase (computed exactly by walking the rays). During
+//! phase p the node asks its ring neighbours (whose stripes border its own)
+//! for the cells of phase p+1's padding it lacks; a neighbour without the
+//! cell answers MISS and the node asks the cell's home. At the end of the
+//! phase, cells that leave the padding are discarded. A phase that starts
+//! with a jump is not anticipated (as in the seed, the look-ahead follows
+//! smooth motion): its rays fetch missing cells on demand and wait.
+//!
+//! Invariants:
+//! - on a smooth path every cell a ray enters is already held when the ray
+//!   gets there, so no fetch happens inside a phase (tested: the node's
+//!   demand fetches stay 0);
+//! - on any path the images are the same as every other algorithm's.
+
+use std::collections::BTreeSet;
+
+use crate::cell::CellId;
+use crate::render::kernel::{FrameShading, MarchStats};
+use crate::schedule::cells::Policy;
+use crate::schedule::{
+    Action, Ctx, LocalRay, NodeId, Phase, PhasePoll, RayOutcome, TileSink, Work, background,
+    frame_params, frame_rays, kernel_params, walk_cells,
+};
+
+/// CellFlow's state for one phase on one node.
+#[derive(Debug)]
+pub struct CellFlowPhase {
+    frames: Vec<u32>,
+    frame_i: usize,
+    stripes: Vec<u32>,
+    sink: TileSink,
+    padding: BTreeSet<CellId>,
+    pinned: Vec<CellId>,
+    next_padding: Option<Vec<CellId>>,
+    rays: Vec<LocalRay>,
+    next: usize,
+    frame: Option<(f32, Option<FrameShading>)>,
+    waiting_on: Option<CellId>,
+    setup_work: Option<Work>,
+}
+
+/// The cells a node's stripes need for some frames.
+fn padding_of(
+    ctx: &Ctx<'_>,
+    frames: &[u32],
+    stripes: &[u32],
+    walked: &mut u64,
+) -> BTreeSet<CellId> {
+    let mut cells = BTreeSet::new();
+    for &f in frames {
+        let g = &ctx.plan.frames[f as usize];
+        for &s in stripes {
+            for (x, y) in ctx.plan.stripes.tiles[s as usize].pixels() {
+                if let Some(setup) = g.ray(x, y) {
+                    *walked += walk_cells(&setup, ctx.traversal, g.dt, |id, _| {
+                        cells.insert(id);
+                    });
+                }
+            }
+        }
+    }
+    cells
+}
+
+impl CellFlowPhase {
+    /// Sets up the phase: the padding (prefetched during the previous phase
+    /// when the path was smooth), and the prefetch of the next phase.
+    pub fn new(
+        phase: &Phase,
+        next: Option<&Phase>,
+        prefetched: Option<Vec<CellId>>,
+        ctx: &mut Ctx<'_>,
+        out: &mut Vec<Action>,
+    ) -> CellFlowPhase {
+        ctx.cells.set_policy(Policy::Lru);
+        let stripes = ctx.plan.stripes.tiles_of(ctx.me);
+        let mut walked = 0;
+        let padding: BTreeSet<CellId> = match prefetched {
+            Some(cells) => cells.into_iter().collect(),
+            None => padding_of(ctx, &phase.frames, &stripes, &mut walked),
+        };
+        // The first phase loads its padding up front (the initial
+        // distribution); later phases find it prefetched. A phase entered by
+        // a jump was not anticipated: its rays fetch on demand.
+        let fits = (ctx.cells.budget() / ctx.cells.cell_bytes().max(1)) as usize;
+        let mut pinned = Vec::new();
+        if phase.index == 0 || !phase.jump {
+            for &id in padding.iter().take(fits) {
+                ctx.cells.pin(id);
+                pinned.push(id);
+                ctx.cells.request(id, false, out);
+            }
+        }
+        // Look ahead: the next phase's padding, from the ring neighbours.
+        let next_padding = next
+            .filter(|p| !p.jump && p.algorithm == phase.algorithm)
+            .map(|p| {
+                let cells = padding_of(ctx, &p.frames, &stripes, &mut walked);
+                let n = ctx.plan.nodes.len() as u32;
+                let me = ctx.me.0;
+                let left = NodeId((me + n - 1) % n);
+                let right = NodeId((me + 1) % n);
+                for (i, &id) in cells.iter().filter(|id| !padding.contains(id)).enumerate() {
+                    if pinned.len() >= fits {
+                        break;
+                    }
+                    ctx.cells.pin(id);
+                    pinned.push(id);
+                    let neighbour = if i % 2 == 0 { left } else { right };
+                    ctx.cells.request_from_neighbour(id, neighbour, out);
+                }
+                cells.into_iter().collect::<Vec<_>>()
+            });
+        CellFlowPhase {
+            frames: phase.frames.clone(),
+            frame_i: 0,
+            sink: TileSink::new(
+                phase.frames.clone(),
+                stripes.clone(),
+                true,
+                ctx.plan,
+                background(ctx.plan),
+            ),
+            stripes,
+            padding,
+            pinned,
+            next_padding,
+            rays: Vec::new(),
+            next: 0,
+            frame: None,
+            waiting_on: None,
+            setup_work: Some(Work {
+                walked,
+                ..Work::default()
+            }),
+        }
+    }
+
+    /// The next phase's padding, prefetched during this one.
+    pub fn into_next_padding(self) -> Option<Vec<CellId>> {
+        self.next_padding
+    }
+
+    /// Renders rays of the phase's frames; waits only for cells a ray needs
+    /// that were not anticipated.
+    pub fn poll(&mut self, ctx: &mut Ctx<'_>, out: &mut Vec<Action>) -> PhasePoll {
+        if let Some(w) = self.setup_work.take() {
+            return PhasePoll::Worked(w);
+        }
+        let plan = ctx.plan;
+        // The padding must be in place before the phase renders.
+        if self.frame.is_none() && self.frame_i == 0 && self.rays.is_empty() {
+            let missing = self
+                .pinned
+                .iter()
+                .any(|id| self.padding.contains(id) && !ctx.cells.has(*id));
+            if missing {
+                return PhasePoll::Blocked;
+            }
+        }
+        let Some((dt, shade)) = self.frame else {
+            if self.frame_i >= self.frames.len() {
+                self.finish(ctx);
+                return PhasePoll::Finished;
+            }
+            let f = self.frames[self.frame_i];
+            self.frame = Some(frame_params(plan, f));
+            self.rays = frame_rays(
+                plan,
+                f,
+                self.frame_i,
+                &self.stripes,
+                true,
+                None,
+                &mut self.sink,
+            );
+            self.next = 0;
+            self.sink.flush_empty(Some(self.frame_i), out);
+            return PhasePoll::Worked(Work {
+                rays: self.rays.len() as u64,
+                ..Work::default()
+            });
+        };
+        let params = kernel_params(plan, dt, shade);
+        let mut march = MarchStats::default();
+        let bg = glam::Vec3::from(plan.settings.background);
+        for _ in 0..plan.params.rays_per_chunk.max(1) {
+            let Some(ray) = self.rays.get_mut(self.next) else {
+                self.frame = None;
+                self.frame_i += 1;
+                break;
+            };
+            match ray.advance(ctx.cells, ctx.traversal, &params, &mut march) {
+                RayOutcome::Finished => {
+                    if let Some(w) = self.waiting_on.take() {
+                        ctx.cells.unpin(w);
+                    }
+                    self.sink.finish(
+                        ray.slot as usize,
+                        ray.pixel as usize,
+                        ray.state.pixel(bg),
+                        out,
+                    );
+                    self.next += 1;
+                }
+                RayOutcome::Needs(cell) => {
+                    if self.waiting_on != Some(cell) {
+                        // Pinned until the ray has used it, so other arrivals
+                        // cannot push it out first.
+                        if let Some(w) = self.waiting_on.replace(cell) {
+                            ctx.cells.unpin(w);
+                        }
+                        ctx.cells.pin(cell);
+                        ctx.stats.postponed_rays += 1;
+                        if !ctx.cells.is_requested(cell) {
+                            ctx.stats.demand_fetches += 1;
+                        }
+                    }
+                    ctx.cells.request(cell, false, out);
+                    if march.samples == 0 && march.segments == 0 {
+                        return PhasePoll::Blocked;
+                    }
+                    break;
+                }
+            }
+        }
+        PhasePoll::Worked(Work {
+            march,
+            ..Work::default()
+        })
+    }
+
+    /// Releases the padding; cells that leave it are discarded.
+    fn finish(&mut self, ctx: &mut Ctx<'_>) {
+        if let Some(w) = self.waiting_on.take() {
+            ctx.cells.unpin(w);
+        }
+        let keep: BTreeSet<CellId> = self.next_padding.iter().flatten().copied().collect();
+        for id in std::mem::take(&mut self.pinned) {
+            ctx.cells.unpin(id);
+        }
+        for id in ctx.cells.held() {
+            if !keep.contains(&id) {
+                ctx.cells.drop_cell(id);
+            }
+        }
+    }
+}

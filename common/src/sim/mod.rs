@@ -1,0 +1,703 @@
+//! The simulated cluster: the very `schedule::Node` state machines the
+//! worker daemons run, driven for N virtual nodes over a deterministic
+//! discrete-event network.
+//!
+//! Each node alternates between handling the messages that reached it
+//! (each costs the start-up time) and one chunk of work from
+//! [`Node::poll`], whose cost comes from a [`CostModel`] calibrated on the
+//! real kernel. Home cells load from the source after `ns_per_cell_load`.
+//! Frames are assembled from the tiles the nodes emit.
+//!
+//! Invariants:
+//! - deterministic: the same plan, source and configuration give the same
+//!   results, byte for byte in JSON (no wall clock, no thread timing; events
+//!   are ordered by time, then by a sequence number);
+//! - the frames are exactly the frames the algorithms rendered, so they can
+//!   be compared bit for bit with the single-process renderer;
+//! - with `check_invariants`, the directory invariants of `schedule::cells`
+//!   are checked after every event, accounting for messages in flight.
+
+pub mod net;
+
+use std::cmp::Reverse;
+use std::collections::{BTreeMap, BinaryHeap, HashMap, VecDeque};
+use std::sync::{Arc, Mutex};
+
+use serde::{Deserialize, Serialize};
+
+use crate::cell::CellId;
+use crate::image::Image;
+use crate::render::kernel::Traversal;
+use crate::render::sample::PreparedCell;
+use crate::schedule::{
+    Action, Event, JobPlan, MSG_KINDS, Msg, MsgKind, Node, NodeId, NodeStats, Poll, Work,
+};
+use crate::source::{CellSource, SourceError};
+pub use net::{Medium, Network, NetworkConfig};
+
+/// Bytes of a message that carries no cell (ids and a header).
+pub const SMALL_MESSAGE_BYTES: u64 = 48;
+
+/// Nanoseconds per unit of work: the compute model.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CostModel {
+    /// Per sample position in a non-empty cell.
+    pub ns_per_sample: f64,
+    /// Per sample that read voxels.
+    pub ns_per_read: f64,
+    /// Per sample shaded and composited.
+    pub ns_per_composited: f64,
+    /// Per ray-cell segment (non-empty or empty).
+    pub ns_per_segment: f64,
+    /// Per ray set up.
+    pub ns_per_ray: f64,
+    /// Per planning step (walking a ray's cells without sampling).
+    pub ns_per_walk: f64,
+    /// Loading one home cell (read + decompress, or make).
+    pub ns_per_cell_load: f64,
+    /// Receiving one cell (decompress + prepare).
+    pub ns_per_cell_receive: f64,
+    /// Multiplies every compute cost (e.g. 60 to model the seed's 150 MHz
+    /// Alpha against this machine).
+    pub slowdown: f64,
+}
+
+impl Default for CostModel {
+    /// Calibrated on the development machine (2-core Xeon, see
+    /// docs/simulation.md; `paravol sim calibrate` measures it again).
+    fn default() -> CostModel {
+        CostModel {
+            ns_per_sample: 9.0,
+            ns_per_read: 14.0,
+            ns_per_composited: 30.0,
+            ns_per_segment: 60.0,
+            ns_per_ray: 60.0,
+            ns_per_walk: 35.0,
+            ns_per_cell_load: 60_000.0,
+            ns_per_cell_receive: 25_000.0,
+            slowdown: 1.0,
+        }
+    }
+}
+
+impl CostModel {
+    /// Nanoseconds for a chunk of work.
+    pub fn work_ns(&self, w: &Work) -> u64 {
+        let m = &w.march;
+        let ns = m.samples as f64 * self.ns_per_sample
+            + m.samples_read as f64 * self.ns_per_read
+            + m.samples_composited as f64 * self.ns_per_composited
+            + (m.segments + m.empty_segments) as f64 * self.ns_per_segment
+            + w.rays as f64 * self.ns_per_ray
+            + w.walked as f64 * self.ns_per_walk;
+        (ns * self.slowdown).ceil() as u64
+    }
+}
+
+/// Simulator configuration.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SimConfig {
+    /// The network.
+    pub network: NetworkConfig,
+    /// The compute model.
+    pub cost: CostModel,
+    /// Check the directory invariants after every event (slow; tests).
+    pub check_invariants: bool,
+}
+
+/// Errors of a simulation.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum SimError {
+    /// A cell could not be loaded.
+    #[error(transparent)]
+    Source(#[from] SourceError),
+    /// The run stopped making progress.
+    #[error("the simulation stalled at {time_ns} ns: {detail}")]
+    Stalled {
+        /// When.
+        time_ns: u64,
+        /// Which nodes wait for what.
+        detail: String,
+    },
+    /// An invariant of the cell protocol broke.
+    #[error("invariant broken at {time_ns} ns: {detail}")]
+    Invariant {
+        /// When.
+        time_ns: u64,
+        /// What.
+        detail: String,
+    },
+}
+
+/// What one node did.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct NodeReport {
+    /// The node.
+    pub node: u32,
+    /// Its counters.
+    pub stats: NodeStats,
+    /// Time computing (work chunks and message handling), ns.
+    pub busy_ns: u64,
+    /// Time blocked waiting for a cell, ns.
+    pub blocked_ns: u64,
+    /// When it finished its last phase, ns.
+    pub finished_ns: u64,
+    /// Bytes it sent.
+    pub bytes_sent: u64,
+    /// Bytes it received.
+    pub bytes_received: u64,
+    /// Messages it sent, by kind.
+    pub messages_sent: BTreeMap<MsgKind, u64>,
+    /// Bytes it sent to each other node (the traffic matrix row).
+    pub bytes_to: Vec<u64>,
+}
+
+/// One frame's timing.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct FrameReport {
+    /// Frame number.
+    pub frame: u32,
+    /// Phase number.
+    pub phase: u32,
+    /// When its last tile finished, ns.
+    pub done_ns: u64,
+}
+
+/// The result of a simulation.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct SimResult {
+    /// Nodes simulated.
+    pub nodes: u32,
+    /// Total simulated time, ns.
+    pub total_ns: u64,
+    /// Per frame.
+    pub frames: Vec<FrameReport>,
+    /// Per node.
+    pub per_node: Vec<NodeReport>,
+    /// Each phase's algorithm and why.
+    pub phases: Vec<PhaseReport>,
+    /// Cells loaded from the source in all (decompressions).
+    pub cell_loads: u64,
+    /// The frames (not serialised).
+    #[serde(skip)]
+    pub images: Vec<Image>,
+}
+
+/// A phase's summary.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct PhaseReport {
+    /// Phase number.
+    pub index: u32,
+    /// Frames in the phase.
+    pub frames: u32,
+    /// Algorithm.
+    pub algorithm: String,
+    /// Why.
+    pub reason: String,
+}
+
+impl SimResult {
+    /// Mean time per frame, ms.
+    pub fn ms_per_frame(&self) -> f64 {
+        self.total_ns as f64 / 1e6 / self.frames.len().max(1) as f64
+    }
+
+    /// Cells received by all nodes.
+    pub fn cells_received(&self) -> u64 {
+        self.per_node.iter().map(|n| n.stats.cells.received).sum()
+    }
+
+    /// Fraction of node time spent blocked on cells.
+    pub fn blocked_fraction(&self) -> f64 {
+        let blocked: u64 = self.per_node.iter().map(|n| n.blocked_ns).sum();
+        let total = self.total_ns as f64 * self.per_node.len() as f64;
+        if total == 0.0 {
+            0.0
+        } else {
+            blocked as f64 / total
+        }
+    }
+}
+
+/// Cells shared by all simulated nodes: one prepared copy per cell, and
+/// its compressed wire size.
+#[derive(Debug)]
+pub struct SharedCells<'a> {
+    source: &'a dyn CellSource,
+    lut: Arc<crate::tf::Lut>,
+    cells: Mutex<HashMap<CellId, (Arc<PreparedCell>, u64)>>,
+}
+
+impl<'a> SharedCells<'a> {
+    /// Cells of `source` prepared for `lut`.
+    pub fn new(source: &'a dyn CellSource, lut: Arc<crate::tf::Lut>) -> SharedCells<'a> {
+        SharedCells {
+            source,
+            lut,
+            cells: Mutex::new(HashMap::new()),
+        }
+    }
+
+    /// The prepared cell and its wire bytes.
+    pub fn get(&self, id: CellId) -> Result<(Arc<PreparedCell>, u64), SourceError> {
+        if let Some(c) = self
+            .cells
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .get(&id)
+        {
+            return Ok(c.clone());
+        }
+        let raw = self.source.load_cell(id)?;
+        let bytes = raw.voxels.to_le_bytes();
+        let wire = zstd::bulk::compress(&bytes, 1).map_or(bytes.len(), |c| c.len()) as u64
+            + SMALL_MESSAGE_BYTES;
+        let cell = Arc::new(PreparedCell::new(&raw, Some(&self.lut)));
+        let entry = (cell, wire);
+        self.cells
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .insert(id, entry.clone());
+        Ok(entry)
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+enum Kind {
+    Ready,
+    Deliver,
+    Loaded,
+}
+
+#[derive(Debug)]
+enum Payload {
+    Msg { from: NodeId, msg: Msg, bytes: u64 },
+    Loaded(Arc<PreparedCell>),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum NodeState {
+    Idle,
+    Scheduled,
+    Blocked(u64),
+    Done,
+}
+
+/// Runs a job on a simulated cluster of `plan.nodes`.
+pub fn simulate(
+    plan: Arc<JobPlan>,
+    source: &dyn CellSource,
+    config: &SimConfig,
+) -> Result<SimResult, SimError> {
+    let traversal = Arc::new(Traversal::new(plan.grid, plan.empty.as_ref().clone()));
+    let shared = SharedCells::new(source, Arc::clone(&plan.lut));
+    let n = plan.nodes.len();
+    let index_of: HashMap<NodeId, usize> = plan
+        .nodes
+        .iter()
+        .enumerate()
+        .map(|(i, n)| (*n, i))
+        .collect();
+    let mut nodes: Vec<Node> = plan
+        .nodes
+        .iter()
+        .map(|&id| Node::new(id, Arc::clone(&plan), Arc::clone(&traversal)))
+        .collect();
+    let mut network = Network::new(config.network.clone(), n);
+    let mut queue: BinaryHeap<Reverse<(u64, u64, Kind, usize)>> = BinaryHeap::new();
+    let mut payloads: HashMap<u64, Payload> = HashMap::new();
+    let mut seq = 0u64;
+    let mut inbox: Vec<VecDeque<(Event, u64)>> = (0..n).map(|_| VecDeque::new()).collect();
+    let mut state = vec![NodeState::Idle; n];
+    let mut free_at = vec![0u64; n];
+    let mut reports: Vec<NodeReport> = plan
+        .nodes
+        .iter()
+        .map(|id| NodeReport {
+            node: id.0,
+            stats: NodeStats::default(),
+            busy_ns: 0,
+            blocked_ns: 0,
+            finished_ns: 0,
+            bytes_sent: 0,
+            bytes_received: 0,
+            messages_sent: MSG_KINDS.iter().map(|k| (*k, 0)).collect(),
+            bytes_to: vec![0; n],
+        })
+        .collect();
+    // Frame assembly.
+    let bg = crate::schedule::background(&plan);
+    let mut images: Vec<Image> = plan
+        .frames
+        .iter()
+        .map(|_| Image::new(plan.width, plan.height, bg))
+        .collect();
+    let mut frame_of_phase = vec![0u32; plan.frames.len()];
+    for p in &plan.phases {
+        for &f in &p.frames {
+            frame_of_phase[f as usize] = p.index;
+        }
+    }
+    let mut tiles_left: Vec<usize> = frame_of_phase
+        .iter()
+        .map(|&p| plan.regions(plan.phases[p as usize].algorithm).tiles.len())
+        .collect();
+    let mut frame_done = vec![0u64; plan.frames.len()];
+    let mut in_flight = InFlight::default();
+    let mut cell_loads = 0u64;
+
+    for (i, st) in state.iter_mut().enumerate() {
+        push(&mut queue, &mut seq, 0, Kind::Ready, i);
+        *st = NodeState::Scheduled;
+    }
+    let mut now = 0u64;
+    let mut events = 0u64;
+    while let Some(Reverse((t, s, kind, i))) = queue.pop() {
+        now = t;
+        events += 1;
+        match kind {
+            Kind::Deliver | Kind::Loaded => {
+                let event = match payloads.remove(&s) {
+                    Some(Payload::Msg { from, msg, bytes }) => {
+                        reports[i].bytes_received += bytes;
+                        Event::Message { from, msg }
+                    }
+                    Some(Payload::Loaded(cell)) => Event::HomeLoaded { cell },
+                    _ => continue,
+                };
+                inbox[i].push_back((event, t));
+                wake(
+                    &mut state,
+                    &mut queue,
+                    &mut seq,
+                    &mut reports,
+                    &free_at,
+                    i,
+                    t,
+                );
+            }
+            Kind::Ready => {
+                if free_at[i] > t {
+                    push(&mut queue, &mut seq, free_at[i], Kind::Ready, i);
+                    continue;
+                }
+                let mut clock = t;
+                let mut out = Vec::new();
+                while let Some((event, _)) = inbox[i].pop_front() {
+                    if let Event::Message { msg, .. } = &event {
+                        in_flight.arrive(msg, plan.nodes[i]);
+                    }
+                    let cost = match &event {
+                        Event::Message { msg, .. } => {
+                            config.network.startup_ns
+                                + if msg.carries_cell() {
+                                    (config.cost.ns_per_cell_receive * config.cost.slowdown) as u64
+                                } else {
+                                    0
+                                }
+                        }
+                        Event::HomeLoaded { .. } => 0,
+                    };
+                    clock += cost;
+                    nodes[i].handle(event, &mut out);
+                }
+                let poll = nodes[i].poll(&mut out);
+                let work_ns = match poll {
+                    Poll::Worked(w) => config.cost.work_ns(&w),
+                    _ => 0,
+                };
+                clock += work_ns;
+                // Dispatch what the node asked for, at the end of its chunk.
+                for action in out {
+                    match action {
+                        Action::Send { to, msg } => {
+                            let j = index_of[&to];
+                            let bytes = if msg.carries_cell() {
+                                shared.get(msg.cell())?.1
+                            } else {
+                                SMALL_MESSAGE_BYTES
+                            };
+                            clock += config.network.startup_ns;
+                            let arrival = network.send(i, j, bytes, clock);
+                            let r = &mut reports[i];
+                            r.bytes_sent += bytes;
+                            r.bytes_to[j] += bytes;
+                            *r.messages_sent.entry(msg.kind()).or_default() += 1;
+                            in_flight.depart(&msg, to);
+                            let id = push(&mut queue, &mut seq, arrival, Kind::Deliver, j);
+                            payloads.insert(
+                                id,
+                                Payload::Msg {
+                                    from: plan.nodes[i],
+                                    msg,
+                                    bytes,
+                                },
+                            );
+                        }
+                        Action::LoadHome { cell } => {
+                            cell_loads += 1;
+                            let (c, _) = shared.get(cell)?;
+                            let at = clock
+                                + (config.cost.ns_per_cell_load * config.cost.slowdown) as u64;
+                            let id = push(&mut queue, &mut seq, at, Kind::Loaded, i);
+                            payloads.insert(id, Payload::Loaded(c));
+                        }
+                        Action::TileDone {
+                            frame,
+                            tile,
+                            stripes,
+                            pixels,
+                        } => {
+                            let regions = if stripes { &plan.stripes } else { &plan.tiles };
+                            images[frame as usize].put_tile(&regions.tiles[tile as usize], &pixels);
+                            tiles_left[frame as usize] -= 1;
+                            if tiles_left[frame as usize] == 0 {
+                                frame_done[frame as usize] = clock;
+                            }
+                        }
+                    }
+                }
+                reports[i].busy_ns += clock - t;
+                free_at[i] = clock;
+                match poll {
+                    Poll::Worked(_) => {
+                        push(&mut queue, &mut seq, clock, Kind::Ready, i);
+                        state[i] = NodeState::Scheduled;
+                    }
+                    Poll::Blocked => {
+                        if inbox[i].is_empty() {
+                            state[i] = NodeState::Blocked(clock);
+                        } else {
+                            push(&mut queue, &mut seq, clock, Kind::Ready, i);
+                            state[i] = NodeState::Scheduled;
+                        }
+                    }
+                    Poll::Done => {
+                        if state[i] != NodeState::Done {
+                            reports[i].finished_ns = clock;
+                        }
+                        state[i] = if inbox[i].is_empty() {
+                            NodeState::Done
+                        } else {
+                            push(&mut queue, &mut seq, clock, Kind::Ready, i);
+                            NodeState::Scheduled
+                        };
+                        if state[i] == NodeState::Done {
+                            reports[i].finished_ns = reports[i].finished_ns.max(clock);
+                        }
+                    }
+                }
+                if config.check_invariants {
+                    check_directory(&plan, &nodes, &in_flight).map_err(|detail| {
+                        SimError::Invariant {
+                            time_ns: now,
+                            detail,
+                        }
+                    })?;
+                }
+            }
+        }
+        if events > 2_000_000_000 {
+            break;
+        }
+    }
+    // Everyone must be done.
+    let stuck: Vec<String> = (0..n)
+        .filter(|&i| !matches!(state[i], NodeState::Done))
+        .map(|i| {
+            format!(
+                "{} in phase {} ({:?})",
+                plan.nodes[i],
+                nodes[i].phase(),
+                state[i]
+            )
+        })
+        .collect();
+    if !stuck.is_empty() || tiles_left.iter().any(|&t| t > 0) {
+        return Err(SimError::Stalled {
+            time_ns: now,
+            detail: if stuck.is_empty() {
+                "frames are missing tiles".into()
+            } else {
+                stuck.join(", ")
+            },
+        });
+    }
+    for (i, node) in nodes.iter().enumerate() {
+        reports[i].stats = node.stats();
+    }
+    let total_ns = reports.iter().map(|r| r.finished_ns).max().unwrap_or(0);
+    Ok(SimResult {
+        nodes: n as u32,
+        total_ns,
+        frames: (0..plan.frames.len())
+            .map(|f| FrameReport {
+                frame: f as u32,
+                phase: frame_of_phase[f],
+                done_ns: frame_done[f],
+            })
+            .collect(),
+        per_node: reports,
+        phases: plan
+            .phases
+            .iter()
+            .map(|p| PhaseReport {
+                index: p.index,
+                frames: p.frames.len() as u32,
+                algorithm: p.algorithm.name().to_string(),
+                reason: p.reason.clone(),
+            })
+            .collect(),
+        cell_loads,
+        images,
+    })
+}
+
+fn push(
+    queue: &mut BinaryHeap<Reverse<(u64, u64, Kind, usize)>>,
+    seq: &mut u64,
+    t: u64,
+    kind: Kind,
+    i: usize,
+) -> u64 {
+    *seq += 1;
+    queue.push(Reverse((t, *seq, kind, i)));
+    *seq
+}
+
+#[allow(clippy::too_many_arguments)]
+fn wake(
+    state: &mut [NodeState],
+    queue: &mut BinaryHeap<Reverse<(u64, u64, Kind, usize)>>,
+    seq: &mut u64,
+    reports: &mut [NodeReport],
+    free_at: &[u64],
+    i: usize,
+    t: u64,
+) {
+    match state[i] {
+        NodeState::Scheduled => {}
+        NodeState::Blocked(since) => {
+            let at = t.max(free_at[i]);
+            reports[i].blocked_ns += at.saturating_sub(since);
+            push(queue, seq, at, Kind::Ready, i);
+            state[i] = NodeState::Scheduled;
+        }
+        NodeState::Idle | NodeState::Done => {
+            push(queue, seq, t.max(free_at[i]), Kind::Ready, i);
+            state[i] = NodeState::Scheduled;
+        }
+    }
+}
+
+/// Tracked-copy messages in flight, for the directory invariant.
+#[derive(Debug, Default)]
+struct InFlight {
+    /// (cell, node) → tracked DATA or FRWD on its way that will give `node` a copy.
+    incoming: HashMap<(CellId, NodeId), u32>,
+    /// (cell, node) → INV or RETURN-ACK on its way that will end `node`'s copy.
+    ending: HashMap<(CellId, NodeId), u32>,
+}
+
+impl InFlight {
+    fn key(msg: &Msg, to: NodeId) -> Option<(bool, CellId, NodeId)> {
+        match msg {
+            Msg::Data {
+                cell,
+                tracked: true,
+            } => Some((true, cell.id, to)),
+            Msg::Frwd { cell, requester } => Some((true, *cell, *requester)),
+            Msg::Inv { cell } | Msg::ReturnAck { cell } => Some((false, *cell, to)),
+            _ => None,
+        }
+    }
+
+    fn depart(&mut self, msg: &Msg, to: NodeId) {
+        if let Some((incoming, cell, node)) = InFlight::key(msg, to) {
+            let map = if incoming {
+                &mut self.incoming
+            } else {
+                &mut self.ending
+            };
+            *map.entry((cell, node)).or_default() += 1;
+        }
+    }
+
+    fn arrive(&mut self, msg: &Msg, to: NodeId) {
+        // Counted when the recipient handles the message, so a FRWD turns
+        // into its DATA within one step.
+        if let Some((incoming, cell, node)) = InFlight::key(msg, to) {
+            let map = if incoming {
+                &mut self.incoming
+            } else {
+                &mut self.ending
+            };
+            if let Some(c) = map.get_mut(&(cell, node)) {
+                *c -= 1;
+                if *c == 0 {
+                    map.remove(&(cell, node));
+                }
+            }
+        }
+    }
+}
+
+/// Every home's directory lists exactly the nodes with a tracked copy or
+/// one on its way, minus those whose copy is being ended.
+fn check_directory(plan: &JobPlan, nodes: &[Node], in_flight: &InFlight) -> Result<(), String> {
+    let mut holders: HashMap<CellId, Vec<NodeId>> = HashMap::new();
+    for node in nodes {
+        for cell in node.cells().tracked() {
+            if !in_flight.ending.contains_key(&(cell, node.id())) {
+                holders.entry(cell).or_default().push(node.id());
+            }
+        }
+    }
+    let deferred: Vec<(CellId, NodeId)> = nodes
+        .iter()
+        .flat_map(|n| n.cells().deferred_forwards())
+        .collect();
+    for &(cell, node) in in_flight.incoming.keys().chain(deferred.iter()) {
+        let h = holders.entry(cell).or_default();
+        if !h.contains(&node) {
+            h.push(node);
+        }
+    }
+    let by_id: HashMap<NodeId, &Node> = nodes.iter().map(|n| (n.id(), n)).collect();
+    let mut cells: Vec<CellId> = holders.keys().copied().collect();
+    for node in nodes {
+        for id in plan.grid.ids() {
+            if plan.homes.home(id) == node.id() && !node.cells().holders(id).is_empty() {
+                cells.push(id);
+            }
+        }
+    }
+    cells.sort_unstable();
+    cells.dedup();
+    for cell in cells {
+        let home = by_id[&plan.homes.home(cell)];
+        let mut listed: Vec<NodeId> = home.cells().holders(cell).to_vec();
+        listed.sort_unstable();
+        let mut actual = holders.get(&cell).cloned().unwrap_or_default();
+        actual.sort_unstable();
+        if listed != actual {
+            return Err(format!(
+                "{cell}: the directory at {} lists {listed:?} but the holders are {actual:?}",
+                home.id()
+            ));
+        }
+    }
+    for node in nodes {
+        if node.cells().stats.anomalies > 0 {
+            return Err(format!(
+                "{} received a forward for a cell it does not hold",
+                node.id()
+            ));
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests;
