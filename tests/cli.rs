@@ -176,3 +176,71 @@ fn info_reproduces_the_shared_checksums() {
         assert_eq!(v["sha256"], sha, "{file}");
     }
 }
+
+#[test]
+fn out_of_core_render_matches_in_core() {
+    let dir = temp_dir("ooc");
+    let store = dir.join("density.pvs");
+    let out = paravol(&[
+        "convert",
+        "--scene",
+        "density",
+        "--size",
+        "64",
+        "--cell",
+        "8",
+        store.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", text(&out).1);
+    let a = dir.join("in");
+    let b = dir.join("ooc");
+    let common = [
+        "--input",
+        store.to_str().unwrap(),
+        "--frames",
+        "4",
+        "--orbit-step",
+        "30",
+        "--no-gif",
+        "--image",
+        "48x40",
+    ];
+    let mut args = vec!["render"];
+    args.extend_from_slice(&common);
+    args.extend_from_slice(&["--out", a.to_str().unwrap()]);
+    let o = paravol(&args);
+    assert!(o.status.success(), "{}", text(&o).1);
+    let mut args = vec![
+        "render",
+        "--out-of-core",
+        "--memory",
+        "200KiB",
+        "--frames-per-phase",
+        "2",
+    ];
+    args.extend_from_slice(&common);
+    args.extend_from_slice(&["--out", b.to_str().unwrap()]);
+    let o = paravol(&args);
+    let (stdout, stderr) = text(&o);
+    assert!(o.status.success(), "{stderr}");
+    assert!(stdout.contains("out of core"), "{stdout}");
+    for i in 0..4 {
+        let name = format!("frame_{i:04}.png");
+        assert_eq!(
+            std::fs::read(a.join(&name)).unwrap(),
+            std::fs::read(b.join(&name)).unwrap(),
+            "{name}"
+        );
+    }
+    // A budget below one cell is refused with a clear message.
+    let mut args = vec!["render", "--out-of-core", "--memory", "100"];
+    args.extend_from_slice(&common);
+    args.extend_from_slice(&["--out", b.to_str().unwrap()]);
+    let o = paravol(&args);
+    assert!(!o.status.success());
+    assert!(
+        text(&o).1.contains("smaller than one prepared cell"),
+        "{}",
+        text(&o).1
+    );
+}

@@ -129,6 +129,16 @@ pub struct RenderArgs {
     /// Skip the animated GIF.
     #[arg(long)]
     pub no_gif: bool,
+    /// Out-of-core RayFront (seed ch. 6): cells read one at a time in
+    /// front-to-back order, each once per phase, within --memory.
+    #[arg(long)]
+    pub out_of_core: bool,
+    /// Frames rendered together in one phase (out-of-core).
+    #[arg(long, default_value_t = 10)]
+    pub frames_per_phase: u32,
+    /// Cells loaded ahead of the active one (out-of-core).
+    #[arg(long, default_value_t = 4)]
+    pub prefetch: u32,
 }
 
 /// Parses `WxH`.
@@ -294,6 +304,9 @@ pub fn run(args: RenderArgs) -> Result<()> {
     let (width, height) = args.view.image_size(&opened);
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
+    if args.out_of_core {
+        return run_out_of_core(&args, &opened, &tf, &settings, (width, height));
+    }
     let renderer = FrameRenderer::new(
         opened.source.clone(),
         &tf,
@@ -363,6 +376,127 @@ pub fn run(args: RenderArgs) -> Result<()> {
         100.0 * n_empty as f64 / n_cells.max(1) as f64,
         cache.loads,
         cache.peak_bytes as f64 / (1024.0 * 1024.0),
+    ));
+    output::line(&format!("frames in {}{}", args.out.display(), written));
+    Ok(())
+}
+
+/// `paravol render --out-of-core`: the one-node RayFront of ch. 6.
+fn run_out_of_core(
+    args: &RenderArgs,
+    opened: &Opened,
+    tf: &paravol_common::tf::TransferFunction,
+    settings: &RenderSettings,
+    (width, height): (u32, u32),
+) -> Result<()> {
+    use paravol_common::schedule::local::run_local;
+    use paravol_common::schedule::{AlgoParams, JobPlan, NodeId, SchedulerKind};
+    let cameras = args.view.cameras(opened)?;
+    let source = opened.source.clone();
+    let ranges = source.clone();
+    let params = AlgoParams {
+        kind: SchedulerKind::RayFront,
+        frames_per_phase: args.frames_per_phase.max(1),
+        prefetch_window: args.prefetch,
+        cache_bytes: args.memory,
+        ..AlgoParams::default()
+    };
+    let plan = JobPlan::new(
+        source.grid(),
+        source.spacing(),
+        &|id| ranges.cell_range(id),
+        tf,
+        settings,
+        &cameras,
+        width,
+        height,
+        args.tile,
+        &[NodeId(0)],
+        params,
+    )
+    .context("planning the out-of-core render")?;
+    let per_cell = paravol_common::schedule::auto::prepared_cell_bytes(&plan);
+    if args.memory < per_cell {
+        bail!(
+            "--memory {} is smaller than one prepared cell ({} bytes for cell size {}); give at least {} bytes",
+            args.memory,
+            per_cell,
+            source.grid().cell_size(),
+            per_cell
+        );
+    }
+    let n_phases = plan.phases.len();
+    let non_empty = plan.empty.iter().filter(|e| !**e).count();
+    tracing::info!(
+        source = %source.describe(),
+        frames = cameras.len(),
+        phases = n_phases,
+        non_empty_cells = non_empty,
+        memory_mib = args.memory as f64 / 1048576.0,
+        "out-of-core rendering"
+    );
+    let plan = std::sync::Arc::new(plan);
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let (tx, rx) = mpsc::sync_channel::<(usize, Image)>(4);
+    let out_dir = args.out.clone();
+    let gif = !args.no_gif;
+    let writer = std::thread::spawn(move || write_frames(&out_dir, rx, gif, width, height));
+    let bar = ProgressBar::new(cameras.len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} frames  {per_sec}  ETA {eta}")
+            .expect("invariant: a valid progress template"),
+    );
+    let n_tiles = plan.tiles.tiles.len();
+    let bg = paravol_common::schedule::background(&plan);
+    let mut pending: std::collections::BTreeMap<u32, (Image, usize)> =
+        std::collections::BTreeMap::new();
+    let mut next_frame = 0u32;
+    let started = Instant::now();
+    let mut send_error = false;
+    let stats = run_local(plan.clone(), source.clone(), |tile| {
+        let entry = pending
+            .entry(tile.frame)
+            .or_insert_with(|| (Image::new(width, height, bg), 0));
+        entry.0.put_tile(&tile.rect, &tile.pixels);
+        entry.1 += 1;
+        // Frames leave in order as soon as they are complete.
+        while pending.get(&next_frame).is_some_and(|(_, n)| *n == n_tiles) {
+            if let Some((image, _)) = pending.remove(&next_frame) {
+                send_error |= tx.send((next_frame as usize, image)).is_err();
+                bar.inc(1);
+            }
+            next_frame += 1;
+        }
+    })
+    .context("out-of-core rendering")?;
+    drop(tx);
+    bar.finish_and_clear();
+    let written = writer
+        .join()
+        .map_err(|_| anyhow::anyhow!("the frame writer thread panicked"))??;
+    if send_error {
+        bail!("the frame writer stopped early");
+    }
+    let wall = started.elapsed().as_secs_f64();
+    let loads = stats.cells.loaded;
+    let ray_state_mib =
+        (f64::from(width) * f64::from(height) * f64::from(args.frames_per_phase.max(1)))
+            * std::mem::size_of::<paravol_common::render::front::FrontRay>() as f64
+            / 1048576.0;
+    output::line(&format!(
+        "rendered {} frames {width}x{height} of {} out of core in {wall:.1} s ({:.1} ms/frame): {} phases, {} cells read ({:.2} per non-empty cell per phase), peak {:.1} MiB of cells within --memory {:.1} MiB, {:.0} MiB of ray state for {} frames per phase; {:.2} M samples/frame",
+        cameras.len(),
+        source.describe(),
+        wall * 1e3 / cameras.len().max(1) as f64,
+        n_phases,
+        loads,
+        loads as f64 / (non_empty.max(1) * n_phases.max(1)) as f64,
+        stats.cells.peak_bytes as f64 / 1048576.0,
+        args.memory as f64 / 1048576.0,
+        ray_state_mib,
+        args.frames_per_phase,
+        stats.work.march.samples as f64 / cameras.len().max(1) as f64 / 1e6,
     ));
     output::line(&format!("frames in {}{}", args.out.display(), written));
     Ok(())

@@ -27,6 +27,9 @@ use crate::render::cache::IdMap;
 use crate::render::kernel::{KernelParams, MarchStats, RayState, Traversal, march};
 use crate::render::sample::{PreparedCell, floor_ivec3};
 
+/// Queues at least this long are advanced on rayon.
+const PARALLEL_QUEUE: usize = 512;
+
 /// A front-to-back rank of cells valid for a set of views.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum FtbOrder {
@@ -191,7 +194,7 @@ impl RayFront {
         order: &FtbOrder,
         traversal: &Traversal,
         params: &[KernelParams<'_>],
-        param_of: impl Fn(u64) -> usize,
+        param_of: impl Fn(u64) -> usize + Sync,
         stats: &mut MarchStats,
         finished: &mut Vec<u32>,
     ) -> Option<CellId> {
@@ -200,6 +203,14 @@ impl RayFront {
         let mut queue = self.queues.remove(&id).unwrap_or_default();
         self.activations += 1;
         let c = traversal.grid().coords(id);
+        if queue.len() >= PARALLEL_QUEUE {
+            self.activate_parallel(
+                &queue, c, cell, order, traversal, params, &param_of, stats, finished,
+            );
+            queue.clear();
+            self.spare.push(queue);
+            return Some(id);
+        }
         for &r in &queue {
             let ray = &mut self.rays[r as usize];
             let setup = ray.setup;
@@ -221,6 +232,50 @@ impl RayFront {
         queue.clear();
         self.spare.push(queue);
         Some(id)
+    }
+
+    /// Advances a long queue on rayon: every ray is independent inside the
+    /// cell; re-queueing stays sequential, in queue order, so the front's
+    /// state is the same as the sequential path's.
+    #[allow(clippy::too_many_arguments)]
+    fn activate_parallel(
+        &mut self,
+        queue: &[u32],
+        c: UVec3,
+        cell: &PreparedCell,
+        order: &FtbOrder,
+        traversal: &Traversal,
+        params: &[KernelParams<'_>],
+        param_of: &(impl Fn(u64) -> usize + Sync),
+        stats: &mut MarchStats,
+        finished: &mut Vec<u32>,
+    ) {
+        use rayon::prelude::*;
+        let rays = &self.rays;
+        type Advanced = (u32, RayState, Option<(UVec3, CellId)>, MarchStats);
+        let results: Vec<Advanced> = queue
+            .par_iter()
+            .map(|&r| {
+                let ray = rays[r as usize];
+                let mut state = ray.state;
+                let mut local = MarchStats::default();
+                let p = &params[param_of(ray.tag)];
+                let next = if march(&mut state, &ray.setup, c, cell, traversal, p, &mut local) {
+                    traversal.next_cell(&mut state, &ray.setup, p.dt, &mut local)
+                } else {
+                    None
+                };
+                (r, state, next, local)
+            })
+            .collect();
+        for (r, state, next, local) in results {
+            stats.add(&local);
+            self.rays[r as usize].state = state;
+            match next {
+                Some((nc, nid)) => self.enqueue(r, nc, nid, order, traversal.grid()),
+                None => finished.push(r),
+            }
+        }
     }
 
     /// True when no ray waits at any cell.

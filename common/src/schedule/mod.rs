@@ -22,6 +22,7 @@ pub mod auto;
 pub mod baseline;
 pub mod cellflow;
 pub mod cells;
+pub mod local;
 pub mod plan;
 pub mod rayfront;
 
@@ -269,6 +270,8 @@ pub struct NodeStats {
     pub fetched_per_phase: Vec<u64>,
     /// Distinct non-home cells each phase needed (RayFront's FTBL).
     pub needed_per_phase: Vec<u64>,
+    /// Distinct cells (home or not) each phase needed (RayFront's FTBL).
+    pub ftbl_per_phase: Vec<u64>,
     /// Cells fetched on demand inside a phase (CellFlow: must be 0 on a
     /// smooth path).
     pub demand_fetches: u64,

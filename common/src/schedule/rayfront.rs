@@ -114,6 +114,7 @@ impl RayFrontPhase {
             .filter(|id| ctx.cells.home(**id) != ctx.me)
             .count() as u64;
         ctx.stats.needed_per_phase.push(needed);
+        ctx.stats.ftbl_per_phase.push(ftbl.len() as u64);
         let shading = frames
             .iter()
             .map(|&f| {
@@ -168,10 +169,18 @@ impl RayFrontPhase {
             return PhasePoll::Finished;
         };
         // Cells the front passed over (all their rays ended early) are dropped.
+        let mut skipped_any = false;
         while self.act_pos < self.ftbl.len() && self.ftbl[self.act_pos] != next {
             let skipped = self.ftbl[self.act_pos];
             self.release(skipped, ctx);
             self.act_pos += 1;
+            skipped_any = true;
+        }
+        if skipped_any {
+            // The window moves with the front: the next cell is requested
+            // now if it had not been yet.
+            self.fetch_pos = self.fetch_pos.max(self.act_pos);
+            self.top_up(ctx, out);
         }
         let Some(cell) = ctx.cells.get(next) else {
             return PhasePoll::Blocked;
