@@ -397,6 +397,10 @@ pub struct RaySetup {
     pub k_first: u32,
     /// One past the last sample index inside the box.
     pub k_end: u32,
+    /// `1 / dir` per axis (infinite where `dir` is 0): traversal uses it for
+    /// first guesses of box exits, which it then checks exactly, so it never
+    /// decides which samples are taken.
+    pub inv_dir: Vec3,
 }
 
 impl RaySetup {
@@ -542,6 +546,7 @@ impl FrameGeometry {
             dir,
             k_first: k_first as u32,
             k_end: k_last as u32 + 1,
+            inv_dir: dir.recip(),
         })
     }
 }

@@ -12,7 +12,9 @@
 //!   every sample in a value range contributes nothing, and skipping such a
 //!   cell changes no bit of any pixel.
 
+use glam::Vec4;
 use serde::{Deserialize, Serialize};
+use wide::f32x4;
 
 use crate::volume::ValueRange;
 
@@ -184,8 +186,9 @@ where
 pub struct Lut {
     lo: f32,
     inv_step: f32,
-    /// `[r, g, b, alpha]` per entry; alpha corrected for the step.
-    entries: Vec<[f32; 4]>,
+    /// `[r, g, b, alpha]` per entry; alpha corrected for the step. A fixed
+    /// size, so clamped indices need no bounds checks.
+    entries: Box<[Vec4; LUT_SIZE]>,
     /// Smallest index at or after `i` with non-zero opacity (or LUT_SIZE).
     next_opaque: Vec<u32>,
 }
@@ -197,7 +200,7 @@ impl Lut {
         let span = if hi > lo { hi - lo } else { 1.0 };
         let step = f64::from(span) / (LUT_SIZE - 1) as f64;
         let exponent = f64::from(step_voxels);
-        let entries: Vec<[f32; 4]> = (0..LUT_SIZE)
+        let entries: Vec<Vec4> = (0..LUT_SIZE)
             .map(|i| {
                 let v = f64::from(lo) + step * i as f64;
                 let a = tf.opacity_at(v).clamp(0.0, 1.0);
@@ -207,12 +210,16 @@ impl Lut {
                     1.0 - (1.0 - a).powf(exponent)
                 };
                 let c = tf.color_at(v);
-                [c[0] as f32, c[1] as f32, c[2] as f32, corrected as f32]
+                Vec4::new(c[0] as f32, c[1] as f32, c[2] as f32, corrected as f32)
             })
             .collect();
+        let entries: Box<[Vec4; LUT_SIZE]> = entries
+            .into_boxed_slice()
+            .try_into()
+            .expect("invariant: the table has LUT_SIZE entries");
         let mut next_opaque = vec![LUT_SIZE as u32; LUT_SIZE + 1];
         for i in (0..LUT_SIZE).rev() {
-            next_opaque[i] = if entries[i][3] > 0.0 {
+            next_opaque[i] = if entries[i].w > 0.0 {
                 i as u32
             } else {
                 next_opaque[i + 1]
@@ -235,30 +242,48 @@ impl Lut {
     /// Colour and corrected opacity at `v`.
     #[inline]
     pub fn lookup(&self, v: f32) -> [f32; 4] {
+        self.lookup_vec4(v).to_array()
+    }
+
+    /// [`Lut::lookup`] as a vector: `a + (b - a) * f` per channel between
+    /// the two entries around `v` (the same arithmetic lane by lane).
+    #[inline(always)]
+    pub(crate) fn lookup_vec4(&self, v: f32) -> Vec4 {
         let u = self.position(v);
-        let i = (u as usize).min(LUT_SIZE - 2);
+        // `u` lies in [0, LUT_SIZE - 1], where truncation is the floor and
+        // the vector conversion needs no saturation fix-ups.
+        let i = (f32x4::splat(u).fast_trunc_int().to_array()[0] as usize).min(LUT_SIZE - 2);
         let f = u - i as f32;
         let a = self.entries[i];
         let b = self.entries[i + 1];
-        std::array::from_fn(|c| a[c] + (b[c] - a[c]) * f)
+        a + (b - a) * f
     }
 
     /// Corrected opacity only at `v` (same arithmetic as [`Lut::lookup`]).
     #[inline]
     pub fn alpha(&self, v: f32) -> f32 {
-        let u = self.position(v);
-        let i = (u as usize).min(LUT_SIZE - 2);
-        let f = u - i as f32;
-        let a = self.entries[i][3];
-        let b = self.entries[i + 1][3];
-        a + (b - a) * f
+        self.lookup_vec4(v).w
     }
 
     /// True when every value in `range` (widened by one entry each side for
     /// rounding) maps to opacity exactly 0.
     pub fn is_transparent(&self, range: ValueRange) -> bool {
-        let lo = (self.position(range.min) as usize).saturating_sub(1);
-        let hi = (self.position(range.max) as usize + 2).min(LUT_SIZE - 1);
+        self.entries_transparent(self.entry(range.min), self.entry(range.max))
+    }
+
+    /// The table entry at or below `v` (`0..LUT_SIZE`); monotone in `v`, so
+    /// the entry of a range's minimum (maximum) is the minimum (maximum) of
+    /// its values' entries.
+    #[inline]
+    pub(crate) fn entry(&self, v: f32) -> u16 {
+        self.position(v) as u16
+    }
+
+    /// [`Lut::is_transparent`] for values whose entries lie in `lo..=hi`.
+    #[inline]
+    pub(crate) fn entries_transparent(&self, lo: u16, hi: u16) -> bool {
+        let lo = usize::from(lo).saturating_sub(1);
+        let hi = (usize::from(hi) + 2).min(LUT_SIZE - 1);
         self.next_opaque[lo] as usize > hi
     }
 }

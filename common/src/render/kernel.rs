@@ -7,21 +7,29 @@
 //!
 //! Invariants:
 //! - the samples of a ray inside cell `c` are exactly the contiguous run of
-//!   `k` whose voxel `floor(p_k)` lies in `c` ([`segment_end`] finds its end
-//!   with the same predicate, never by accumulation), so how a ray is split
-//!   into cells never changes which samples it takes or their order;
-//! - an empty cell's samples have opacity exactly 0 (see `tf`), so skipping
-//!   them leaves the ray's state bit-identical;
+//!   `k` whose voxel `floor(p_k)` lies in `c`; [`march`] takes them four at a
+//!   time and stops at the first position outside the cell's bounds, an exact
+//!   float form of the same predicate ([`Traversal::segment_end`] finds the
+//!   same end by a guess and an exact fix-up), never by accumulation, so how
+//!   a ray is split into cells never changes which samples it takes or their
+//!   order;
+//! - positions are computed per lane with the arithmetic of
+//!   [`RaySetup::position`] (`origin + dir * (k as f32 * dt)`, no fused
+//!   multiply-add), so vector and scalar code give the same bits;
+//! - an empty cell's samples have opacity exactly 0 (see `tf`), and so do the
+//!   samples of a corner the cell marks transparent, so skipping them leaves
+//!   the ray's state bit-identical;
 //! - compositing is front to back in f32: `w = (1 - A) a; C += w c; A += w`,
 //!   stopping at the first sample where `A >= threshold` (a threshold of 1 or
 //!   more never stops early).
 
-use glam::{IVec3, UVec3, Vec3};
+use glam::{IVec3, UVec3, Vec3, Vec4};
 use serde::{Deserialize, Serialize};
+use wide::f32x4;
 
 use crate::camera::{FrameGeometry, RaySetup};
 use crate::cell::{CellGrid, CellId};
-use crate::render::sample::{Interp, PreparedCell, floor_i32};
+use crate::render::sample::{FLAT, Interp, OCCUPIED, PreparedCell, floor_i32};
 use crate::tf::Lut;
 
 /// Phong shading with up to three directional lights.
@@ -97,45 +105,55 @@ pub struct KernelParams<'a> {
     pub shade: Option<FrameShading>,
 }
 
-/// Shading resolved for one frame: world light and halfway vectors.
+/// Shading resolved for one frame: world light and halfway vectors, stored
+/// by component (lane `i` is light `i`; unused lanes hold zero vectors,
+/// which add exactly zero to both sums).
 #[derive(Clone, Copy, Debug)]
 pub struct FrameShading {
     ambient: f32,
     diffuse: f32,
     specular: f32,
     shininess: i32,
-    n_lights: usize,
-    lights: [Vec3; 3],
-    halfway: [Vec3; 3],
+    /// x, y and z components of the lights.
+    lights: [Vec4; 3],
+    /// x, y and z components of the halfway vectors.
+    halfway: [Vec4; 3],
     inv_spacing: Vec3,
 }
 
 impl FrameShading {
     /// Resolves camera-space lights for a frame.
     pub fn new(shading: &Shading, geometry: &FrameGeometry, spacing: Vec3) -> FrameShading {
-        let mut lights = [Vec3::ZERO; 3];
-        let mut halfway = [Vec3::ZERO; 3];
+        let mut lights = [[0.0f32; 4]; 3];
+        let mut halfway = [[0.0f32; 4]; 3];
         let to_viewer = -geometry.view_dir;
         for (i, l) in shading.lights.iter().take(3).enumerate() {
             let w =
                 (geometry.right * l[0] + geometry.up * l[1] + to_viewer * l[2]).normalize_or_zero();
-            lights[i] = w;
-            halfway[i] = (w + to_viewer).normalize_or_zero();
+            let h = (w + to_viewer).normalize_or_zero();
+            for a in 0..3 {
+                lights[a][i] = w[a];
+                halfway[a][i] = h[a];
+            }
         }
         FrameShading {
             ambient: shading.ambient,
             diffuse: shading.diffuse,
             specular: shading.specular,
             shininess: shading.shininess,
-            n_lights: shading.lights.len().min(3),
-            lights,
-            halfway,
+            lights: lights.map(Vec4::from_array),
+            halfway: halfway.map(Vec4::from_array),
             inv_spacing: spacing.recip(),
         }
     }
 
     /// Shaded colour of a sample with base colour `rgb` and voxel-space
     /// gradient `g` (two-sided lighting).
+    ///
+    /// The lights are evaluated side by side with the operations of a
+    /// light-by-light loop: `n.dot(l) = (nx lx + ny ly) + nz lz`, `|.|`,
+    /// [`powi`], and sums `((0 + d0) + d1) + d2` (adding 0 to a non-negative
+    /// value is exact, so the leading zero and the unused lanes drop out).
     #[inline(always)]
     pub fn shade(&self, rgb: Vec3, g: Vec3) -> Vec3 {
         let g = g * self.inv_spacing;
@@ -144,14 +162,29 @@ impl FrameShading {
             return rgb * self.ambient;
         }
         let n = g * len2.sqrt().recip();
-        let mut diff = 0.0;
-        let mut spec = 0.0;
-        for i in 0..self.n_lights {
-            diff += n.dot(self.lights[i]).abs();
-            spec += powi(n.dot(self.halfway[i]).abs(), self.shininess);
-        }
+        let (nx, ny, nz) = (Vec4::splat(n.x), Vec4::splat(n.y), Vec4::splat(n.z));
+        let [lx, ly, lz] = self.lights;
+        let [hx, hy, hz] = self.halfway;
+        let diff = (nx * lx + ny * ly + nz * lz).abs();
+        let spec = powi4((nx * hx + ny * hy + nz * hz).abs(), self.shininess);
+        let diff = diff.x + diff.y + diff.z;
+        let spec = spec.x + spec.y + spec.z;
         rgb * (self.ambient + self.diffuse * diff) + Vec3::splat(self.specular * spec)
     }
+}
+
+/// [`powi`] on each lane.
+#[inline(always)]
+fn powi4(mut x: Vec4, mut n: i32) -> Vec4 {
+    let mut acc = Vec4::ONE;
+    while n > 0 {
+        if n & 1 == 1 {
+            acc *= x;
+        }
+        x *= x;
+        n >>= 1;
+    }
+    acc
 }
 
 /// `x^n` by repeated squaring (no library call; the same operations on
@@ -203,7 +236,8 @@ impl RayState {
 pub struct MarchStats {
     /// Sample positions taken in non-empty cells.
     pub samples: u64,
-    /// Of those, samples that read voxels (not in a transparent sub-block).
+    /// Of those, samples that read voxels (their trilinear corner is not
+    /// marked transparent).
     pub samples_read: u64,
     /// Of those, samples with non-zero opacity (shaded and composited).
     pub samples_composited: u64,
@@ -227,6 +261,37 @@ impl MarchStats {
     }
 }
 
+/// The positions whose voxel lies in a box of cells: `lo <= p < hi` on
+/// every axis (lanes x, y, z; lane 3 is unbounded), unbounded on the grid's
+/// border faces (positions rounded past them still belong to the border
+/// cell, as [`Traversal::cell_of_voxel`] clamps).
+#[derive(Clone, Copy, Debug)]
+struct CellBounds {
+    lo: f32x4,
+    hi: f32x4,
+}
+
+impl CellBounds {
+    /// Whether position `p` (lanes x, y, z, 0) lies inside.
+    #[inline(always)]
+    fn contains(&self, p: f32x4) -> bool {
+        (p.simd_ge(self.lo) & p.simd_lt(self.hi)).to_bitmask() == 0b1111
+    }
+}
+
+/// `(x, y, z, 0)` as a vector.
+#[inline(always)]
+fn lanes3(v: Vec3) -> f32x4 {
+    f32x4::new([v.x, v.y, v.z, 0.0])
+}
+
+/// The position of sample `k` as lanes `(x, y, z, 0)`, with the arithmetic
+/// of [`RaySetup::position`].
+#[inline(always)]
+fn position4(origin: f32x4, dir: f32x4, k: u32, dt: f32) -> f32x4 {
+    origin + dir * f32x4::splat(k as f32 * dt)
+}
+
 /// How a ray finds its cells: voxel-to-cell tables, per-cell emptiness for
 /// the transfer function, and a Chebyshev distance field over the cell grid
 /// that lets rays leap across empty space.
@@ -238,6 +303,10 @@ pub struct Traversal {
     /// Chebyshev distance, in cells, to the nearest non-empty cell (0 for a
     /// non-empty cell, `u16::MAX` when every cell is empty).
     distance: Vec<u16>,
+    /// The largest voxel coordinate per axis (`dims - 1`, lane 3 unused).
+    max_voxel: f32x4,
+    /// The grid's extent in voxels per axis (`counts * S`, lane 3 0).
+    extent: f32x4,
 }
 
 impl Traversal {
@@ -247,11 +316,14 @@ impl Traversal {
         let s = grid.cell_size();
         let to_cell = [0, 1, 2].map(|a| (0..dims[a]).map(|v| v / s).collect());
         let distance = chebyshev_distance(&grid, &empty);
+        let max = dims.saturating_sub(UVec3::ONE).as_vec3();
         Traversal {
             grid,
             to_cell,
             empty,
             distance,
+            max_voxel: lanes3(max),
+            extent: lanes3((grid.counts() * s).as_vec3()),
         }
     }
 
@@ -283,34 +355,78 @@ impl Traversal {
         )
     }
 
+    /// The position bounds of cell `c` (see [`Traversal::box_bounds`]).
+    #[inline(always)]
+    fn cell_bounds(&self, c: UVec3) -> CellBounds {
+        self.box_bounds(c, 0.0)
+    }
+
+    /// The position bounds of the box of cells within Chebyshev distance `r`
+    /// of cell `c` (clipped to the grid): `floor(p)` lies in the box (after
+    /// the clamp of [`Traversal::cell_of_voxel`]) exactly when `p` is inside
+    /// them, since `floor(p) >= n` iff `p >= n` and `floor(p) < n` iff
+    /// `p < n` for integer `n`. Every quantity is a small integer, exact in
+    /// f32.
+    #[inline(always)]
+    fn box_bounds(&self, c: UVec3, r: f32) -> CellBounds {
+        let c = lanes3(c.as_vec3());
+        let s = f32x4::splat(self.grid.cell_size() as f32);
+        let lo = (c - f32x4::splat(r)) * s;
+        let hi = (c + f32x4::splat(r + 1.0)) * s;
+        CellBounds {
+            lo: lo
+                .simd_le(f32x4::ZERO)
+                .select(f32x4::splat(f32::NEG_INFINITY), lo),
+            hi: hi
+                .simd_ge(self.extent)
+                .select(f32x4::splat(f32::INFINITY), hi),
+        }
+    }
+
+    /// The cell holding position `p` (lanes x, y, z, 0), as
+    /// `cell_of_voxel(floor_ivec3(p))`: clamping first gives the same voxel
+    /// (`floor(clamp(p, 0, n - 1)) = clamp(floor(p), 0, n - 1)` for integer
+    /// `n`), and truncation is the floor of a non-negative value.
+    #[inline(always)]
+    fn cell_of_position(&self, p: f32x4) -> UVec3 {
+        let v = p
+            .fast_max(f32x4::ZERO)
+            .fast_min(self.max_voxel)
+            .fast_trunc_int()
+            .to_array();
+        UVec3::new(
+            self.to_cell[0][v[0] as usize],
+            self.to_cell[1][v[1] as usize],
+            self.to_cell[2][v[2] as usize],
+        )
+    }
+
     /// The cell holding sample `k`.
     #[inline(always)]
     pub fn cell_at(&self, setup: &RaySetup, k: u32, dt: f32) -> UVec3 {
-        self.cell_of_voxel(setup.voxel(k, dt))
+        self.cell_of_position(lanes3(setup.position(k, dt)))
     }
 
-    /// Whether sample `k` lies in the box of cells `lo..=hi`.
+    /// A first guess of the first sample after `k` outside `bounds` (exact
+    /// up to rounding; callers fix it up), at most `k_end`. `origin`, `dir`
+    /// and `inv_dir` are the ray's, as lanes.
     #[inline(always)]
-    fn in_box(&self, setup: &RaySetup, k: u32, dt: f32, lo: UVec3, hi: UVec3) -> bool {
-        let c = self.cell_at(setup, k, dt);
-        c.cmpge(lo).all() && c.cmple(hi).all()
-    }
-
-    /// A first guess of the first sample after `k` outside the box of cells
-    /// `lo..=hi` (exact up to rounding; callers fix it up), at most `k_end`.
-    #[inline(always)]
-    fn box_exit_guess(&self, setup: &RaySetup, k: u32, dt: f32, lo: UVec3, hi: UVec3) -> u32 {
-        let s = self.grid.cell_size() as f32;
-        let counts = self.grid.counts();
+    fn exit_guess(
+        setup: &RaySetup,
+        (origin, dir, inv_dir): (f32x4, f32x4, f32x4),
+        k: u32,
+        dt: f32,
+        bounds: &CellBounds,
+    ) -> u32 {
+        // The face the ray leaves through on each axis; unbounded faces and
+        // axes it does not move along give no exit.
+        let face = dir.simd_gt(f32x4::ZERO).select(bounds.hi, bounds.lo);
+        let t = ((face - origin) * inv_dir).to_array();
+        let moving = dir.simd_ne(f32x4::ZERO).to_bitmask();
         let mut t_exit = f32::INFINITY;
-        for a in 0..3 {
-            let d = setup.dir[a];
-            // Faces on the grid's border are not exits: positions rounded
-            // past them still belong to the border cell.
-            if d > 0.0 && hi[a] + 1 < counts[a] {
-                t_exit = t_exit.min(((hi[a] + 1) as f32 * s - setup.origin[a]) / d);
-            } else if d < 0.0 && lo[a] > 0 {
-                t_exit = t_exit.min((lo[a] as f32 * s - setup.origin[a]) / d);
+        for (a, &t) in t.iter().enumerate().take(3) {
+            if moving >> a & 1 == 1 {
+                t_exit = t_exit.min(t);
             }
         }
         let est = t_exit / dt;
@@ -325,13 +441,20 @@ impl Traversal {
     /// The first sample index after `k` that is not in cell `c` (or
     /// `k_end`); sample `k` must be in `c`.
     pub fn segment_end(&self, setup: &RaySetup, k: u32, c: UVec3, dt: f32) -> u32 {
-        let mut end = self.box_exit_guess(setup, k, dt, c, c);
+        let ray = (
+            lanes3(setup.origin),
+            lanes3(setup.dir),
+            lanes3(setup.inv_dir),
+        );
+        let bounds = self.cell_bounds(c);
+        let at = |k: u32| position4(ray.0, ray.1, k, dt);
+        let mut end = Self::exit_guess(setup, ray, k, dt, &bounds);
         // Exact fix-up with the membership predicate (membership is a
         // contiguous run, see the module docs).
-        while end > k + 1 && !self.in_box(setup, end - 1, dt, c, c) {
+        while end > k + 1 && !bounds.contains(at(end - 1)) {
             end -= 1;
         }
-        while end < setup.k_end && self.in_box(setup, end, dt, c, c) {
+        while end < setup.k_end && bounds.contains(at(end)) {
             end += 1;
         }
         end
@@ -340,7 +463,10 @@ impl Traversal {
     /// Moves `ray` forward over empty cells to the first sample in a
     /// non-empty cell and returns that cell, or `None` when the ray leaves
     /// the volume first. Skipped samples are exactly transparent.
-    #[inline]
+    ///
+    /// The common case, a ray already in a non-empty cell, is inlined; leaps
+    /// are taken out of line.
+    #[inline(always)]
     pub fn next_cell(
         &self,
         ray: &mut RayState,
@@ -348,10 +474,36 @@ impl Traversal {
         dt: f32,
         stats: &mut MarchStats,
     ) -> Option<(UVec3, CellId)> {
-        let max = self.grid.counts() - UVec3::ONE;
-        while ray.k < setup.k_end {
-            let c = self.cell_at(setup, ray.k, dt);
-            let id = self.grid.id(c);
+        if ray.k >= setup.k_end {
+            return None;
+        }
+        let c = self.cell_at(setup, ray.k, dt);
+        let id = self.grid.id(c);
+        if self.distance[id.0 as usize] == 0 {
+            return Some((c, id));
+        }
+        self.leap(ray, setup, dt, stats, c, id)
+    }
+
+    /// [`Traversal::next_cell`] from sample `ray.k`, which lies in empty
+    /// cell `c` (`id`).
+    #[inline(never)]
+    fn leap(
+        &self,
+        ray: &mut RayState,
+        setup: &RaySetup,
+        dt: f32,
+        stats: &mut MarchStats,
+        mut c: UVec3,
+        mut id: CellId,
+    ) -> Option<(UVec3, CellId)> {
+        let lanes = (
+            lanes3(setup.origin),
+            lanes3(setup.dir),
+            lanes3(setup.inv_dir),
+        );
+        let at = |k: u32| position4(lanes.0, lanes.1, k, dt);
+        loop {
             let d = self.distance[id.0 as usize];
             if d == 0 {
                 return Some((c, id));
@@ -364,18 +516,20 @@ impl Traversal {
                 // Every cell within d - 1 (Chebyshev) of this one is empty:
                 // leap to where the ray leaves that box. Samples up to the
                 // exit are inside the box, so skipping them is exact.
-                let r = UVec3::splat(u32::from(d - 1));
-                let lo = c.saturating_sub(r);
-                let hi = (c + r).min(max);
-                let mut end = self.box_exit_guess(setup, ray.k, dt, lo, hi);
-                while end > ray.k + 1 && !self.in_box(setup, end - 1, dt, lo, hi) {
+                let bounds = self.box_bounds(c, f32::from(d - 1));
+                let mut end = Self::exit_guess(setup, lanes, ray.k, dt, &bounds);
+                while end > ray.k + 1 && !bounds.contains(at(end - 1)) {
                     end -= 1;
                 }
                 ray.k = end;
             }
             stats.samples_skipped += u64::from(ray.k - from);
+            if ray.k >= setup.k_end {
+                return None;
+            }
+            c = self.cell_of_position(at(ray.k));
+            id = self.grid.id(c);
         }
-        None
     }
 }
 
@@ -429,12 +583,22 @@ pub fn march(
     params: &KernelParams<'_>,
     stats: &mut MarchStats,
 ) -> bool {
-    let end = traversal.segment_end(setup, ray.k, c, params.dt);
     stats.segments += 1;
     let start = ray.k;
-    let terminated_at = match params.shade {
-        None => composite::<false>(ray, setup, cell, params, None, end, stats),
-        Some(ref shade) => composite::<true>(ray, setup, cell, params, Some(shade), end, stats),
+    let bounds = traversal.cell_bounds(c);
+    let (end, terminated_at) = match (&params.shade, params.interp) {
+        (None, Interp::Trilinear) => {
+            composite::<false, true>(ray, setup, cell, &bounds, params, None, stats)
+        }
+        (None, Interp::Nearest) => {
+            composite::<false, false>(ray, setup, cell, &bounds, params, None, stats)
+        }
+        (Some(shade), Interp::Trilinear) => {
+            composite::<true, true>(ray, setup, cell, &bounds, params, Some(shade), stats)
+        }
+        (Some(shade), Interp::Nearest) => {
+            composite::<true, false>(ray, setup, cell, &bounds, params, Some(shade), stats)
+        }
     };
     stats.samples += u64::from(terminated_at.unwrap_or(end) - start);
     !(ray.terminated || ray.k >= setup.k_end)
@@ -460,57 +624,188 @@ pub fn cast<E>(
     Ok(())
 }
 
-/// Composites samples `[ray.k, end)` of one cell, shading them when `SHADE`
-/// (then `shade` must be `Some`); returns the index one past the
-/// terminating sample if the ray terminated.
+/// `floor` of each lane as a float, with the arithmetic of [`floor_i32`]
+/// (exact for |x| < 2^24).
 #[inline(always)]
-fn composite<const SHADE: bool>(
+fn floor4(x: f32x4) -> f32x4 {
+    let t = f32x4::from_i32x4(x.fast_trunc_int());
+    t - (t.simd_gt(x) & f32x4::splat(1.0))
+}
+
+/// Truncation of each lane toward zero, as a float: the floor of lanes that
+/// are not negative.
+#[inline(always)]
+fn trunc4(x: f32x4) -> f32x4 {
+    f32x4::from_i32x4(x.fast_trunc_int())
+}
+
+/// Largest block side whose voxel indices are exact in f32 (`side^3 <= 2^24`).
+const FLOAT_INDEX_MAX_SIDE: u32 = 256;
+
+/// Whether voxel indices of a block of this side are computed in f32 (else
+/// lane by lane in integers, the same indices).
+#[cfg(not(test))]
+#[inline(always)]
+fn float_index(side: u32) -> bool {
+    side <= FLOAT_INDEX_MAX_SIDE
+}
+
+/// As the non-test version, unless a test forces the integer path.
+#[cfg(test)]
+fn float_index(side: u32) -> bool {
+    side <= FLOAT_INDEX_MAX_SIDE && !tests::INTEGER_INDEX.with(std::cell::Cell::get)
+}
+
+/// Composites the samples of one cell from `ray.k` on, four sample
+/// positions at a time, shading them when `SHADE` (then `shade` must be
+/// `Some`) and interpolating trilinearly when `TRILINEAR` (else nearest).
+/// Returns one past the cell's last sample and, if the ray terminated, one
+/// past the terminating sample.
+///
+/// The cell's samples are the run of `k` whose position lies in `bounds`
+/// (the predicate of [`Traversal::cell_at`]); sample `ray.k` is always
+/// taken, as the caller found it in the cell.
+#[inline(always)]
+fn composite<const SHADE: bool, const TRILINEAR: bool>(
     ray: &mut RayState,
     setup: &RaySetup,
     cell: &PreparedCell,
+    bounds: &CellBounds,
     params: &KernelParams<'_>,
     shade: Option<&FrameShading>,
-    end: u32,
     stats: &mut MarchStats,
-) -> Option<u32> {
+) -> (u32, Option<u32>) {
+    let lanes = f32x4::new([0.0, 1.0, 2.0, 3.0]);
+    let dt = f32x4::splat(params.dt);
+    let o = setup.origin.to_array().map(f32x4::splat);
+    let d = setup.dir.to_array().map(f32x4::splat);
+    let lo = bounds.lo.to_array().map(f32x4::splat);
+    let hi = bounds.hi.to_array().map(f32x4::splat);
+    let k_end = f32x4::splat(setup.k_end as f32);
+    let half = f32x4::splat(0.5);
+    let origin = cell.origin.as_vec3().to_array().map(f32x4::splat);
+    let l_min = f32x4::splat(1.0);
+    let l_max = f32x4::splat(cell.side as f32 - 3.0);
+    let side = f32x4::splat(cell.side as f32);
+    let float_index = float_index(cell.side);
+    // Off the grid's lower faces every position in the cell is at least 1,
+    // so `q = p - 0.5` is positive and truncation is its floor. (Lanes past
+    // the cell may truncate differently; they are masked off, and their
+    // clamped corners are only read as occupancy bytes.)
+    let interior = (bounds.lo.simd_gt(f32x4::NEG_INFINITY).to_bitmask() & 0b111) == 0b111;
+    let s = cell.side as usize;
+
     let (mut rgb, mut alpha) = (ray.rgb, ray.alpha);
     let mut k = ray.k;
+    let mut force_first = 1u32;
     let mut result = None;
     let (mut read, mut composited) = (0u64, 0u64);
-    while k < end {
-        let pos = setup.position(k, params.dt);
-        k += 1;
-        let (l, f) = cell.corner(pos);
-        if !cell.occupied(l) {
-            continue;
-        }
-        read += 1;
-        let value = match params.interp {
-            Interp::Trilinear => cell.trilinear_value(l, f),
-            Interp::Nearest => cell.value(pos, Interp::Nearest),
+    // Sample indices k..k+4 as floats (exact below 2^24). They advance by a
+    // constant 4 while groups are full, so a group's positions do not wait
+    // for the previous group's membership test.
+    let mut kf = f32x4::splat(k as f32) + lanes;
+    'groups: loop {
+        // Positions with the arithmetic of `RaySetup::position`.
+        let t = kf * dt;
+        let p = [o[0] + d[0] * t, o[1] + d[1] * t, o[2] + d[2] * t];
+        let inside = p[0].simd_ge(lo[0])
+            & p[0].simd_lt(hi[0])
+            & p[1].simd_ge(lo[1])
+            & p[1].simd_lt(hi[1])
+            & p[2].simd_ge(lo[2])
+            & p[2].simd_lt(hi[2])
+            & kf.simd_lt(k_end);
+        // Membership is a contiguous run: the cell's samples in this group
+        // are the lanes before the first one outside.
+        let n_in = (!(inside.to_bitmask() | force_first)).trailing_zeros();
+        force_first = 0;
+        // Lower trilinear corners, block-local and clamped as in
+        // `PreparedCell::corner`.
+        let q = [p[0] - half, p[1] - half, p[2] - half];
+        let fl = if interior {
+            [trunc4(q[0]), trunc4(q[1]), trunc4(q[2])]
+        } else {
+            [floor4(q[0]), floor4(q[1]), floor4(q[2])]
         };
-        let e = params.lut.lookup(value);
-        if e[3] <= 0.0 {
-            continue;
-        }
-        composited += 1;
-        let base = Vec3::new(e[0], e[1], e[2]);
-        let c = match shade {
-            Some(shade) if SHADE => {
-                let g = match params.interp {
-                    Interp::Trilinear => cell.trilinear_gradient(l, f),
-                    Interp::Nearest => cell.gradient(pos, Interp::Nearest),
+        let l = [
+            (fl[0] - origin[0]).fast_max(l_min).fast_min(l_max),
+            (fl[1] - origin[1]).fast_max(l_min).fast_min(l_max),
+            (fl[2] - origin[2]).fast_max(l_min).fast_min(l_max),
+        ];
+        let idx: [usize; 4] = if float_index {
+            ((l[2] * side + l[1]) * side + l[0])
+                .fast_trunc_int()
+                .to_array()
+                .map(|i| i as u32 as usize)
+        } else {
+            let [x, y, z] = l.map(|v| v.fast_trunc_int().to_array());
+            std::array::from_fn(|i| {
+                (z[i] as u32 as usize * s + y[i] as u32 as usize) * s + x[i] as u32 as usize
+            })
+        };
+        // Every lane's corner is clamped into the block, so all four bytes
+        // can be read; lanes past the cell are masked off.
+        let bytes = u32::from_le_bytes(idx.map(|i| cell.occupancy_at(i)));
+        let in_cell = ((1u64 << (8 * n_in)) - 1) as u32;
+        let mut occupied = bytes & in_cell & (u32::from(OCCUPIED) * 0x0101_0101);
+        if occupied != 0 {
+            let f = [
+                (q[0] - fl[0]).to_array(),
+                (q[1] - fl[1]).to_array(),
+                (q[2] - fl[2]).to_array(),
+            ];
+            let p = p.map(f32x4::to_array);
+            while occupied != 0 {
+                let bit = occupied.trailing_zeros();
+                let i = (bit / 8) as usize;
+                occupied &= occupied - 1;
+                let flat = bytes >> (bit & !7) & u32::from(FLAT) != 0;
+                read += 1;
+                let f = Vec3::new(f[0][i], f[1][i], f[2][i]);
+                let pos = Vec3::new(p[0][i], p[1][i], p[2][i]);
+                let value = if TRILINEAR {
+                    cell.trilinear_value_at(idx[i], f)
+                } else {
+                    cell.value(pos, Interp::Nearest)
                 };
-                shade.shade(base, g)
+                let e = params.lut.lookup_vec4(value);
+                if e.w <= 0.0 {
+                    continue;
+                }
+                composited += 1;
+                let base = e.truncate();
+                let c = match shade {
+                    // A flat corner's gradient is ±0 on every axis, which
+                    // shades as the zero vector.
+                    Some(shade) if SHADE && flat => shade.shade(base, Vec3::ZERO),
+                    Some(shade) if SHADE => {
+                        let g = if TRILINEAR {
+                            cell.trilinear_gradient_at(idx[i], f)
+                        } else {
+                            cell.gradient(pos, Interp::Nearest)
+                        };
+                        shade.shade(base, g)
+                    }
+                    _ => base,
+                };
+                let w = (1.0 - alpha) * e.w;
+                rgb += c * w;
+                alpha += w;
+                if alpha >= params.threshold {
+                    ray.terminated = true;
+                    k += i as u32 + 1;
+                    result = Some(k);
+                    break 'groups;
+                }
             }
-            _ => base,
-        };
-        let w = (1.0 - alpha) * e[3];
-        rgb += c * w;
-        alpha += w;
-        if alpha >= params.threshold {
-            ray.terminated = true;
-            result = Some(k);
+        }
+        if n_in < 4 {
+            k += n_in;
+            break;
+        }
+        k += 4;
+        kf += f32x4::splat(4.0);
+        if k >= setup.k_end {
             break;
         }
     }
@@ -519,5 +814,149 @@ fn composite<const SHADE: bool>(
     ray.k = k;
     stats.samples_read += read;
     stats.samples_composited += composited;
-    result
+    (k, result)
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use super::*;
+    use crate::camera::{Axis, Projection, ViewPath};
+    use crate::cell::cut_cell;
+    use crate::render::sample::sample_volume;
+    use crate::scene::{make_scene, scene_volume};
+    use crate::tf::{TransferFunction, preset};
+    use crate::volume::{ValueRange, Volume};
+
+    thread_local! {
+        /// Forces the kernel's integer voxel indices (blocks of any side).
+        pub(super) static INTEGER_INDEX: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+    }
+
+    /// Every sample of every ray from the whole volume, as the definition.
+    fn whole_volume_ray(volume: &Volume, setup: &RaySetup, params: &KernelParams<'_>) -> RayState {
+        let mut ray = RayState::start(setup);
+        for k in setup.k_first..setup.k_end {
+            let r = sample_volume(
+                volume,
+                setup.position(k, params.dt),
+                params.interp,
+                params.shade.is_some(),
+            );
+            let e = params.lut.lookup(r.x);
+            if e[3] <= 0.0 {
+                continue;
+            }
+            let base = Vec3::new(e[0], e[1], e[2]);
+            let c = match &params.shade {
+                None => base,
+                Some(s) => s.shade(base, Vec3::new(r.y, r.z, r.w)),
+            };
+            let w = (1.0 - ray.alpha) * e[3];
+            ray.rgb += c * w;
+            ray.alpha += w;
+            if ray.alpha >= params.threshold {
+                ray.terminated = true;
+                break;
+            }
+        }
+        ray
+    }
+
+    /// `cast` equals whole-volume sampling bit for bit, with float and
+    /// integer voxel indices, for steps from a tenth of a voxel to several
+    /// voxels, and each `march` ends exactly where `segment_end` says.
+    #[test]
+    fn cast_matches_whole_volume_and_segment_end() {
+        let scene = make_scene("capsid", 24).unwrap();
+        let volume = Arc::new(scene_volume(scene.as_ref()));
+        let tf = preset("capsid", ValueRange::new(0.0, 255.0)).unwrap();
+        let tf = TransferFunction {
+            opacity: tf
+                .opacity
+                .iter()
+                .map(|p| [p[0], (p[1] * 20.0).min(1.0)])
+                .collect(),
+            ..tf
+        };
+        let dims = volume.dims();
+        let mut checked = 0u64;
+        for (cell_size, step, projection, interp, shaded) in [
+            (5, 0.37, Projection::Perspective, Interp::Trilinear, true),
+            (8, 1.0, Projection::Orthographic, Interp::Trilinear, true),
+            (7, 2.6, Projection::Perspective, Interp::Nearest, true),
+            (16, 0.11, Projection::Orthographic, Interp::Trilinear, false),
+            (3, 1.3, Projection::Orthographic, Interp::Nearest, false),
+        ] {
+            let grid = CellGrid::new(dims, cell_size).unwrap();
+            let lut = Lut::new(&tf, step);
+            let cells: Vec<Arc<PreparedCell>> = grid
+                .ids()
+                .map(|id| Arc::new(PreparedCell::new(&cut_cell(&volume, &grid, id), Some(&lut))))
+                .collect();
+            let empty = cells.iter().map(|c| lut.is_transparent(c.range)).collect();
+            let traversal = Traversal::new(grid, empty);
+            let path = ViewPath::Orbit {
+                axis: Axis::Y,
+                start_deg: 11.0,
+                step_deg: 67.0,
+                frames: 3,
+                distance: 1.7,
+                elevation_deg: 31.0,
+            };
+            for camera in path.cameras(dims, Vec3::ONE, projection, 1.3) {
+                let geometry = FrameGeometry::new(&camera, 19, 17, dims, Vec3::ONE, step).unwrap();
+                let params = KernelParams {
+                    lut: &lut,
+                    dt: geometry.dt,
+                    interp,
+                    threshold: 0.9,
+                    shade: shaded
+                        .then(|| FrameShading::new(&Shading::default(), &geometry, Vec3::ONE)),
+                };
+                for y in 0..geometry.height {
+                    for x in 0..geometry.width {
+                        let Some(setup) = geometry.ray(x, y) else {
+                            continue;
+                        };
+                        let want = whole_volume_ray(&volume, &setup, &params);
+                        for integer in [false, true] {
+                            INTEGER_INDEX.with(|f| f.set(integer));
+                            let mut ray = RayState::start(&setup);
+                            let mut stats = MarchStats::default();
+                            while let Some((c, id)) =
+                                traversal.next_cell(&mut ray, &setup, geometry.dt, &mut stats)
+                            {
+                                let end = traversal.segment_end(&setup, ray.k, c, geometry.dt);
+                                let cell = &cells[id.0 as usize];
+                                let more = march(
+                                    &mut ray, &setup, c, cell, &traversal, &params, &mut stats,
+                                );
+                                if ray.terminated {
+                                    assert!(ray.k <= end);
+                                } else {
+                                    assert_eq!(ray.k, end, "segment end in {c}");
+                                }
+                                if !more {
+                                    break;
+                                }
+                            }
+                            INTEGER_INDEX.with(|f| f.set(false));
+                            let bits = |r: &RayState| {
+                                [r.rgb.x, r.rgb.y, r.rgb.z, r.alpha].map(f32::to_bits)
+                            };
+                            assert_eq!(
+                                bits(&ray),
+                                bits(&want),
+                                "cell {cell_size} step {step} {projection:?} {interp:?} ({x}, {y})"
+                            );
+                            checked += u64::from(want.alpha > 0.0);
+                        }
+                    }
+                }
+            }
+        }
+        assert!(checked > 500, "too few visible rays: {checked}");
+    }
 }

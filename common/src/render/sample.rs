@@ -9,7 +9,11 @@
 //! - a record is `(value, gx, gy, gz)`: the voxel value and its central
 //!   difference `(v[+1] - v[-1]) / 2` on each axis under clamp-to-edge;
 //!   channels are interpolated independently, so computing the value alone
-//!   or the gradient alone gives the same bits as the whole record.
+//!   or the gradient alone gives the same bits as the whole record;
+//! - a prepared cell marks a trilinear corner transparent only when its 2³
+//!   footprint maps to zero opacity, and flat only when every value within
+//!   one voxel of that footprint is equal (its gradients are then ±0), so
+//!   using either mark never changes a pixel.
 
 use std::ops::{Add, Mul, Sub};
 
@@ -86,12 +90,10 @@ pub fn record(v: f32, xm: f32, xp: f32, ym: f32, yp: f32, zm: f32, zp: f32) -> V
     Vec4::new(v, (xp - xm) * 0.5, (yp - ym) * 0.5, (zp - zm) * 0.5)
 }
 
-/// Edge of an occupancy sub-block, in voxels.
-pub const SUB_BLOCK: u32 = 2;
-
 /// A cell ready for sampling: f32 values over its whole stored block (apron
-/// included) and, when a lookup table was given, a bit per 4³ sub-block of
-/// its core that is set unless every sample there is transparent.
+/// included) and, when a lookup table was given, a byte per trilinear corner
+/// that is set unless every sample with that lower corner is transparent (its
+/// 2³ footprint maps to zero opacity).
 ///
 /// Gradients are central differences computed on the fly, only for samples
 /// that are not transparent, from the same values with the same arithmetic
@@ -111,56 +113,23 @@ pub struct PreparedCell {
     /// Footprint value range.
     pub range: ValueRange,
     values: Vec<f32>,
-    sub_per_axis: u32,
-    occupancy: Vec<u64>,
+    /// One byte per block voxel: 1 unless every sample whose (clamped)
+    /// lower trilinear corner is that voxel is transparent. Only corners in
+    /// `1..=side-3` are ever looked up (see [`corner_occupancy`]).
+    occupancy: Vec<u8>,
 }
 
 impl PreparedCell {
-    /// Prepares a cell. With a lookup table, sub-blocks whose footprint maps
-    /// to zero opacity are marked so their samples are skipped unread.
+    /// Prepares a cell. With a lookup table, corners whose footprint maps to
+    /// zero opacity are marked so their samples are skipped unread.
     pub fn new(cell: &CellData, lut: Option<&Lut>) -> PreparedCell {
         let side = cell.side();
         let n = (side * side * side) as usize;
         let values: Vec<f32> = (0..n).map(|i| cell.voxels.get_f32(i)).collect();
-        let s = cell.cell_size;
-        let sub_per_axis = s.div_ceil(SUB_BLOCK);
-        let n_sub = (sub_per_axis * sub_per_axis * sub_per_axis) as usize;
-        let mut occupancy = vec![u64::MAX; n_sub.div_ceil(64)];
-        if let Some(lut) = lut {
-            let at = |x: u32, y: u32, z: u32| values[((z * side + y) * side + x) as usize];
-            for bz in 0..sub_per_axis {
-                for by in 0..sub_per_axis {
-                    for bx in 0..sub_per_axis {
-                        // Samples whose lower trilinear corner is `base + 4b - 1`
-                        // .. `base + 4b + 2` belong to sub-block b (the last one
-                        // takes every corner above), so they read voxels
-                        // `4b - 1 ..= 4b + 3` (the last: up to `S`).
-                        let b3 = UVec3::new(bx, by, bz);
-                        let lo = b3 * SUB_BLOCK + UVec3::splat(APRON - 1);
-                        let last = b3.cmpeq(UVec3::splat(sub_per_axis - 1));
-                        let hi = UVec3::select(
-                            last,
-                            UVec3::splat(APRON + s),
-                            lo + UVec3::splat(SUB_BLOCK),
-                        );
-                        let (mut min, mut max) = (f32::INFINITY, f32::NEG_INFINITY);
-                        for z in lo.z..=hi.z {
-                            for y in lo.y..=hi.y {
-                                for x in lo.x..=hi.x {
-                                    let v = at(x, y, z);
-                                    min = min.min(v);
-                                    max = max.max(v);
-                                }
-                            }
-                        }
-                        if lut.is_transparent(ValueRange::new(min, max)) {
-                            let b = ((bz * sub_per_axis + by) * sub_per_axis + bx) as usize;
-                            occupancy[b / 64] &= !(1u64 << (b % 64));
-                        }
-                    }
-                }
-            }
-        }
+        let occupancy = match lut {
+            None => vec![OCCUPIED; n],
+            Some(lut) => corner_occupancy(&values, side as usize, lut),
+        };
         let origin = cell.origin();
         PreparedCell {
             id: cell.id,
@@ -170,14 +139,13 @@ impl PreparedCell {
             side,
             range: cell.range,
             values,
-            sub_per_axis,
             occupancy,
         }
     }
 
     /// Bytes held.
     pub fn size_bytes(&self) -> usize {
-        std::mem::size_of::<PreparedCell>() + self.values.len() * 4 + self.occupancy.len() * 8
+        std::mem::size_of::<PreparedCell>() + self.values.len() * 4 + self.occupancy.len()
     }
 
     /// The block-local lower trilinear corner and the fractions at `pos`,
@@ -190,14 +158,23 @@ impl PreparedCell {
     }
 
     /// False when a sample with block-local lower corner `l` is certainly
-    /// transparent (its sub-block's footprint maps to zero opacity).
+    /// transparent (its 2³ footprint maps to zero opacity).
     #[inline(always)]
     pub fn occupied(&self, l: IVec3) -> bool {
-        let max = self.sub_per_axis - 1;
-        let b =
-            ((l - IVec3::splat(APRON as i32 - 1)).as_uvec3() / SUB_BLOCK).min(UVec3::splat(max));
-        let bit = ((b.z * self.sub_per_axis + b.y) * self.sub_per_axis + b.x) as usize;
-        self.occupancy[bit / 64] >> (bit % 64) & 1 == 1
+        self.occupied_at(self.index(l))
+    }
+
+    /// [`PreparedCell::occupied`] for the corner with block index `i`.
+    #[inline(always)]
+    pub(crate) fn occupied_at(&self, i: usize) -> bool {
+        self.occupancy_at(i) & OCCUPIED != 0
+    }
+
+    /// The occupancy byte ([`OCCUPIED`], [`FLAT`]) of the corner with block
+    /// index `i`.
+    #[inline(always)]
+    pub(crate) fn occupancy_at(&self, i: usize) -> u8 {
+        self.occupancy[i]
     }
 
     /// False when the sample at `pos` is certainly transparent.
@@ -213,7 +190,7 @@ impl PreparedCell {
     }
 
     #[inline(always)]
-    fn index(&self, l: IVec3) -> usize {
+    pub(crate) fn index(&self, l: IVec3) -> usize {
         let s = self.side as usize;
         (l.z as usize * s + l.y as usize) * s + l.x as usize
     }
@@ -221,8 +198,13 @@ impl PreparedCell {
     /// Trilinear value from corner `l` with fractions `f`.
     #[inline(always)]
     pub fn trilinear_value(&self, l: IVec3, f: Vec3) -> f32 {
+        self.trilinear_value_at(self.index(l), f)
+    }
+
+    /// [`PreparedCell::trilinear_value`] for the corner with block index `base`.
+    #[inline(always)]
+    pub(crate) fn trilinear_value_at(&self, base: usize, f: Vec3) -> f32 {
         let s = self.side as usize;
-        let base = self.index(l);
         let c = &self.values[base..base + s * s + s + 2];
         trilinear(|dx, dy, dz| c[dz * s * s + dy * s + dx], f)
     }
@@ -231,9 +213,15 @@ impl PreparedCell {
     /// corner `l` with fractions `f`.
     #[inline(always)]
     pub fn trilinear_gradient(&self, l: IVec3, f: Vec3) -> Vec3 {
+        self.trilinear_gradient_at(self.index(l), f)
+    }
+
+    /// [`PreparedCell::trilinear_gradient`] for the corner with block index
+    /// `base`.
+    #[inline(always)]
+    pub(crate) fn trilinear_gradient_at(&self, base: usize, f: Vec3) -> Vec3 {
         let s = self.side as usize;
         let (sy, sz) = (s, s * s);
-        let base = self.index(l);
         // Every voxel the eight corners' differences need lies within one
         // voxel of the 2x2x2 corner block.
         let v = &self.values[base - sz - sy - 1..base + 2 * sz + 2 * sy + 3];
@@ -293,6 +281,74 @@ impl PreparedCell {
     pub fn voxel(&self, v: IVec3) -> f32 {
         let l = (v - self.origin).clamp(IVec3::ZERO, IVec3::splat(self.side as i32 - 1));
         self.values[self.index(l)]
+    }
+}
+
+/// Bit of an occupancy byte: some sample with this lower corner may be
+/// visible.
+pub(crate) const OCCUPIED: u8 = 1;
+
+/// Bit of an occupancy byte: every voxel within one of the corner's 2³
+/// block (`l-1..=l+2` on each axis) has the same value, so every central
+/// difference a sample with this corner uses is ±0 and its gradient has
+/// length 0, for trilinear and nearest sampling alike.
+pub(crate) const FLAT: u8 = 2;
+
+/// Per block voxel `l`, [`OCCUPIED`] unless the footprint of a sample with
+/// lower corner `l` (voxels `l..=l+1` on each axis: all a trilinear sample
+/// reads, and the voxel a nearest sample reads) maps to zero opacity, and
+/// [`FLAT`] as defined there. Minima and maxima are taken separably, one
+/// axis at a time; entries of corners outside `1..=side-3` stay 0 and are
+/// never looked up (corners are clamped into that range).
+fn corner_occupancy(values: &[f32], s: usize, lut: &Lut) -> Vec<u8> {
+    let n = values.len();
+    // Table entries are monotone in the value, so the footprint's extreme
+    // entries are the entries of its extreme values: extremes over
+    // `i..=i+1` per axis.
+    let entries: Vec<i16> = values.iter().map(|&v| lut.entry(v) as i16).collect();
+    let (mut lo, mut hi) = (entries.clone(), entries);
+    let (mut tmp_lo, mut tmp_hi) = (vec![0i16; n], vec![0i16; n]);
+    for stride in [1, s, s * s] {
+        pairwise(&mut tmp_lo, &lo, stride, i16::min);
+        pairwise(&mut tmp_hi, &hi, stride, i16::max);
+        std::mem::swap(&mut lo, &mut tmp_lo);
+        std::mem::swap(&mut hi, &mut tmp_hi);
+    }
+    // Extremes of the values' bit patterns over `i-1..=i+2` per axis (pairs,
+    // then pairs of pairs): equal exactly when every value there is.
+    let bits: Vec<i32> = values.iter().map(|v| v.to_bits() as i32).collect();
+    let (mut vlo, mut vhi) = (bits.clone(), bits);
+    let (mut pair_lo, mut pair_hi) = (vec![0i32; n], vec![0i32; n]);
+    for stride in [1, s, s * s] {
+        pairwise(&mut pair_lo, &vlo, stride, i32::min);
+        pairwise(&mut pair_hi, &vhi, stride, i32::max);
+        pairwise(&mut vlo[stride..], &pair_lo, 2 * stride, i32::min);
+        pairwise(&mut vhi[stride..], &pair_hi, 2 * stride, i32::max);
+    }
+    let mut occupancy = vec![0u8; n];
+    for z in 1..s - 2 {
+        for y in 1..s - 2 {
+            let row = (z * s + y) * s;
+            let range = row + 1..row + s - 2;
+            let cells = occupancy[range.clone()].iter_mut();
+            let extremes = lo[range.clone()].iter().zip(&hi[range.clone()]);
+            let flat = vlo[range.clone()].iter().zip(&vhi[range]);
+            for (o, ((&lo, &hi), (vlo, vhi))) in cells.zip(extremes.zip(flat)) {
+                if !lut.entries_transparent(lo as u16, hi as u16) {
+                    *o = OCCUPIED | if vlo == vhi { FLAT } else { 0 };
+                }
+            }
+        }
+    }
+    occupancy
+}
+
+/// `out[i] = f(a[i], a[i + offset])` wherever both exist (the rest of `out`
+/// keeps its values).
+#[inline]
+fn pairwise<T: Copy>(out: &mut [T], a: &[T], offset: usize, f: impl Fn(T, T) -> T) {
+    for (o, (&x, &y)) in out.iter_mut().zip(a.iter().zip(&a[offset..])) {
+        *o = f(x, y);
     }
 }
 
