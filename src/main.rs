@@ -1,6 +1,7 @@
 //! `paravol`: one binary for every role. This file parses arguments and
 //! dispatches; each command lives in `cmd/`.
 
+mod chart;
 mod cmd;
 mod output;
 

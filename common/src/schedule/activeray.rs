@@ -120,6 +120,9 @@ impl ActiveRayPhase {
             });
         }
         if self.left == 0 {
+            let total = ctx.cells.stats.requested_remote;
+            let before: u64 = ctx.stats.fetched_per_frame.iter().sum();
+            ctx.stats.fetched_per_frame.push(total - before);
             self.frame = None;
             self.frame_i += 1;
             return self.poll(ctx, out);

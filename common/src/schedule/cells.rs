@@ -166,6 +166,11 @@ impl CellManager {
         self.cache.contains_key(&cell)
     }
 
+    /// Whether the cell is held with a tracked copy.
+    pub fn is_tracked(&self, cell: CellId) -> bool {
+        self.cache.get(&cell).is_some_and(|e| e.tracked)
+    }
+
     /// Whether a request for the cell is outstanding.
     pub fn is_requested(&self, cell: CellId) -> bool {
         self.requested.contains_key(&cell)
@@ -397,10 +402,12 @@ impl CellManager {
         }
         match mine {
             Some(tracked) => self.receive(cell, tracked, out),
-            None if !self.cache.contains_key(&id) => {
-                // Keep a serving copy; it is the first thing evicted.
+            None if !self.cache.contains_key(&id)
+                && self.bytes + self.cell_bytes <= self.budget =>
+            {
+                // Keep a serving copy while there is room; it is the first
+                // thing evicted.
                 self.insert(cell, false);
-                self.make_room(out);
             }
             None => {}
         }
@@ -563,8 +570,9 @@ impl CellManager {
     /// Brings the cache back under its budget.
     pub fn make_room(&mut self, out: &mut Vec<Action>) {
         // Untracked, unpinned copies go first, least recently used first.
-        // The newest cell always stays, so a budget below one cell still
-        // lets the cell just fetched be used.
+        // The newest cell always stays: it has just arrived for rays that
+        // have not run yet (their algorithm pins it when it hears of it), so
+        // even a budget below one cell makes progress.
         let newest = self.lru.values().next_back().copied();
         if self.bytes > self.budget {
             let victims: Vec<CellId> = self

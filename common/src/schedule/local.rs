@@ -210,10 +210,14 @@ mod tests {
         })
         .unwrap();
         let loads = counting.loads.lock().unwrap().clone();
-        // Thrashless: exactly one read per cell of each phase's FTBL.
+        // Thrashless: exactly one read per cell of each phase's FTBL that was
+        // not still cached from the previous phase.
         let ftbl: u64 = stats.ftbl_per_phase.iter().sum();
         assert_eq!(stats.cells.loaded, ftbl);
-        assert_eq!(loads.values().map(|n| u64::from(*n)).sum::<u64>(), ftbl);
+        assert_eq!(
+            loads.values().map(|n| u64::from(*n)).sum::<u64>(),
+            stats.cells.loaded
+        );
         let reference = FrameRenderer::new(counting.clone(), &tf, settings, 16, 1 << 30).unwrap();
         for (f, cam) in cams.iter().enumerate() {
             assert!(

@@ -270,11 +270,14 @@ pub struct NodeStats {
     pub fetched_per_phase: Vec<u64>,
     /// Distinct non-home cells each phase needed (RayFront's FTBL).
     pub needed_per_phase: Vec<u64>,
-    /// Distinct cells (home or not) each phase needed (RayFront's FTBL).
+    /// Distinct cells (home or not) of each phase's FTBL not held when the
+    /// phase started: what it must fetch or load (RayFront).
     pub ftbl_per_phase: Vec<u64>,
     /// Cells fetched on demand inside a phase (CellFlow: must be 0 on a
     /// smooth path).
     pub demand_fetches: u64,
+    /// Cells fetched per frame (ActiveRay, which renders frame by frame).
+    pub fetched_per_frame: Vec<u64>,
     /// Algorithm of each phase.
     pub algorithms: Vec<SchedulerKind>,
 }

@@ -7,13 +7,14 @@
 //! front-to-back order. Cells are requested in FTBL order, at most `W + 1`
 //! ahead of the active one (the prefetch window the seed lacked, §7.1), and
 //! activated one at a time: every waiting ray of every frame advances
-//! through the active cell, which is then dropped.
+//! through the active cell, which then stays cached only while the budget
+//! has room for it (least recently used first out).
 //!
 //! Invariants:
 //! - thrashless: each FTBL cell is requested at most once per phase, so the
-//!   cells fetched equal the distinct non-home cells the rays can enter
-//!   (exactly, without early termination) at any cache of `W + 1` cells or
-//!   more;
+//!   cells fetched equal the distinct non-home cells the rays can enter that
+//!   are not already held (exactly, without early termination) at any cache
+//!   of `W + 1` cells or more;
 //! - the window never holds more than `W + 1` cells, so memory stays bounded
 //!   by the cache budget (the window shrinks to fit a budget below `W + 1`
 //!   cells);
@@ -109,12 +110,34 @@ impl RayFrontPhase {
             });
         }
         let ftbl: Vec<CellId> = cells.into_iter().map(|(_, id)| id).collect();
+        let per_cell = ctx.cells.cell_bytes().max(1);
+        let fits = (ctx.cells.budget() / per_cell).max(1) as usize;
+        let window = (plan.params.prefetch_window as usize).min(fits - 1);
+        // Cells still cached from earlier phases are kept, pinned until
+        // their turn, as far as the budget leaves room beside the window;
+        // the others are dropped now. So the phase fetches exactly the FTBL
+        // cells it does not keep, each once.
+        let mut pinned = BTreeSet::new();
+        let room = fits.saturating_sub(window + 1);
+        for &id in &ftbl {
+            if !ctx.cells.has(id) {
+                continue;
+            }
+            if pinned.len() < room || ctx.cells.is_tracked(id) {
+                ctx.cells.pin(id);
+                pinned.insert(id);
+            } else {
+                ctx.cells.drop_cell(id);
+            }
+        }
         let needed = ftbl
             .iter()
-            .filter(|id| ctx.cells.home(**id) != ctx.me)
+            .filter(|id| ctx.cells.home(**id) != ctx.me && !pinned.contains(*id))
             .count() as u64;
         ctx.stats.needed_per_phase.push(needed);
-        ctx.stats.ftbl_per_phase.push(ftbl.len() as u64);
+        ctx.stats
+            .ftbl_per_phase
+            .push(ftbl.iter().filter(|id| !pinned.contains(*id)).count() as u64);
         let shading = frames
             .iter()
             .map(|&f| {
@@ -124,9 +147,6 @@ impl RayFrontPhase {
                     .map(|s| FrameShading::new(s, &plan.frames[f as usize], plan.spacing))
             })
             .collect();
-        let per_cell = ctx.cells.cell_bytes().max(1);
-        let fits = (ctx.cells.budget() / per_cell).max(1) as usize;
-        let window = (plan.params.prefetch_window as usize).min(fits - 1);
         RayFrontPhase {
             order,
             front,
@@ -137,7 +157,7 @@ impl RayFrontPhase {
             ftbl,
             fetch_pos: 0,
             act_pos: 0,
-            pinned: BTreeSet::new(),
+            pinned,
             window,
             started: false,
             setup_work: Work {
@@ -164,7 +184,6 @@ impl RayFrontPhase {
         let Some(next) = self.front.peek() else {
             for id in std::mem::take(&mut self.pinned) {
                 ctx.cells.unpin(id);
-                ctx.cells.drop_cell(id);
             }
             return PhasePoll::Finished;
         };
@@ -225,11 +244,15 @@ impl RayFrontPhase {
         })
     }
 
+    /// Done with a cell for this phase: it stays cached, least recently
+    /// used, while the budget has room (a later phase may need it).
     fn release(&mut self, id: CellId, ctx: &mut Ctx<'_>) {
         if self.pinned.remove(&id) {
             ctx.cells.unpin(id);
         }
-        ctx.cells.drop_cell(id);
+        let mut out = Vec::new();
+        ctx.cells.make_room(&mut out);
+        debug_assert!(out.is_empty(), "untracked eviction sends nothing");
     }
 
     /// Requests cells up to the window, pinned so they stay until used.

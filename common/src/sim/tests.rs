@@ -236,7 +236,9 @@ fn rayfront_fetches_each_needed_cell_once_per_phase() {
                         n.node
                     );
                     assert!(
-                        n.stats.cells.peak_bytes <= cache_cells.max(u64::from(w) + 1) * per + per
+                        n.stats.cells.peak_bytes <= cache_cells.max(u64::from(w) + 1) * per + per,
+                        "W {w} cache {cache_cells} nodes {nodes}: peak {} cells",
+                        n.stats.cells.peak_bytes / per
                     );
                 }
             }
