@@ -13,6 +13,7 @@ pub mod camera;
 pub mod cell;
 pub mod format;
 pub mod image;
+pub mod job;
 pub mod render;
 pub mod scene;
 pub mod schedule;

@@ -1,7 +1,9 @@
 //! Command-line interface: argument types and dispatch.
 
 mod bench;
+mod cluster;
 mod convert;
+mod demo;
 mod info;
 mod input;
 mod render;
@@ -34,6 +36,22 @@ enum Command {
     /// The simulated cluster: one run, calibration, the seed's figures.
     #[command(subcommand)]
     Sim(sim::SimCommand),
+    /// A coordinator and four workers on loopback render the capsid rotation.
+    Demo(demo::DemoArgs),
+    /// Run a worker daemon.
+    Worker(cluster::WorkerArgs),
+    /// Run the coordinator daemon.
+    Coordinator(cluster::CoordinatorArgs),
+    /// Submit an animation job and follow it (progress, ETA), downloading the frames.
+    Submit(cluster::SubmitArgs),
+    /// Follow a job.
+    Watch(cluster::WatchArgs),
+    /// List jobs.
+    Jobs(cluster::ListArgs),
+    /// List live workers and their counters.
+    Workers(cluster::ListArgs),
+    /// Cancel a job.
+    Cancel(cluster::CancelArgs),
 }
 
 /// Runs a parsed command line.
@@ -44,5 +62,13 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Convert(args) => convert::run(args),
         Command::Bench(cmd) => bench::run(cmd),
         Command::Sim(cmd) => sim::run(cmd),
+        Command::Demo(args) => demo::run(args),
+        Command::Worker(args) => cluster::worker(args),
+        Command::Coordinator(args) => cluster::coordinator(args),
+        Command::Submit(args) => cluster::submit(args),
+        Command::Watch(args) => cluster::watch(args),
+        Command::Jobs(args) => cluster::jobs(args),
+        Command::Workers(args) => cluster::workers(args),
+        Command::Cancel(args) => cluster::cancel(args),
     }
 }

@@ -158,7 +158,14 @@ struct Scenario {
     cache_bytes: u64,
     network: String,
     slowdown: f64,
+    /// Cells live in memory at their homes and travel raw, as in the seed:
+    /// loading and receiving a cell cost a memory copy, not a store read and
+    /// a decompression.
+    copy_cells: bool,
 }
+
+/// Nanoseconds to copy one cell in memory on this machine.
+const CELL_COPY_NS: f64 = 2_000.0;
 
 impl Scenario {
     /// The seed's setting for a scene (Table 3.1): nearest, no shading,
@@ -183,6 +190,7 @@ impl Scenario {
             cache_bytes: 1 << 30,
             network: "t3d".into(),
             slowdown: 1.0,
+            copy_cells: true,
         }
     }
 
@@ -305,6 +313,16 @@ impl Scenario {
             network,
             cost: CostModel {
                 slowdown: self.slowdown,
+                ns_per_cell_load: if self.copy_cells {
+                    CELL_COPY_NS
+                } else {
+                    cost.ns_per_cell_load
+                },
+                ns_per_cell_receive: if self.copy_cells {
+                    CELL_COPY_NS
+                } else {
+                    cost.ns_per_cell_receive
+                },
                 ..cost.clone()
             },
             check_invariants: false,
@@ -312,18 +330,12 @@ impl Scenario {
         Ok(simulate(Arc::new(plan), src.as_ref(), &config)?)
     }
 
-    /// Bytes of the prepared non-empty cells (the volume as nodes hold it).
+    /// Bytes of the whole volume as nodes hold cells (every cell, empty
+    /// or not, as the seed's CS counts it: CS = total cache / volume).
     fn volume_bytes(&self) -> Result<u64> {
         let src = self.source()?;
-        let tf = self.tf();
-        let lut = paravol_common::tf::Lut::new(&tf, 1.0);
-        let non_empty = src
-            .grid()
-            .ids()
-            .filter(|id| !lut.is_transparent(src.cell_range(*id)))
-            .count() as u64;
         let side = u64::from(src.grid().block_side());
-        Ok(non_empty * (side * side * side * 4 + 256))
+        Ok(u64::from(src.grid().n_cells()) * (side * side * side * 4 + 256))
     }
 }
 
@@ -353,6 +365,7 @@ fn run_one(args: &RunArgs) -> Result<()> {
         cache_bytes: args.cache,
         network: args.network.clone(),
         slowdown: args.slowdown,
+        copy_cells: false,
     };
     let started = Instant::now();
     let r = sc.run(&cost)?;
@@ -452,8 +465,49 @@ fn nnls(rows: &[Vec<f64>], y: &[f64]) -> Vec<f64> {
     best.1
 }
 
+/// Nanoseconds per ray-cell step of traversal (next cell, segment end),
+/// measured by walking every ray of a capsid frame without sampling.
+fn measure_walk_ns() -> Result<f64> {
+    let src = SceneSource::new(make_scene("capsid", 128)?, 16)?;
+    let lut = paravol_common::tf::Lut::new(&Scenario::seed("capsid", 128, 16).tf(), 1.0);
+    let traversal = paravol_common::render::kernel::Traversal::new(
+        src.grid(),
+        src.grid()
+            .ids()
+            .map(|id| lut.is_transparent(src.cell_range(id)))
+            .collect(),
+    );
+    let cams = ViewPath::orbit(Axis::Y, 5.0, 7.0, 4).cameras(
+        src.grid().dims(),
+        src.spacing(),
+        Projection::Orthographic,
+        1.02,
+    );
+    let mut steps = 0u64;
+    let t = Instant::now();
+    for cam in &cams {
+        let g = paravol_common::camera::FrameGeometry::new(
+            cam,
+            128,
+            128,
+            src.grid().dims(),
+            src.spacing(),
+            1.0,
+        )?;
+        for y in 0..128 {
+            for x in 0..128 {
+                if let Some(r) = g.ray(x, y) {
+                    steps += paravol_common::schedule::walk_cells(&r, &traversal, g.dt, |_, _| {});
+                }
+            }
+        }
+    }
+    Ok(t.elapsed().as_nanos() as f64 / steps.max(1) as f64)
+}
+
 fn calibrate(args: &CalibrateArgs) -> Result<()> {
     let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
+    let walk_ns = pool.install(measure_walk_ns)?;
     // (scene, size, alpha, interp, shading)
     let configs = [
         ("capsid", 128, 0.01, Interp::Trilinear, true),
@@ -467,6 +521,7 @@ fn calibrate(args: &CalibrateArgs) -> Result<()> {
     ];
     let mut rows = Vec::new();
     let mut ys = Vec::new();
+    let mut totals = Vec::new();
     for (scene, size, alpha, interp, shading) in configs {
         let sc_scene = make_scene(scene, size)?;
         let tf = if alpha == 0.0 {
@@ -498,22 +553,30 @@ fn calibrate(args: &CalibrateArgs) -> Result<()> {
                 let (_, s) = r.render(cam, size, size)?;
                 let ns = t.elapsed().as_nanos() as f64;
                 let m = s.march;
+                // Traversal steps cost what a planning walk costs (measured
+                // directly); the rest of the time is fitted.
                 rows.push(vec![
                     m.samples as f64,
                     m.samples_read as f64,
                     m.samples_composited as f64,
-                    (m.segments + m.empty_segments) as f64,
                     s.rays as f64,
                 ]);
-                ys.push(ns);
+                let traversal_ns = (m.segments + m.empty_segments) as f64 * walk_ns;
+                ys.push((ns - traversal_ns).max(0.0));
+                totals.push((ns, traversal_ns));
             }
             Ok(())
         })?;
     }
     let coef = nnls(&rows, &ys);
-    // Cell load (make + prepare) and receive (decompress + prepare) costs.
+    // Cell load (read a store cell, decompress, prepare) and receive
+    // (decompress + prepare) costs, on capsid 128 in a temporary store.
     let src = SceneSource::new(make_scene("capsid", 128)?, 16)?;
     let lut = paravol_common::tf::Lut::new(&Scenario::seed("capsid", 128, 16).tf(), 1.0);
+    let store_path =
+        std::env::temp_dir().join(format!("paravol-calibrate-{}.pvs", std::process::id()));
+    paravol_common::store::write_store(&src, &store_path, &mut |_, _| {})?;
+    let store = paravol_common::store::StoreSource::open(&store_path)?;
     let ids: Vec<_> = src
         .grid()
         .ids()
@@ -522,11 +585,12 @@ fn calibrate(args: &CalibrateArgs) -> Result<()> {
     let t = Instant::now();
     let mut wires = Vec::new();
     for id in &ids {
-        let raw = src.load_cell(*id)?;
+        let raw = store.load_cell(*id)?;
         let _ = paravol_common::render::sample::PreparedCell::new(&raw, Some(&lut));
         wires.push((zstd::bulk::compress(&raw.voxels.to_le_bytes(), 1)?, raw));
     }
     let load_ns = t.elapsed().as_nanos() as f64 / ids.len().max(1) as f64;
+    let _ = std::fs::remove_file(&store_path);
     let t = Instant::now();
     for (wire, raw) in &wires {
         let bytes = zstd::bulk::decompress(wire, raw.size_bytes())?;
@@ -542,18 +606,18 @@ fn calibrate(args: &CalibrateArgs) -> Result<()> {
         ns_per_sample: coef[0],
         ns_per_read: coef[1],
         ns_per_composited: coef[2],
-        ns_per_segment: coef[3],
-        ns_per_ray: coef[4],
-        ns_per_walk: coef[3] * 0.6,
+        ns_per_segment: walk_ns,
+        ns_per_ray: coef[3],
+        ns_per_walk: walk_ns,
         ns_per_cell_load: load_ns,
         ns_per_cell_receive: receive_ns,
         slowdown: 1.0,
     };
     // How well the model explains the measurements.
     let mut worst = 0.0f64;
-    for (row, y) in rows.iter().zip(&ys) {
-        let p: f64 = row.iter().zip(&coef).map(|(a, b)| a * b).sum();
-        worst = worst.max(((p - y) / y).abs());
+    for (row, (total, traversal)) in rows.iter().zip(&totals) {
+        let p: f64 = row.iter().zip(&coef).map(|(a, b)| a * b).sum::<f64>() + traversal;
+        worst = worst.max(((p - total) / total).abs());
     }
     let text = serde_json::to_string_pretty(&model)?;
     output::line(&text);

@@ -277,6 +277,24 @@ impl PreparedCell {
         Vec4::new(self.value(pos, interp), g.x, g.y, g.z)
     }
 
+    /// The raw cell back in its native voxel type (exact: the values came
+    /// from that type), for sending it to another node.
+    pub fn to_cell_data(&self, ty: crate::volume::VoxelType) -> CellData {
+        use crate::volume::{VoxelData, VoxelType};
+        let voxels = match ty {
+            VoxelType::U8 => VoxelData::U8(self.values.iter().map(|&v| v as u8).collect()),
+            VoxelType::U16 => VoxelData::U16(self.values.iter().map(|&v| v as u16).collect()),
+            VoxelType::F32 => VoxelData::F32(self.values.clone()),
+        };
+        CellData {
+            id: self.id,
+            coords: self.coords,
+            cell_size: self.side - 2 * APRON,
+            voxels,
+            range: self.range,
+        }
+    }
+
     /// Value of the voxel at global coordinates `v` (clamped into the block).
     pub fn voxel(&self, v: IVec3) -> f32 {
         let l = (v - self.origin).clamp(IVec3::ZERO, IVec3::splat(self.side as i32 - 1));

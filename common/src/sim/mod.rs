@@ -63,18 +63,18 @@ pub struct CostModel {
 }
 
 impl Default for CostModel {
-    /// Calibrated on the development machine (2-core Xeon, see
-    /// docs/simulation.md; `paravol sim calibrate` measures it again).
+    /// Measured on the development machine (2-core Xeon, one thread) by
+    /// `paravol sim calibrate`; see docs/simulation.md.
     fn default() -> CostModel {
         CostModel {
-            ns_per_sample: 9.0,
-            ns_per_read: 14.0,
-            ns_per_composited: 30.0,
-            ns_per_segment: 60.0,
-            ns_per_ray: 60.0,
-            ns_per_walk: 35.0,
-            ns_per_cell_load: 60_000.0,
-            ns_per_cell_receive: 25_000.0,
+            ns_per_sample: 8.04,
+            ns_per_read: 20.25,
+            ns_per_composited: 3.28,
+            ns_per_segment: 1.18,
+            ns_per_ray: 258.3,
+            ns_per_walk: 101.9,
+            ns_per_cell_load: 98_085.0,
+            ns_per_cell_receive: 69_583.0,
             slowdown: 1.0,
         }
     }

@@ -1,0 +1,96 @@
+//! The coordinator daemon: the job store (SQLite), the worker registry
+//! with leases, block-cyclic assignment through job epochs, frame assembly
+//! (PNG frames and the animated GIF), and the gRPC API for workers and the
+//! CLI.
+//!
+//! Invariants:
+//! - `manager` holds the domain logic with no RPC types beyond generated
+//!   messages and takes time as an argument; `grpc` is a thin adapter;
+//! - `run` takes its configuration as values and a shutdown future;
+//! - file writes run on blocking threads, never on the runtime's threads.
+
+pub mod config;
+pub mod grpc;
+pub mod jobs;
+pub mod manager;
+pub mod registry;
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use paravol_proto::pb::coordinator_server::CoordinatorServer;
+
+use crate::config::Settings;
+use crate::grpc::Shared;
+use crate::jobs::JobStore;
+use crate::manager::Manager;
+
+/// Runs the coordinator until `shutdown` completes. `ready` is told the
+/// bound address once it listens.
+pub async fn run(
+    settings: Settings,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+    ready: Option<tokio::sync::oneshot::Sender<SocketAddr>>,
+) -> Result<()> {
+    let cfg = &settings.config;
+    std::fs::create_dir_all(&cfg.state_dir)
+        .with_context(|| format!("creating {}", cfg.state_dir.display()))?;
+    let db = cfg.state_dir.join("jobs.sqlite");
+    let store =
+        JobStore::open(&db).with_context(|| format!("opening the job store {}", db.display()))?;
+    let mut manager = Manager::new(
+        store,
+        cfg.data_root.clone(),
+        cfg.state_dir.clone(),
+        cfg.lease_ms,
+        cfg.token.clone(),
+    );
+    let start = Instant::now();
+    let resumed = manager.resume(0).context("resuming unfinished jobs")?;
+    if resumed > 0 {
+        tracing::info!(
+            jobs = resumed,
+            "resuming unfinished jobs once workers register"
+        );
+    }
+    let shared = Shared {
+        manager: Arc::new(Mutex::new(manager)),
+        epoch: start,
+    };
+    // Leases: check often enough that a lost worker is found within the
+    // lease plus a quarter second.
+    {
+        let shared = shared.clone();
+        tokio::spawn(async move {
+            let mut every = tokio::time::interval(Duration::from_millis(100));
+            loop {
+                every.tick().await;
+                let now = shared.now_ms();
+                shared.lock().tick(now);
+            }
+        });
+    }
+    let listener = tokio::net::TcpListener::bind(settings.listen)
+        .await
+        .with_context(|| format!("binding {}", settings.listen))?;
+    let addr = listener.local_addr()?;
+    tracing::info!(listen = %addr, state = %cfg.state_dir.display(), data_root = %cfg.data_root.display(), "coordinator listening");
+    if let Some(tx) = ready {
+        let _ = tx.send(addr);
+    }
+    let service = CoordinatorServer::new(shared)
+        .max_decoding_message_size(paravol_proto::MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(paravol_proto::MAX_MESSAGE_BYTES);
+    tonic::transport::Server::builder()
+        .add_service(service)
+        .serve_with_incoming_shutdown(
+            tokio_stream::wrappers::TcpListenerStream::new(listener),
+            shutdown,
+        )
+        .await
+        .context("serving the coordinator API")?;
+    Ok(())
+}

@@ -1,0 +1,187 @@
+//! The worker registry: who is in the cluster, their leases, their
+//! counters. Pure bookkeeping; time comes in as an argument.
+//!
+//! Invariants:
+//! - a worker is live while `now - last_heartbeat < lease`; `expire`
+//!   removes every worker whose lease lapsed and reports how long each was
+//!   silent (the detection time);
+//! - ids are never reused and every registration gets a fresh incarnation,
+//!   so results from a worker that was declared lost are refused (fencing).
+
+use std::collections::BTreeMap;
+
+use paravol_proto::pb;
+
+/// One registered worker.
+#[derive(Debug, Clone)]
+pub struct WorkerEntry {
+    /// Worker id (the node id in job plans).
+    pub id: u32,
+    /// Fencing token of this registration.
+    pub incarnation: u64,
+    /// Display name.
+    pub name: String,
+    /// gRPC cell service address.
+    pub grpc_addr: String,
+    /// QUIC address.
+    pub quic_addr: String,
+    /// QUIC certificate (DER).
+    pub quic_cert: Vec<u8>,
+    /// Rendering threads.
+    pub threads: u32,
+    /// Last heartbeat, ms.
+    pub last_seen_ms: u64,
+    /// Registered at, ms.
+    pub since_ms: u64,
+    /// Latest counters.
+    pub counters: pb::WorkerCounters,
+}
+
+/// A worker whose lease lapsed.
+#[derive(Debug, Clone)]
+pub struct Lost {
+    /// The worker.
+    pub worker: WorkerEntry,
+    /// Milliseconds between its last heartbeat and the detection.
+    pub silent_ms: u64,
+}
+
+/// The registry.
+#[derive(Debug)]
+pub struct Registry {
+    lease_ms: u64,
+    next_id: u32,
+    next_incarnation: u64,
+    workers: BTreeMap<u32, WorkerEntry>,
+}
+
+impl Registry {
+    /// A registry whose leases last `lease_ms`.
+    pub fn new(lease_ms: u64) -> Registry {
+        Registry {
+            lease_ms,
+            next_id: 0,
+            next_incarnation: 1,
+            workers: BTreeMap::new(),
+        }
+    }
+
+    /// Lease length, ms.
+    pub fn lease_ms(&self) -> u64 {
+        self.lease_ms
+    }
+
+    /// Registers a worker; returns its entry.
+    pub fn register(&mut self, req: &pb::RegisterRequest, now_ms: u64) -> WorkerEntry {
+        let entry = WorkerEntry {
+            id: self.next_id,
+            incarnation: self.next_incarnation,
+            name: req.name.clone(),
+            grpc_addr: req.grpc_addr.clone(),
+            quic_addr: req.quic_addr.clone(),
+            quic_cert: req.quic_cert.clone(),
+            threads: req.threads,
+            last_seen_ms: now_ms,
+            since_ms: now_ms,
+            counters: pb::WorkerCounters::default(),
+        };
+        self.next_id += 1;
+        self.next_incarnation += 1;
+        self.workers.insert(entry.id, entry.clone());
+        entry
+    }
+
+    /// Renews a lease; false when the worker is unknown or its
+    /// incarnation is stale (it must register again).
+    pub fn heartbeat(
+        &mut self,
+        id: u32,
+        incarnation: u64,
+        counters: Option<pb::WorkerCounters>,
+        now_ms: u64,
+    ) -> bool {
+        match self.workers.get_mut(&id) {
+            Some(w) if w.incarnation == incarnation => {
+                w.last_seen_ms = now_ms;
+                if let Some(c) = counters {
+                    w.counters = c;
+                }
+                true
+            }
+            _ => false,
+        }
+    }
+
+    /// Whether `(id, incarnation)` is a live registration.
+    pub fn is_live(&self, id: u32, incarnation: u64) -> bool {
+        self.workers
+            .get(&id)
+            .is_some_and(|w| w.incarnation == incarnation)
+    }
+
+    /// Removes and returns the workers whose lease lapsed.
+    pub fn expire(&mut self, now_ms: u64) -> Vec<Lost> {
+        let lapsed: Vec<u32> = self
+            .workers
+            .values()
+            .filter(|w| now_ms.saturating_sub(w.last_seen_ms) >= self.lease_ms)
+            .map(|w| w.id)
+            .collect();
+        lapsed
+            .into_iter()
+            .filter_map(|id| self.workers.remove(&id))
+            .map(|w| Lost {
+                silent_ms: now_ms.saturating_sub(w.last_seen_ms),
+                worker: w,
+            })
+            .collect()
+    }
+
+    /// Live workers, by id.
+    pub fn live(&self) -> Vec<WorkerEntry> {
+        self.workers.values().cloned().collect()
+    }
+
+    /// One worker.
+    pub fn get(&self, id: u32) -> Option<&WorkerEntry> {
+        self.workers.get(&id)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn req(name: &str) -> pb::RegisterRequest {
+        pb::RegisterRequest {
+            name: name.into(),
+            grpc_addr: "127.0.0.1:1".into(),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn leases_lapse_and_incarnations_fence() {
+        let mut r = Registry::new(1000);
+        let a = r.register(&req("a"), 0);
+        let b = r.register(&req("b"), 0);
+        assert!(r.heartbeat(a.id, a.incarnation, None, 900));
+        assert!(!r.heartbeat(a.id, a.incarnation + 7, None, 900));
+        // b is silent: lost at its lease, detection time reported.
+        assert!(r.expire(999).is_empty());
+        let lost = r.expire(1000);
+        assert_eq!(lost.len(), 1);
+        assert_eq!(lost[0].worker.id, b.id);
+        assert_eq!(lost[0].silent_ms, 1000);
+        // A lost worker's results are refused; registering again gives a new
+        // id and incarnation.
+        assert!(!r.is_live(b.id, b.incarnation));
+        let b2 = r.register(&req("b"), 1100);
+        assert_ne!(b2.id, b.id);
+        assert!(b2.incarnation > b.incarnation);
+        assert_eq!(
+            r.live().iter().map(|w| w.id).collect::<Vec<_>>(),
+            vec![a.id, b2.id]
+        );
+    }
+}

@@ -1,0 +1,533 @@
+//! The cluster commands: the two daemons (`worker`, `coordinator`) and the
+//! client commands (`submit`, `watch`, `jobs`, `cancel`, `workers`).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use paravol_proto::pb;
+use paravol_proto::pb::coordinator_client::CoordinatorClient;
+use tonic::transport::Channel;
+
+use crate::output;
+
+/// Arguments of `paravol worker`.
+#[derive(Debug, Args)]
+pub struct WorkerArgs {
+    /// TOML configuration file (then PARAVOL_* variables override it).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// The coordinator's address (overrides the file and PARAVOL_COORDINATOR).
+    #[arg(long)]
+    pub coordinator: Option<String>,
+    /// gRPC cell service address.
+    #[arg(long)]
+    pub listen_grpc: Option<String>,
+    /// QUIC cell service address.
+    #[arg(long)]
+    pub listen_quic: Option<String>,
+    /// Directory of bricked stores.
+    #[arg(long)]
+    pub data_root: Option<PathBuf>,
+    /// Display name.
+    #[arg(long)]
+    pub name: Option<String>,
+    /// Rendering threads (0: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+/// Arguments of `paravol coordinator`.
+#[derive(Debug, Args)]
+pub struct CoordinatorArgs {
+    /// TOML configuration file (then PARAVOL_* variables override it).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Address of the gRPC API.
+    #[arg(long)]
+    pub listen: Option<String>,
+    /// Directory for the job database and frames.
+    #[arg(long)]
+    pub state_dir: Option<PathBuf>,
+    /// Directory of bricked stores.
+    #[arg(long)]
+    pub data_root: Option<PathBuf>,
+    /// Lease length in ms.
+    #[arg(long)]
+    pub lease_ms: Option<u64>,
+    /// Print `listening on ADDR` on stdout once bound (for scripts).
+    #[arg(long)]
+    pub print_addr: bool,
+}
+
+/// How to reach the coordinator.
+#[derive(Debug, Clone, Args)]
+pub struct ClientArgs {
+    /// The coordinator's address.
+    #[arg(
+        long,
+        env = "PARAVOL_COORDINATOR",
+        default_value = "http://127.0.0.1:7700"
+    )]
+    pub coordinator: String,
+    /// Submission token.
+    #[arg(long, env = "PARAVOL_TOKEN", default_value = "")]
+    pub token: String,
+}
+
+/// Arguments of `paravol submit`.
+#[derive(Debug, Args)]
+pub struct SubmitArgs {
+    /// The job spec (TOML).
+    pub job: PathBuf,
+    #[command(flatten)]
+    pub client: ClientArgs,
+    /// Where to download the frames and the animation.
+    #[arg(long, default_value = "out/job")]
+    pub out: PathBuf,
+    /// Return once submitted, without following the job.
+    #[arg(long)]
+    pub detach: bool,
+}
+
+/// Arguments of `paravol watch`.
+#[derive(Debug, Args)]
+pub struct WatchArgs {
+    /// Job id.
+    pub job: u64,
+    #[command(flatten)]
+    pub client: ClientArgs,
+    /// Download frames and the animation here.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+/// Arguments of `paravol cancel`.
+#[derive(Debug, Args)]
+pub struct CancelArgs {
+    /// Job id.
+    pub job: u64,
+    #[command(flatten)]
+    pub client: ClientArgs,
+}
+
+/// Arguments of `paravol jobs` and `paravol workers`.
+#[derive(Debug, Args)]
+pub struct ListArgs {
+    #[command(flatten)]
+    pub client: ClientArgs,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// The process environment as a map (configuration reads only this).
+fn environment() -> HashMap<String, String> {
+    std::env::vars().collect()
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")
+}
+
+/// Completes on SIGINT or SIGTERM.
+async fn terminated() {
+    #[cfg(unix)]
+    {
+        let mut term =
+            match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                Ok(s) => s,
+                Err(_) => {
+                    let _ = tokio::signal::ctrl_c().await;
+                    return;
+                }
+            };
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => {}
+            _ = term.recv() => {}
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+    }
+}
+
+/// Runs `paravol worker`.
+pub fn worker(args: WorkerArgs) -> Result<()> {
+    let mut env = environment();
+    let mut set = |k: &str, v: Option<String>| {
+        if let Some(v) = v {
+            env.insert(format!("PARAVOL_{k}"), v);
+        }
+    };
+    set("COORDINATOR", args.coordinator);
+    set("LISTEN_GRPC", args.listen_grpc);
+    set("LISTEN_QUIC", args.listen_quic);
+    set(
+        "DATA_ROOT",
+        args.data_root.map(|p| p.to_string_lossy().into_owned()),
+    );
+    set("NAME", args.name);
+    set("THREADS", args.threads.map(|t| t.to_string()));
+    let settings = paravol_worker::config::WorkerConfig::load(args.config.as_deref(), &env)?;
+    runtime()?.block_on(paravol_worker::run(settings, terminated(), None))
+}
+
+/// Runs `paravol coordinator`.
+pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
+    let mut env = environment();
+    let mut set = |k: &str, v: Option<String>| {
+        if let Some(v) = v {
+            env.insert(format!("PARAVOL_{k}"), v);
+        }
+    };
+    set("LISTEN", args.listen);
+    set(
+        "STATE_DIR",
+        args.state_dir.map(|p| p.to_string_lossy().into_owned()),
+    );
+    set(
+        "DATA_ROOT",
+        args.data_root.map(|p| p.to_string_lossy().into_owned()),
+    );
+    set("LEASE_MS", args.lease_ms.map(|t| t.to_string()));
+    let settings =
+        paravol_coordinator::config::CoordinatorConfig::load(args.config.as_deref(), &env)?;
+    let print = args.print_addr;
+    runtime()?.block_on(async move {
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        tokio::spawn(async move {
+            if let Ok(addr) = rx.await
+                && print
+            {
+                output::line(&format!("listening on {addr}"));
+            }
+        });
+        paravol_coordinator::run(settings, terminated(), Some(tx)).await
+    })
+}
+
+/// Connects to the coordinator.
+pub async fn connect(url: &str) -> Result<CoordinatorClient<Channel>> {
+    let client = CoordinatorClient::connect(url.to_string())
+        .await
+        .with_context(|| format!("connecting to the coordinator at {url}"))?;
+    Ok(client
+        .max_decoding_message_size(paravol_proto::MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(paravol_proto::MAX_MESSAGE_BYTES))
+}
+
+/// Turns an RPC status into an error that reads well.
+pub fn rpc_error(s: tonic::Status) -> anyhow::Error {
+    match s.code() {
+        tonic::Code::InvalidArgument => {
+            anyhow::anyhow!("the coordinator refused the job: {}", s.message())
+        }
+        tonic::Code::Unauthenticated => {
+            anyhow::anyhow!("{} (pass --token or set PARAVOL_TOKEN)", s.message())
+        }
+        tonic::Code::NotFound => anyhow::anyhow!("{}", s.message()),
+        tonic::Code::Unavailable => {
+            anyhow::anyhow!("the coordinator is unreachable: {}", s.message())
+        }
+        _ => anyhow::anyhow!("{}: {}", s.code(), s.message()),
+    }
+}
+
+/// What following a job found.
+#[derive(Debug, Default, Clone)]
+pub struct JobOutcome {
+    /// Final state.
+    pub state: String,
+    /// Frames written.
+    pub frames: u32,
+    /// Wall time from submission to the last event.
+    pub seconds: f64,
+    /// Last statistics reported.
+    pub stats: Option<pb::JobStats>,
+    /// Error message, if it failed.
+    pub message: String,
+}
+
+/// Follows a job with a progress bar, downloading frames to `out`.
+pub async fn follow(
+    client: &mut CoordinatorClient<Channel>,
+    job: u64,
+    out: Option<&Path>,
+    quiet: bool,
+) -> Result<JobOutcome> {
+    if let Some(dir) = out {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let started = Instant::now();
+    let mut stream = client
+        .watch_job(pb::WatchJobRequest { job_id: job })
+        .await
+        .map_err(rpc_error)?
+        .into_inner();
+    let bar = if quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(0)
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} frames  {msg}  ETA {eta}")
+            .expect("invariant: a valid progress template"),
+    );
+    let mut outcome = JobOutcome::default();
+    while let Some(event) = stream.message().await.map_err(rpc_error)? {
+        bar.set_length(u64::from(event.frames_total));
+        bar.set_position(u64::from(event.frames_done));
+        if let Some(s) = &event.stats {
+            let secs = started.elapsed().as_secs_f64().max(1e-3);
+            bar.set_message(format!(
+                "{} workers, {:.0} cells/s, epoch {}",
+                s.workers,
+                s.cells_fetched as f64 / secs,
+                s.epoch
+            ));
+        }
+        if event.frame >= 0
+            && let Some(dir) = out
+        {
+            let name = format!("frame_{:04}.png", event.frame);
+            let data = client
+                .fetch_file(pb::FetchFileRequest {
+                    job_id: job,
+                    name: name.clone(),
+                })
+                .await
+                .map_err(rpc_error)?
+                .into_inner()
+                .data;
+            std::fs::write(dir.join(&name), data)
+                .with_context(|| format!("writing {}", dir.join(&name).display()))?;
+        }
+        outcome.state = event.state.clone();
+        outcome.frames = event.frames_done;
+        outcome.message = event.message.clone();
+        if event.stats.is_some() {
+            outcome.stats = event.stats.clone();
+        }
+        if matches!(event.state.as_str(), "finished" | "failed" | "cancelled") {
+            break;
+        }
+    }
+    bar.finish_and_clear();
+    outcome.seconds = started.elapsed().as_secs_f64();
+    if outcome.state == "finished"
+        && let Some(dir) = out
+    {
+        // Frames written before we started watching (a resumed job).
+        let total = client
+            .list_jobs(pb::ListJobsRequest {})
+            .await
+            .map_err(rpc_error)?
+            .into_inner()
+            .jobs
+            .into_iter()
+            .find(|j| j.job_id == job)
+            .map_or(0, |j| j.frames_total);
+        for f in 0..total {
+            let name = format!("frame_{f:04}.png");
+            if !dir.join(&name).exists() {
+                let data = client
+                    .fetch_file(pb::FetchFileRequest {
+                        job_id: job,
+                        name: name.clone(),
+                    })
+                    .await
+                    .map_err(rpc_error)?
+                    .into_inner()
+                    .data;
+                std::fs::write(dir.join(&name), data)?;
+            }
+        }
+        let gif = client
+            .fetch_file(pb::FetchFileRequest {
+                job_id: job,
+                name: "animation.gif".into(),
+            })
+            .await
+            .map_err(rpc_error)?
+            .into_inner()
+            .data;
+        std::fs::write(dir.join("animation.gif"), gif)?;
+    }
+    Ok(outcome)
+}
+
+/// Runs `paravol submit`.
+pub fn submit(args: SubmitArgs) -> Result<()> {
+    let spec = std::fs::read_to_string(&args.job)
+        .with_context(|| format!("reading {}", args.job.display()))?;
+    runtime()?.block_on(async move {
+        let mut client = connect(&args.client.coordinator).await?;
+        let reply = client
+            .submit_job(pb::SubmitJobRequest {
+                spec_toml: spec,
+                token: args.client.token.clone(),
+            })
+            .await
+            .map_err(rpc_error)?
+            .into_inner();
+        output::line(&format!(
+            "submitted job {}: {}",
+            reply.job_id, reply.summary
+        ));
+        if args.detach {
+            return Ok(());
+        }
+        let outcome = follow(&mut client, reply.job_id, Some(&args.out), false).await?;
+        report(reply.job_id, &outcome, Some(&args.out))
+    })
+}
+
+fn report(job: u64, o: &JobOutcome, out: Option<&Path>) -> Result<()> {
+    match o.state.as_str() {
+        "finished" => {
+            let s = o.stats.clone().unwrap_or_default();
+            output::line(&format!(
+                "job {job} finished: {} frames in {:.1} s ({:.1} ms/frame); {} cells fetched, {:.1} MiB on the wire, {} workers, {} lost",
+                o.frames,
+                o.seconds,
+                o.seconds * 1e3 / f64::from(o.frames.max(1)),
+                s.cells_fetched,
+                s.bytes_on_wire as f64 / 1048576.0,
+                s.workers,
+                s.worker_losses
+            ));
+            if let Some(dir) = out {
+                output::line(&format!("frames and animation.gif in {}", dir.display()));
+            }
+            Ok(())
+        }
+        "cancelled" => {
+            output::line(&format!(
+                "job {job} was cancelled after {} frames",
+                o.frames
+            ));
+            Ok(())
+        }
+        other => bail!("job {job} {other}: {}", o.message),
+    }
+}
+
+/// Runs `paravol watch`.
+pub fn watch(args: WatchArgs) -> Result<()> {
+    runtime()?.block_on(async move {
+        let mut client = connect(&args.client.coordinator).await?;
+        let outcome = follow(&mut client, args.job, args.out.as_deref(), false).await?;
+        report(args.job, &outcome, args.out.as_deref())
+    })
+}
+
+/// Runs `paravol jobs`.
+pub fn jobs(args: ListArgs) -> Result<()> {
+    runtime()?.block_on(async move {
+        let mut client = connect(&args.client.coordinator).await?;
+        let reply = client.list_jobs(pb::ListJobsRequest {}).await.map_err(rpc_error)?.into_inner();
+        if args.json {
+            let rows: Vec<serde_json::Value> = reply
+                .jobs
+                .iter()
+                .map(|j| {
+                    serde_json::json!({"id": j.job_id, "name": j.name, "state": j.state,
+                        "frames_done": j.frames_done, "frames_total": j.frames_total, "out_dir": j.out_dir, "error": j.error})
+                })
+                .collect();
+            output::line(&serde_json::to_string_pretty(&rows)?);
+            return Ok(());
+        }
+        output::line(&format!("{:>5}  {:<10} {:>9}  {}", "id", "state", "frames", "name"));
+        for j in reply.jobs {
+            output::line(&format!(
+                "{:>5}  {:<10} {:>4}/{:<4}  {}{}",
+                j.job_id,
+                j.state,
+                j.frames_done,
+                j.frames_total,
+                j.name,
+                if j.error.is_empty() { String::new() } else { format!("  ({})", j.error) }
+            ));
+        }
+        Ok(())
+    })
+}
+
+/// Runs `paravol workers`.
+pub fn workers(args: ListArgs) -> Result<()> {
+    runtime()?.block_on(async move {
+        let mut client = connect(&args.client.coordinator).await?;
+        let reply = client.list_workers(pb::ListWorkersRequest {}).await.map_err(rpc_error)?.into_inner();
+        for w in reply.workers {
+            let c = w.counters.unwrap_or_default();
+            output::line(&format!(
+                "worker {:>3} {:<16} grpc {:<21} quic {:<21} {} threads, seen {} ms ago, {} cells received, {:.1} MiB sent",
+                w.worker_id,
+                w.name,
+                w.grpc_addr,
+                w.quic_addr,
+                w.threads,
+                w.last_seen_ms_ago,
+                c.cells_received,
+                c.bytes_sent as f64 / 1048576.0
+            ));
+        }
+        Ok(())
+    })
+}
+
+/// Runs `paravol cancel`.
+pub fn cancel(args: CancelArgs) -> Result<()> {
+    runtime()?.block_on(async move {
+        let mut client = connect(&args.client.coordinator).await?;
+        let reply = client
+            .cancel_job(pb::CancelJobRequest {
+                job_id: args.job,
+                token: args.client.token.clone(),
+            })
+            .await
+            .map_err(rpc_error)?
+            .into_inner();
+        if reply.cancelled {
+            output::line(&format!("job {} cancelled", args.job));
+        } else {
+            output::line(&format!("job {} was already {}", args.job, reply.state));
+        }
+        Ok(())
+    })
+}
+
+/// Waits until `n` workers are ready (assignment streams open).
+pub async fn wait_for_workers(
+    client: &mut CoordinatorClient<Channel>,
+    n: usize,
+    timeout: Duration,
+) -> Result<()> {
+    let started = Instant::now();
+    loop {
+        let ready = client
+            .list_workers(pb::ListWorkersRequest {})
+            .await
+            .map(|r| r.into_inner().workers.iter().filter(|w| w.ready).count())
+            .unwrap_or(0);
+        if ready >= n {
+            return Ok(());
+        }
+        if started.elapsed() > timeout {
+            bail!(
+                "only {ready} of {n} workers registered within {} s",
+                timeout.as_secs()
+            );
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}

@@ -1,0 +1,433 @@
+//! The worker daemon: registers with the coordinator and holds a lease,
+//! owns its home cells (from a bricked store it can see, or made by a
+//! procedural scene), keeps a software cache, serves cells to peers over
+//! gRPC and QUIC, and renders the tiles it is given by running the
+//! `schedule::Node` state machine (see `runner`).
+//!
+//! Invariants:
+//! - rendering and cell preparation run on rayon or the node thread, never
+//!   on the async runtime's threads;
+//! - one job epoch runs at a time; a new assignment stops the previous one,
+//!   and messages and tiles of other epochs are dropped or refused;
+//! - `run` takes its configuration as values and a shutdown future, so
+//!   tests run workers with their own settings.
+
+pub mod config;
+pub mod net;
+pub mod quic;
+pub mod runner;
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use paravol_common::job::{JobSpec, Transport};
+use paravol_common::schedule::{JobPlan, NodeId};
+use paravol_proto::pb;
+use paravol_proto::pb::coordinator_client::CoordinatorClient;
+use tokio::sync::mpsc;
+use tokio_stream::StreamExt;
+use tonic::transport::Channel;
+
+use crate::config::Settings;
+use crate::net::{PeerAddr, Route, Router, TransportKind};
+use crate::runner::{EpochId, Outputs, Runner, TileOut};
+
+/// Where a running worker can be reached (for tests and the demo).
+#[derive(Debug, Clone)]
+pub struct Bound {
+    /// The gRPC cell service.
+    pub grpc: SocketAddr,
+    /// The QUIC endpoint.
+    pub quic: SocketAddr,
+}
+
+/// Runs a worker until `shutdown` completes, then drains. `ready` is told
+/// the bound addresses once the listeners are up.
+pub async fn run(
+    settings: Settings,
+    shutdown: impl Future<Output = ()>,
+    ready: Option<tokio::sync::oneshot::Sender<Bound>>,
+) -> Result<()> {
+    if settings.config.threads > 0 {
+        // A second worker in one process (tests) finds the pool built.
+        let _ = rayon::ThreadPoolBuilder::new()
+            .num_threads(settings.config.threads)
+            .build_global();
+    }
+    let router = Arc::new(Router::default());
+    // The gRPC cell service.
+    let listener = tokio::net::TcpListener::bind(settings.grpc)
+        .await
+        .with_context(|| format!("binding the gRPC cell service on {}", settings.grpc))?;
+    let grpc_addr = listener.local_addr()?;
+    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+    let service = net::grpc_service(Arc::clone(&router));
+    tokio::spawn(async move {
+        if let Err(e) = tonic::transport::Server::builder()
+            .add_service(service)
+            .serve_with_incoming(incoming)
+            .await
+        {
+            tracing::error!(error = %e, "the gRPC cell service stopped");
+        }
+    });
+    // The QUIC endpoint.
+    let identity = quic::generate_identity()?;
+    let endpoint = quic::endpoint(settings.quic, &identity)?;
+    let quic_addr = endpoint.local_addr()?;
+    tokio::spawn(net::quic_accept_loop(endpoint.clone(), Arc::clone(&router)));
+    tracing::info!(grpc = %grpc_addr, quic = %quic_addr, "cell service listening");
+    if let Some(tx) = ready {
+        let _ = tx.send(Bound {
+            grpc: grpc_addr,
+            quic: quic_addr,
+        });
+    }
+    let advertise_grpc = settings
+        .config
+        .advertise_grpc
+        .clone()
+        .unwrap_or_else(|| grpc_addr.to_string());
+    let advertise_quic = settings
+        .config
+        .advertise_quic
+        .clone()
+        .unwrap_or_else(|| quic_addr.to_string());
+    let worker = Worker {
+        settings: settings.clone(),
+        router,
+        endpoint,
+        identity,
+        advertise_grpc,
+        advertise_quic,
+    };
+    tokio::select! {
+        r = worker.serve() => r,
+        () = shutdown => {
+            tracing::info!(grace_ms = settings.drain.as_millis() as u64, "draining");
+            tokio::time::sleep(settings.drain).await;
+            Ok(())
+        }
+    }
+}
+
+struct Worker {
+    settings: Settings,
+    router: Arc<Router>,
+    endpoint: quinn::Endpoint,
+    identity: quic::Identity,
+    advertise_grpc: String,
+    advertise_quic: String,
+}
+
+/// The registration of this worker.
+#[derive(Debug, Clone, Copy)]
+struct Registration {
+    id: u32,
+    incarnation: u64,
+}
+
+impl Worker {
+    async fn connect(&self) -> CoordinatorClient<Channel> {
+        let url = self.settings.config.coordinator.clone();
+        let mut delay = Duration::from_millis(100);
+        loop {
+            match CoordinatorClient::connect(url.clone()).await {
+                Ok(c) => {
+                    return c
+                        .max_decoding_message_size(paravol_proto::MAX_MESSAGE_BYTES)
+                        .max_encoding_message_size(paravol_proto::MAX_MESSAGE_BYTES);
+                }
+                Err(e) => {
+                    tracing::warn!(coordinator = %url, error = %e, "cannot reach the coordinator; retrying");
+                    tokio::time::sleep(delay).await;
+                    delay = (delay * 2).min(Duration::from_secs(2));
+                }
+            }
+        }
+    }
+
+    async fn register(&self, client: &mut CoordinatorClient<Channel>) -> Result<Registration> {
+        let reply = client
+            .register(pb::RegisterRequest {
+                name: self.settings.config.name.clone(),
+                grpc_addr: self.advertise_grpc.clone(),
+                quic_addr: self.advertise_quic.clone(),
+                quic_cert: self.identity.cert_der.clone(),
+                threads: rayon::current_num_threads() as u32,
+                version: env!("CARGO_PKG_VERSION").into(),
+            })
+            .await
+            .context("registering with the coordinator")?
+            .into_inner();
+        tracing::info!(
+            worker = reply.worker_id,
+            lease_ms = reply.lease_ms,
+            "registered"
+        );
+        Ok(Registration {
+            id: reply.worker_id,
+            incarnation: reply.incarnation,
+        })
+    }
+
+    /// Registers, then follows assignments; registers again whenever the
+    /// coordinator forgets this worker (a coordinator restart, a lapsed lease).
+    async fn serve(&self) -> Result<()> {
+        loop {
+            let mut client = self.connect().await;
+            let reg = match self.register(&mut client).await {
+                Ok(r) => r,
+                Err(e) => {
+                    tracing::warn!(error = %e, "registration failed; retrying");
+                    tokio::time::sleep(Duration::from_millis(300)).await;
+                    continue;
+                }
+            };
+            if let Err(e) = self.session(client, reg).await {
+                tracing::warn!(error = %e, "lost the coordinator session; registering again");
+            }
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+    }
+
+    async fn session(&self, client: CoordinatorClient<Channel>, reg: Registration) -> Result<()> {
+        let (tiles_tx, tiles_rx) = mpsc::unbounded_channel::<TileOut>();
+        let current: Arc<std::sync::Mutex<Option<Runner>>> = Arc::new(std::sync::Mutex::new(None));
+        // Heartbeats: the lease, and live counters for the dashboard.
+        let mut hb = {
+            let mut client = client.clone();
+            let current = Arc::clone(&current);
+            let every = self.settings.heartbeat;
+            tokio::spawn(async move {
+                loop {
+                    let counters = counters(&current);
+                    match client
+                        .heartbeat(pb::HeartbeatRequest {
+                            worker_id: reg.id,
+                            incarnation: reg.incarnation,
+                            counters: Some(counters),
+                        })
+                        .await
+                    {
+                        Ok(r) if r.get_ref().ok => {}
+                        Ok(r) => {
+                            return format!(
+                                "the coordinator refused the heartbeat: {}",
+                                r.into_inner().reason
+                            );
+                        }
+                        Err(e) => tracing::warn!(error = %e, "heartbeat failed"),
+                    }
+                    tokio::time::sleep(every).await;
+                }
+            })
+        };
+        // Tiles to the coordinator.
+        let uplink = {
+            let mut client = client.clone();
+            tokio::spawn(async move {
+                let stream = tokio_stream::wrappers::UnboundedReceiverStream::new(tiles_rx).map(
+                    move |t: TileOut| pb::TileResult {
+                        job_id: t.epoch.job,
+                        epoch: t.epoch.epoch,
+                        worker_id: reg.id,
+                        incarnation: reg.incarnation,
+                        frame: t.frame,
+                        tile: t.tile,
+                        stripes: t.stripes,
+                        pixels_zstd: if t.pixels.is_empty() {
+                            Vec::new()
+                        } else {
+                            paravol_proto::encode_pixels(&t.pixels)
+                        },
+                        counters: t.counters,
+                    },
+                );
+                client.submit_tiles(stream).await.map(|r| r.into_inner())
+            })
+        };
+        let mut assignments = client
+            .clone()
+            .assignments(pb::AssignmentsRequest {
+                worker_id: reg.id,
+                incarnation: reg.incarnation,
+            })
+            .await
+            .context("opening the assignment stream")?
+            .into_inner();
+        let result = loop {
+            tokio::select! {
+                msg = assignments.message() => match msg {
+                    Ok(Some(a)) => self.assignment(a, reg, &current, &tiles_tx),
+                    Ok(None) => break Ok(()),
+                    Err(e) => break Err(anyhow::anyhow!("assignment stream: {e}")),
+                },
+                reason = &mut hb => {
+                    break Err(anyhow::anyhow!("{}", reason.unwrap_or_else(|e| e.to_string())));
+                }
+            }
+        };
+        self.stop_current(&current);
+        hb.abort();
+        uplink.abort();
+        result
+    }
+
+    fn stop_current(&self, current: &std::sync::Mutex<Option<Runner>>) {
+        let old = current.lock().unwrap_or_else(|e| e.into_inner()).take();
+        self.router.set(None);
+        if let Some(r) = old {
+            r.stop();
+        }
+    }
+
+    fn assignment(
+        &self,
+        a: pb::Assignment,
+        reg: Registration,
+        current: &Arc<std::sync::Mutex<Option<Runner>>>,
+        tiles: &mpsc::UnboundedSender<TileOut>,
+    ) {
+        match a.kind {
+            Some(pb::assignment::Kind::Start(start)) => {
+                self.stop_current(current);
+                match self.start(start, reg, tiles) {
+                    Ok(runner) => *current.lock().unwrap_or_else(|e| e.into_inner()) = Some(runner),
+                    Err(e) => tracing::error!(error = %e, "cannot start the job"),
+                }
+            }
+            Some(pb::assignment::Kind::Abort(abort)) => {
+                let running = current
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .as_ref()
+                    .map(|r| r.epoch);
+                if running.is_some_and(|e| e.job == abort.job_id && e.epoch <= abort.epoch) {
+                    tracing::info!(
+                        job = abort.job_id,
+                        epoch = abort.epoch,
+                        "epoch ended by the coordinator"
+                    );
+                    self.stop_current(current);
+                }
+            }
+            None => {}
+        }
+    }
+
+    fn start(
+        &self,
+        start: pb::StartJob,
+        reg: Registration,
+        tiles: &mpsc::UnboundedSender<TileOut>,
+    ) -> Result<Runner> {
+        let epoch = EpochId {
+            job: start.job_id,
+            epoch: start.epoch,
+        };
+        let spec = JobSpec::from_toml(&start.spec_toml).context("the job spec")?;
+        let resolved = spec
+            .resolve(&self.settings.config.data_root)
+            .context("resolving the job")?;
+        let source = resolved.open_source().context("opening the dataset")?;
+        let nodes: Vec<NodeId> = start.peers.iter().map(|p| NodeId(p.worker_id)).collect();
+        let me = NodeId(reg.id);
+        if !nodes.contains(&me) {
+            bail!("this worker ({me}) is not among the epoch's nodes");
+        }
+        let mut cameras = Vec::with_capacity(start.frames.len());
+        for &f in &start.frames {
+            let cam = resolved.cameras.get(f as usize).with_context(|| {
+                format!(
+                    "frame {f} is beyond the job's {} frames",
+                    resolved.cameras.len()
+                )
+            })?;
+            cameras.push(*cam);
+        }
+        let ranges = Arc::clone(&source);
+        let plan = JobPlan::new(
+            source.grid(),
+            source.spacing(),
+            &|id| ranges.cell_range(id),
+            &resolved.tf,
+            &resolved.settings,
+            &cameras,
+            resolved.width,
+            resolved.height,
+            resolved.tile_size,
+            &nodes,
+            resolved.params.clone(),
+        )
+        .context("planning the job")?;
+        let plan = Arc::new(plan);
+        let peers: Vec<PeerAddr> = start
+            .peers
+            .iter()
+            .map(|p| PeerAddr {
+                id: NodeId(p.worker_id),
+                grpc: p.grpc_addr.clone(),
+                quic: p.quic_addr.parse().ok(),
+                cert: p.quic_cert.clone(),
+            })
+            .collect();
+        let kind = match resolved.transport {
+            Transport::Grpc => TransportKind::Grpc,
+            Transport::Quic => TransportKind::Quic,
+        };
+        let (sends_tx, sends_rx) = mpsc::unbounded_channel();
+        let runner = Runner::start(
+            epoch,
+            Arc::clone(&plan),
+            start.frames.clone(),
+            me,
+            source.clone(),
+            Outputs {
+                sends: sends_tx,
+                tiles: tiles.clone(),
+            },
+        );
+        self.router.set(Some(Route {
+            epoch,
+            inbound: runner.inbound.clone(),
+            grid: plan.grid,
+            voxel_type: source.voxel_type(),
+            lut: Arc::clone(&plan.lut),
+            traffic: Arc::clone(&runner.traffic),
+        }));
+        tokio::spawn(net::send_loop(
+            kind,
+            epoch,
+            me,
+            source.voxel_type(),
+            peers,
+            sends_rx,
+            Arc::clone(&runner.traffic),
+            (kind == TransportKind::Quic).then(|| self.endpoint.clone()),
+        ));
+        tracing::info!(
+            job = epoch.job,
+            epoch = epoch.epoch,
+            frames = start.frames.len(),
+            nodes = nodes.len(),
+            transport = ?kind,
+            "job epoch assigned"
+        );
+        Ok(runner)
+    }
+}
+
+fn counters(current: &std::sync::Mutex<Option<Runner>>) -> pb::WorkerCounters {
+    let guard = current.lock().unwrap_or_else(|e| e.into_inner());
+    match guard.as_ref() {
+        Some(r) => {
+            let live = r.live.lock().unwrap_or_else(|e| e.into_inner());
+            runner::counters(r.epoch, &live, &r.traffic)
+        }
+        None => pb::WorkerCounters::default(),
+    }
+}

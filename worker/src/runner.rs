@@ -1,0 +1,334 @@
+//! The node driver: one thread per job epoch that owns the
+//! `schedule::Node` state machine, feeds it messages and loaded cells, and
+//! carries out its actions. Rendering and cell preparation run on rayon,
+//! never on the async runtime.
+//!
+//! Invariants:
+//! - the node sees events in the order they reached the driver, and
+//!   control messages from one peer arrive in the order sent (transport
+//!   FIFO), so the protocol's guarantees hold as in the simulator;
+//! - after its last tile the node keeps serving cells until the epoch is
+//!   stopped: other nodes may still need its home cells.
+
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use paravol_common::render::kernel::Traversal;
+use paravol_common::render::sample::PreparedCell;
+use paravol_common::schedule::{Action, Event, JobPlan, Msg, Node, NodeId, NodeStats, Poll};
+use paravol_common::source::{CellSource, SourceError};
+use paravol_proto::pb;
+
+use crate::net::Traffic;
+
+/// A job epoch: which job, which membership.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct EpochId {
+    /// Job id.
+    pub job: u64,
+    /// Epoch.
+    pub epoch: u64,
+}
+
+/// What reaches the driver.
+#[derive(Debug)]
+pub enum Inbound {
+    /// A message from a peer (cells already decoded and prepared).
+    Peer {
+        /// Sender.
+        from: NodeId,
+        /// The message.
+        msg: Msg,
+    },
+    /// A home cell finished loading.
+    Loaded(Result<Arc<PreparedCell>, SourceError>),
+    /// Stop the epoch.
+    Stop,
+}
+
+/// A finished tile, with its job frame number.
+#[derive(Debug, Clone)]
+pub struct TileOut {
+    /// The epoch it belongs to.
+    pub epoch: EpochId,
+    /// Job frame number.
+    pub frame: u32,
+    /// Tile number.
+    pub tile: u32,
+    /// Stripes (CellFlow) or square tiles.
+    pub stripes: bool,
+    /// Pixels (empty for a counters report).
+    pub pixels: Vec<[f32; 4]>,
+    /// The epoch's counters: set on the report sent when the node has
+    /// rendered its last tile and again when the epoch stops.
+    pub counters: Option<pb::WorkerCounters>,
+}
+
+/// Live counters of the epoch (read by heartbeats).
+#[derive(Debug, Default, Clone)]
+pub struct Live {
+    /// The node's counters.
+    pub stats: NodeStats,
+    /// Time blocked waiting for cells.
+    pub blocked: Duration,
+    /// Time computing.
+    pub busy: Duration,
+    /// Tiles emitted.
+    pub tiles: u64,
+    /// All tiles emitted.
+    pub finished: bool,
+    /// A fatal error (a cell could not be loaded).
+    pub error: Option<String>,
+}
+
+/// Where the driver's actions go.
+#[derive(Debug, Clone)]
+pub struct Outputs {
+    /// Messages to peers.
+    pub sends: tokio::sync::mpsc::UnboundedSender<(NodeId, Msg)>,
+    /// Finished tiles.
+    pub tiles: tokio::sync::mpsc::UnboundedSender<TileOut>,
+}
+
+/// A running epoch.
+#[derive(Debug)]
+pub struct Runner {
+    /// The epoch.
+    pub epoch: EpochId,
+    /// Send events to the driver.
+    pub inbound: mpsc::Sender<Inbound>,
+    /// Live counters.
+    pub live: Arc<Mutex<Live>>,
+    /// The epoch's byte counters.
+    pub traffic: Arc<Traffic>,
+    join: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Runner {
+    /// Starts the driver of node `me` for `plan`, whose frame `i` is job
+    /// frame `frame_numbers[i]`.
+    pub fn start(
+        epoch: EpochId,
+        plan: Arc<JobPlan>,
+        frame_numbers: Vec<u32>,
+        me: NodeId,
+        source: Arc<dyn CellSource>,
+        outputs: Outputs,
+    ) -> Runner {
+        let (tx, rx) = mpsc::channel();
+        let live = Arc::new(Mutex::new(Live::default()));
+        let traffic = Arc::new(Traffic::default());
+        let thread_live = Arc::clone(&live);
+        let thread_traffic = Arc::clone(&traffic);
+        let loader = tx.clone();
+        let join = std::thread::Builder::new()
+            .name(format!("node-{}-{}", epoch.job, epoch.epoch))
+            .spawn(move || {
+                drive(
+                    epoch,
+                    plan,
+                    frame_numbers,
+                    me,
+                    source,
+                    outputs,
+                    rx,
+                    loader,
+                    thread_live,
+                    thread_traffic,
+                )
+            })
+            .expect("invariant: the OS can start a thread");
+        Runner {
+            epoch,
+            inbound: tx,
+            live,
+            traffic,
+            join: Some(join),
+        }
+    }
+
+    /// Stops the epoch and waits for its thread.
+    pub fn stop(mut self) {
+        let _ = self.inbound.send(Inbound::Stop);
+        if let Some(j) = self.join.take() {
+            let _ = j.join();
+        }
+    }
+}
+
+impl Drop for Runner {
+    fn drop(&mut self) {
+        let _ = self.inbound.send(Inbound::Stop);
+    }
+}
+
+fn lock(live: &Mutex<Live>) -> std::sync::MutexGuard<'_, Live> {
+    live.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn drive(
+    epoch: EpochId,
+    plan: Arc<JobPlan>,
+    frame_numbers: Vec<u32>,
+    me: NodeId,
+    source: Arc<dyn CellSource>,
+    outputs: Outputs,
+    rx: mpsc::Receiver<Inbound>,
+    loader: mpsc::Sender<Inbound>,
+    live: Arc<Mutex<Live>>,
+    traffic: Arc<Traffic>,
+) {
+    let report = |live: &Live| {
+        let _ = outputs.tiles.send(TileOut {
+            epoch,
+            frame: 0,
+            tile: 0,
+            stripes: false,
+            pixels: Vec::new(),
+            counters: Some(counters(epoch, live, &traffic)),
+        });
+    };
+    let span = tracing::info_span!("node", job = epoch.job, epoch = epoch.epoch, worker = me.0);
+    let _enter = span.enter();
+    let traversal = Arc::new(Traversal::new(plan.grid, plan.empty.as_ref().clone()));
+    let mut node = Node::new(me, Arc::clone(&plan), traversal);
+    let mut out = Vec::new();
+    let mut done = false;
+    let mut last_report = Instant::now();
+    tracing::info!(
+        frames = frame_numbers.len(),
+        nodes = plan.nodes.len(),
+        "epoch starts"
+    );
+    loop {
+        let started = Instant::now();
+        let poll = if done {
+            Poll::Done
+        } else {
+            node.poll(&mut out)
+        };
+        let mut tiles = 0;
+        for action in out.drain(..) {
+            match action {
+                Action::Send { to, msg } => {
+                    let _ = outputs.sends.send((to, msg));
+                }
+                Action::LoadHome { cell } => {
+                    let (tx, source, lut) =
+                        (loader.clone(), Arc::clone(&source), Arc::clone(&plan.lut));
+                    rayon::spawn(move || {
+                        let loaded = source
+                            .load_cell(cell)
+                            .map(|raw| Arc::new(PreparedCell::new(&raw, Some(&lut))));
+                        let _ = tx.send(Inbound::Loaded(loaded));
+                    });
+                }
+                Action::TileDone {
+                    frame,
+                    tile,
+                    stripes,
+                    pixels,
+                } => {
+                    tiles += 1;
+                    let _ = outputs.tiles.send(TileOut {
+                        epoch,
+                        frame: frame_numbers[frame as usize],
+                        tile,
+                        stripes,
+                        pixels,
+                        counters: None,
+                    });
+                }
+            }
+        }
+        let worked = matches!(poll, Poll::Worked(_));
+        if worked || tiles > 0 {
+            let mut l = lock(&live);
+            l.busy += started.elapsed();
+            l.tiles += tiles;
+        }
+        if poll == Poll::Done && !done {
+            done = true;
+            let mut l = lock(&live);
+            l.finished = true;
+            l.stats = node.stats();
+            tracing::info!(
+                tiles = l.tiles,
+                "all tiles rendered; serving cells until the epoch ends"
+            );
+            report(&l);
+        }
+        if last_report.elapsed() > Duration::from_millis(200) {
+            lock(&live).stats = node.stats();
+            last_report = Instant::now();
+        }
+        // Take in what has arrived; wait only when there is nothing to do.
+        let mut delivered = false;
+        let mut next = match rx.try_recv() {
+            Ok(ev) => Some(ev),
+            Err(mpsc::TryRecvError::Empty) if worked => None,
+            Err(mpsc::TryRecvError::Empty) => {
+                let waited = Instant::now();
+                let ev = rx.recv_timeout(Duration::from_millis(100)).ok();
+                if !done {
+                    lock(&live).blocked += waited.elapsed();
+                }
+                ev
+            }
+            Err(mpsc::TryRecvError::Disconnected) => return,
+        };
+        while let Some(ev) = next.take() {
+            delivered = true;
+            match ev {
+                Inbound::Stop => {
+                    let mut l = lock(&live);
+                    l.stats = node.stats();
+                    report(&l);
+                    tracing::info!("epoch stopped");
+                    return;
+                }
+                Inbound::Peer { from, msg } => node.handle(Event::Message { from, msg }, &mut out),
+                Inbound::Loaded(Ok(cell)) => node.handle(Event::HomeLoaded { cell }, &mut out),
+                Inbound::Loaded(Err(e)) => {
+                    tracing::error!(error = %e, "a home cell could not be loaded");
+                    lock(&live).error = Some(e.to_string());
+                    return;
+                }
+            }
+            next = rx.try_recv().ok();
+        }
+        let _ = delivered;
+    }
+}
+
+/// The counters of an epoch as the coordinator sees them.
+pub fn counters(epoch: EpochId, live: &Live, traffic: &Traffic) -> pb::WorkerCounters {
+    use std::sync::atomic::Ordering;
+    let s = &live.stats;
+    pb::WorkerCounters {
+        job_id: epoch.job,
+        epoch: epoch.epoch,
+        cells_requested: s.cells.requested_remote,
+        cells_received: s.cells.received,
+        cells_sent: s.cells.sent,
+        cells_evicted: s.cells.evicted,
+        cells_loaded: s.cells.loaded,
+        bytes_sent: traffic.sent.load(Ordering::Relaxed),
+        bytes_received: traffic.received.load(Ordering::Relaxed),
+        bytes_to: traffic
+            .sent_to
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .iter()
+            .map(|(k, v)| (*k, *v))
+            .collect(),
+        blocked_ms: live.blocked.as_millis() as u64,
+        busy_ms: live.busy.as_millis() as u64,
+        postponed_rays: s.postponed_rays,
+        samples: s.work.march.samples,
+        cache_misses: s.cells.requested,
+        cache_hits: s.work.march.segments.saturating_sub(s.cells.requested),
+    }
+}
