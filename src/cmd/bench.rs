@@ -21,6 +21,8 @@ use crate::output;
 pub enum BenchCommand {
     /// Single-process frame times for the DESIGN §7 cases.
     Render(BenchRenderArgs),
+    /// The loopback cluster (1, 2, 4 workers; gRPC and QUIC; each algorithm) against `paravol render`.
+    Cluster(super::bench_cluster::BenchClusterArgs),
 }
 
 /// Arguments of `paravol bench render`.
@@ -135,6 +137,7 @@ fn run_case(case: &Case, frames: u32, warmup: u32) -> Result<CaseResult> {
 pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Render(args) => bench_render(&args),
+        BenchCommand::Cluster(args) => super::bench_cluster::run(&args),
     }
 }
 

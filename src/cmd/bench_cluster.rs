@@ -1,0 +1,291 @@
+//! `paravol bench cluster`: the real cluster on loopback (1, 2 and 4
+//! worker processes, gRPC and QUIC, each algorithm) against `paravol
+//! render` of the same frames, measured in the same run.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use paravol_common::job::JobSpec;
+use paravol_common::render::FrameRenderer;
+use paravol_proto::pb;
+use serde::Serialize;
+
+use super::cluster::{connect, rpc_error, wait_for_workers};
+use super::demo::LocalCluster;
+use super::render::Spread;
+use crate::output;
+
+/// Arguments of `paravol bench cluster`.
+#[derive(Debug, Args)]
+pub struct BenchClusterArgs {
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    /// Frames per job (an orbit about y in 1 degree steps).
+    #[arg(long, default_value_t = 12)]
+    pub frames: u32,
+    /// Capsid size in voxels (the image is as large).
+    #[arg(long, default_value_t = 256)]
+    pub size: u32,
+    /// Worker counts to run, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "1,2,4")]
+    pub workers: Vec<u32>,
+    /// Transports, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "grpc,quic")]
+    pub transports: Vec<String>,
+    /// Algorithms, comma-separated.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "cellflow,activeray,rayfront"
+    )]
+    pub algorithms: Vec<String>,
+    /// Runs of each job (the figures are the median run).
+    #[arg(long, default_value_t = 3)]
+    pub runs: u32,
+}
+
+/// The figures of one cluster configuration.
+#[derive(Debug, Serialize)]
+struct Row {
+    workers: u32,
+    transport: String,
+    algorithm: String,
+    /// Wall time from submission to the last frame written, per frame
+    /// (includes planning the job on every worker and loading home cells).
+    ms_per_frame: Spread,
+    cells_per_frame: f64,
+    kib_per_frame: f64,
+    /// Worker time blocked waiting for cells, per frame, summed over workers.
+    blocked_ms_per_frame: f64,
+    /// Blocked share of the workers' (busy + blocked) time.
+    blocked_share: f64,
+}
+
+/// The whole run.
+#[derive(Debug, Serialize)]
+struct Report {
+    scene: String,
+    size: u32,
+    frames: u32,
+    cores: usize,
+    /// `paravol render` of the same frames in this process, all cores.
+    single_process_ms_per_frame: Spread,
+    rows: Vec<Row>,
+}
+
+fn spec(size: u32, frames: u32, algorithm: &str, transport: &str) -> Result<String> {
+    let mut s = JobSpec::demo_spec();
+    s.name = Some(format!("bench {algorithm} {transport}"));
+    s.dataset.size = Some(size);
+    s.image.width = size;
+    s.image.height = size;
+    s.path =
+        paravol_common::camera::ViewPath::orbit(paravol_common::camera::Axis::Y, 0.0, 1.0, frames);
+    let text = s.to_toml();
+    let text = text.replace(
+        "algorithm = \"auto\"",
+        &format!("algorithm = \"{algorithm}\""),
+    );
+    let text = text.replace(
+        "transport = \"grpc\"",
+        &format!("transport = \"{transport}\""),
+    );
+    let check = JobSpec::from_toml(&text).context("the bench spec")?;
+    if check.to_toml() != text {
+        bail!("internal: the bench spec did not take algorithm/transport");
+    }
+    Ok(text)
+}
+
+/// Runs one job; returns (wall ms/frame, stats).
+async fn one_job(
+    client: &mut paravol_proto::pb::coordinator_client::CoordinatorClient<
+        tonic::transport::Channel,
+    >,
+    text: &str,
+) -> Result<(f64, pb::JobStats)> {
+    let started = Instant::now();
+    let reply = client
+        .submit_job(pb::SubmitJobRequest {
+            spec_toml: text.into(),
+            token: String::new(),
+        })
+        .await
+        .map_err(rpc_error)?
+        .into_inner();
+    let mut stream = client
+        .watch_job(pb::WatchJobRequest {
+            job_id: reply.job_id,
+        })
+        .await
+        .map_err(rpc_error)?
+        .into_inner();
+    let mut stats = None;
+    let mut done = 0;
+    while let Some(e) = stream.message().await.map_err(rpc_error)? {
+        done = e.frames_done;
+        if e.stats.is_some() {
+            stats = e.stats.clone();
+        }
+        match e.state.as_str() {
+            "finished" => break,
+            "failed" | "cancelled" => {
+                bail!("bench job {}: {} {}", reply.job_id, e.state, e.message)
+            }
+            _ => {}
+        }
+    }
+    let wall = started.elapsed().as_secs_f64() * 1e3 / f64::from(done.max(1));
+    Ok((wall, stats.unwrap_or_default()))
+}
+
+/// Runs `paravol bench cluster`.
+pub fn run(args: &BenchClusterArgs) -> Result<()> {
+    let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+    // The single-process render of the same frames.
+    let text = spec(args.size, args.frames, "rayfront", "grpc")?;
+    let resolved = JobSpec::from_toml(&text)?.resolve(&std::env::temp_dir())?;
+    let source = resolved.open_source()?;
+    let renderer = FrameRenderer::new(
+        Arc::clone(&source),
+        &resolved.tf,
+        resolved.settings.clone(),
+        16,
+        1 << 30,
+    )?;
+    renderer.render(&resolved.cameras[0], resolved.width, resolved.height)?;
+    let mut times = Vec::new();
+    for c in &resolved.cameras {
+        let t = Instant::now();
+        renderer.render(c, resolved.width, resolved.height)?;
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let single = Spread::of(&times);
+    tracing::info!(median_ms = single.median, "single-process render measured");
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    let mut rows = Vec::new();
+    for &n in &args.workers {
+        if n == 0 {
+            bail!("--workers: a cluster needs at least one worker");
+        }
+        let dir = std::env::temp_dir().join(format!("paravol-bench-{}-{n}", std::process::id()));
+        let cluster = LocalCluster::start(&dir, n, (cores / n as usize).max(1))?;
+        let result: Result<()> = rt.block_on(async {
+            let mut client = {
+                let started = Instant::now();
+                loop {
+                    match connect(&cluster.url).await {
+                        Ok(c) => break c,
+                        Err(e) if started.elapsed() > Duration::from_secs(20) => return Err(e),
+                        Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
+                    }
+                }
+            };
+            wait_for_workers(&mut client, n as usize, Duration::from_secs(60)).await?;
+            for transport in &args.transports {
+                for algorithm in &args.algorithms {
+                    let text = spec(args.size, args.frames, algorithm, transport)?;
+                    let mut wall = Vec::new();
+                    let mut all = Vec::new();
+                    for _ in 0..args.runs.max(1) {
+                        let (w, st) = one_job(&mut client, &text).await?;
+                        wall.push(w);
+                        all.push((w, st));
+                    }
+                    all.sort_by(|a, b| a.0.total_cmp(&b.0));
+                    let st = &all[all.len() / 2].1;
+                    let f = f64::from(args.frames);
+                    let worker_ms = (st.busy_ms + st.blocked_ms) as f64;
+                    let row = Row {
+                        workers: n,
+                        transport: transport.clone(),
+                        algorithm: algorithm.clone(),
+                        ms_per_frame: Spread::of(&wall),
+                        cells_per_frame: st.cells_fetched as f64 / f,
+                        kib_per_frame: st.bytes_on_wire as f64 / 1024.0 / f,
+                        blocked_ms_per_frame: st.blocked_ms as f64 / f,
+                        blocked_share: if worker_ms > 0.0 {
+                            st.blocked_ms as f64 / worker_ms
+                        } else {
+                            0.0
+                        },
+                    };
+                    tracing::info!(
+                        workers = n,
+                        %transport,
+                        %algorithm,
+                        ms_per_frame = row.ms_per_frame.median,
+                        "measured"
+                    );
+                    rows.push(row);
+                }
+            }
+            Ok(())
+        });
+        drop(cluster);
+        let _ = std::fs::remove_dir_all(&dir);
+        result?;
+    }
+    let report = Report {
+        scene: "capsid".into(),
+        size: args.size,
+        frames: args.frames,
+        cores,
+        single_process_ms_per_frame: single,
+        rows,
+    };
+    if args.json {
+        output::line(&serde_json::to_string_pretty(&report)?);
+        return Ok(());
+    }
+    output::line(&format!(
+        "capsid {s}^3 -> {s}^2, {} frames of a y orbit (1 deg steps), {} runs per row, {} cores",
+        args.frames,
+        args.runs,
+        cores,
+        s = args.size
+    ));
+    output::line(&format!(
+        "paravol render (one process, {} threads): {:.1} ms/frame (p10 {:.1}, p90 {:.1})",
+        rayon::current_num_threads(),
+        report.single_process_ms_per_frame.median,
+        report.single_process_ms_per_frame.p10,
+        report.single_process_ms_per_frame.p90
+    ));
+    output::line(&format!(
+        "{:>7} {:<9} {:<10} {:>9} {:>15} {:>11} {:>12} {:>8} {:>9}",
+        "workers",
+        "transport",
+        "algorithm",
+        "ms/frame",
+        "(min-max)",
+        "cells/frame",
+        "KiB/frame",
+        "blocked",
+        "vs render"
+    ));
+    for r in &report.rows {
+        output::line(&format!(
+            "{:>7} {:<9} {:<10} {:>9.1} {:>15} {:>11.1} {:>12.1} {:>7.0}% {:>8.2}x",
+            r.workers,
+            r.transport,
+            r.algorithm,
+            r.ms_per_frame.median,
+            format!("({:.1}-{:.1})", r.ms_per_frame.min, r.ms_per_frame.max),
+            r.cells_per_frame,
+            r.kib_per_frame,
+            100.0 * r.blocked_share,
+            r.ms_per_frame.median / report.single_process_ms_per_frame.median
+        ));
+    }
+    output::line(
+        "ms/frame: submission to last frame written, per frame (median run); \
+         blocked: workers' time waiting for cells over busy + blocked; vs render: ms/frame over the single-process median",
+    );
+    Ok(())
+}
