@@ -358,6 +358,61 @@ async fn a_killed_worker_is_replaced_and_the_frames_are_identical() {
     assert!(cluster.log("coordinator-0.log").contains("worker lost"));
 }
 
+/// SIGTERM one worker mid-job: it leaves at once (no lease to wait for),
+/// exits cleanly, and the job completes with the same frames.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_worker_stopped_with_sigterm_leaves_and_the_frames_are_identical() {
+    let mut cluster = Cluster::start("sigterm-worker", 3);
+    let mut client = cluster.client().await;
+    cluster.wait_workers(&mut client, 3).await;
+    let frames = 24;
+    let text = spec("rayfront", "quic", frames, 96);
+    let reply = client
+        .submit_job(pb::SubmitJobRequest {
+            spec_toml: text.clone(),
+            token: String::new(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut stream = client
+        .watch_job(pb::WatchJobRequest {
+            job_id: reply.job_id,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    while let Some(e) = stream.message().await.unwrap() {
+        if e.frames_done >= 1 {
+            break;
+        }
+    }
+    let mut victim = cluster.workers[2].take().unwrap();
+    let stopped = Instant::now();
+    let status = Command::new("kill")
+        .args(["-TERM", &victim.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let exit = victim.wait().unwrap();
+    assert!(exit.success(), "the worker exited with {exit}");
+    assert!(
+        stopped.elapsed() < Duration::from_secs(5),
+        "the worker took {:?} to stop",
+        stopped.elapsed()
+    );
+    let end = wait_job(&mut client, reply.job_id).await;
+    assert_eq!(end.state, "finished", "{}", end.message);
+    let want = expected_pngs(&text, &cluster.dir);
+    let got = frames_of(&mut client, reply.job_id, frames as usize).await;
+    for (f, (a, b)) in got.iter().zip(&want).enumerate() {
+        assert!(a == b, "frame {f} differs after the worker left");
+    }
+    assert!(cluster.log("coordinator-0.log").contains("worker left"));
+    assert!(cluster.log("worker-2.log").contains("left the cluster"));
+    assert!(!cluster.log("coordinator-0.log").contains("lease lapsed"));
+}
+
 /// kill -9 the coordinator mid-job and restart it: the job completes, no
 /// frame is lost or written twice.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -168,6 +168,16 @@ impl Coordinator for Shared {
         ))
     }
 
+    async fn leave(
+        &self,
+        request: Request<pb::LeaveRequest>,
+    ) -> Result<Response<pb::LeaveReply>, Status> {
+        let now = self.now_ms();
+        let r = request.into_inner();
+        let ok = self.lock().leave(r.worker_id, r.incarnation, now);
+        Ok(Response::new(pb::LeaveReply { ok }))
+    }
+
     type AssignmentsStream = Boxed<pb::Assignment>;
 
     async fn assignments(

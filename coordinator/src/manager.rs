@@ -326,6 +326,32 @@ impl Manager {
         Ok(())
     }
 
+    /// A worker leaves on purpose (it is shutting down): its work moves to
+    /// the others now rather than when its lease would lapse.
+    pub fn leave(&mut self, worker: u32, incarnation: u64, now_ms: u64) -> bool {
+        let Some(w) = self.registry.remove(worker, incarnation) else {
+            return false;
+        };
+        self.streams.remove(&worker);
+        tracing::info!(worker, name = %w.name, "worker left (shutting down)");
+        if let Some(id) = self.active
+            && self
+                .jobs
+                .get(&id)
+                .is_some_and(|j| j.nodes.contains(&worker))
+        {
+            let _ = self.store.add_event(
+                JobId(id),
+                "worker_left",
+                &format!("worker {worker} ({}) shut down", w.name),
+                now_ms,
+            );
+            self.start_epoch(id, now_ms);
+        }
+        self.schedule(now_ms);
+        true
+    }
+
     /// Expires lapsed leases and starts work; call every few hundred ms.
     pub fn tick(&mut self, now_ms: u64) {
         let lost = self.registry.expire(now_ms);

@@ -137,6 +137,15 @@ impl Registry {
             .collect()
     }
 
+    /// Removes a live registration (a worker leaving); `None` if stale.
+    pub fn remove(&mut self, id: u32, incarnation: u64) -> Option<WorkerEntry> {
+        if self.is_live(id, incarnation) {
+            self.workers.remove(&id)
+        } else {
+            None
+        }
+    }
+
     /// Live workers, by id.
     pub fn live(&self) -> Vec<WorkerEntry> {
         self.workers.values().cloned().collect()

@@ -67,7 +67,8 @@ pub struct WorkerConfig {
     pub threads: usize,
     /// Milliseconds between heartbeats.
     pub heartbeat_ms: u64,
-    /// Milliseconds to finish in-flight work after SIGTERM.
+    /// After SIGTERM, the longest wait (ms) for the coordinator to take
+    /// this worker's leave, so its work moves to the others at once.
     pub drain_ms: u64,
 }
 
@@ -107,7 +108,7 @@ pub struct Settings {
     pub quic: SocketAddr,
     /// Heartbeat interval.
     pub heartbeat: Duration,
-    /// Drain grace period.
+    /// The longest wait for the coordinator to take the leave on SIGTERM.
     pub drain: Duration,
 }
 

@@ -103,12 +103,12 @@ pub async fn run(
         identity,
         advertise_grpc,
         advertise_quic,
+        registered: std::sync::Mutex::new(None),
     };
     tokio::select! {
         r = worker.serve() => r,
         () = shutdown => {
-            tracing::info!(grace_ms = settings.drain.as_millis() as u64, "draining");
-            tokio::time::sleep(settings.drain).await;
+            worker.leave().await;
             Ok(())
         }
     }
@@ -121,6 +121,8 @@ struct Worker {
     identity: quic::Identity,
     advertise_grpc: String,
     advertise_quic: String,
+    /// The current registration, to leave with on shutdown.
+    registered: std::sync::Mutex<Option<Registration>>,
 }
 
 /// The registration of this worker.
@@ -168,10 +170,44 @@ impl Worker {
             lease_ms = reply.lease_ms,
             "registered"
         );
-        Ok(Registration {
+        let reg = Registration {
             id: reply.worker_id,
             incarnation: reply.incarnation,
+        };
+        *self.registered.lock().unwrap_or_else(|e| e.into_inner()) = Some(reg);
+        Ok(reg)
+    }
+
+    /// Shutting down: tells the coordinator this worker leaves, so its work
+    /// moves to the others at once (waiting at most the drain time); if the
+    /// coordinator cannot be told, its lease lapses instead.
+    async fn leave(&self) {
+        let reg = *self.registered.lock().unwrap_or_else(|e| e.into_inner());
+        let Some(reg) = reg else {
+            tracing::info!("shutting down (never registered)");
+            return;
+        };
+        let url = self.settings.config.coordinator.clone();
+        let told = tokio::time::timeout(self.settings.drain, async {
+            let mut client = CoordinatorClient::connect(url).await.ok()?;
+            client
+                .leave(pb::LeaveRequest {
+                    worker_id: reg.id,
+                    incarnation: reg.incarnation,
+                })
+                .await
+                .ok()
+                .map(|r| r.into_inner().ok)
         })
+        .await;
+        match told {
+            Ok(Some(true)) => tracing::info!(worker = reg.id, "left the cluster; shutting down"),
+            _ => tracing::warn!(
+                worker = reg.id,
+                drain_ms = self.settings.drain.as_millis() as u64,
+                "could not tell the coordinator; its lease will lapse"
+            ),
+        }
     }
 
     /// Registers, then follows assignments; registers again whenever the
