@@ -81,6 +81,21 @@ pub async fn run(
     if let Some(tx) = ready {
         let _ = tx.send(addr);
     }
+    // On shutdown, end the open streams first (workers register again with
+    // the next coordinator; watchers are told why), then stop serving.
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    {
+        let shared = shared.clone();
+        tokio::spawn(async move {
+            shutdown.await;
+            tracing::info!("shutting down: closing worker and watcher streams");
+            shared.lock().shut_down();
+            let _ = stop_tx.send(());
+        });
+    }
+    let shutdown = async move {
+        let _ = stop_rx.await;
+    };
     let service = CoordinatorServer::new(shared)
         .max_decoding_message_size(paravol_proto::MAX_MESSAGE_BYTES)
         .max_encoding_message_size(paravol_proto::MAX_MESSAGE_BYTES);

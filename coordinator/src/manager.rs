@@ -151,6 +151,7 @@ pub struct Manager {
     queue: Vec<u64>,
     active: Option<u64>,
     watchers: HashMap<u64, Vec<EventTx>>,
+    shutting_down: bool,
 }
 
 impl std::fmt::Debug for Manager {
@@ -188,6 +189,7 @@ impl Manager {
             queue: Vec::new(),
             active: None,
             watchers: HashMap::new(),
+            shutting_down: false,
         }
     }
 
@@ -352,8 +354,30 @@ impl Manager {
         true
     }
 
+    /// The coordinator is stopping: ends every assignment and watch stream
+    /// (watchers learn why) and stops declaring workers lost. Jobs stay in
+    /// the store and resume on the next start.
+    pub fn shut_down(&mut self) {
+        self.shutting_down = true;
+        for (_, (_, tx)) in self.streams.drain() {
+            let _ = tx.send(Err(tonic::Status::unavailable(
+                "the coordinator is shutting down",
+            )));
+        }
+        for (_, list) in self.watchers.drain() {
+            for tx in list {
+                let _ = tx.send(Err(tonic::Status::unavailable(
+                    "the coordinator is shutting down; the job resumes when it restarts (paravol watch JOB)",
+                )));
+            }
+        }
+    }
+
     /// Expires lapsed leases and starts work; call every few hundred ms.
     pub fn tick(&mut self, now_ms: u64) {
+        if self.shutting_down {
+            return;
+        }
         let lost = self.registry.expire(now_ms);
         for l in &lost {
             self.streams.remove(&l.worker.id);

@@ -467,12 +467,34 @@ pub fn workers(args: ListArgs) -> Result<()> {
     runtime()?.block_on(async move {
         let mut client = connect(&args.client.coordinator).await?;
         let reply = client.list_workers(pb::ListWorkersRequest {}).await.map_err(rpc_error)?.into_inner();
+        if args.json {
+            let rows: Vec<serde_json::Value> = reply
+                .workers
+                .iter()
+                .map(|w| {
+                    let c = w.counters.clone().unwrap_or_default();
+                    serde_json::json!({"id": w.worker_id, "name": w.name, "ready": w.ready,
+                        "grpc": w.grpc_addr, "quic": w.quic_addr, "threads": w.threads,
+                        "last_seen_ms_ago": w.last_seen_ms_ago, "job": c.job_id, "epoch": c.epoch,
+                        "cells_requested": c.cells_requested, "cells_received": c.cells_received,
+                        "cells_sent": c.cells_sent, "bytes_sent": c.bytes_sent,
+                        "bytes_received": c.bytes_received, "blocked_ms": c.blocked_ms,
+                        "busy_ms": c.busy_ms, "bytes_to": c.bytes_to})
+                })
+                .collect();
+            output::line(&serde_json::to_string_pretty(&rows)?);
+            return Ok(());
+        }
+        if reply.workers.is_empty() {
+            output::line("no live workers");
+        }
         for w in reply.workers {
             let c = w.counters.unwrap_or_default();
             output::line(&format!(
-                "worker {:>3} {:<16} grpc {:<21} quic {:<21} {} threads, seen {} ms ago, {} cells received, {:.1} MiB sent",
+                "worker {:>3} {:<16} {:<7} grpc {:<21} quic {:<21} {} threads, seen {} ms ago, {} cells received, {:.1} MiB sent",
                 w.worker_id,
                 w.name,
+                if w.ready { "ready" } else { "joining" },
                 w.grpc_addr,
                 w.quic_addr,
                 w.threads,

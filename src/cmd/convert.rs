@@ -16,7 +16,8 @@ use crate::output;
 /// Arguments of `paravol convert`.
 #[derive(Debug, Args)]
 pub struct ConvertArgs {
-    /// `IN OUT`: the input volume file and the output store (.pvs); with
+    /// `IN OUT`: the input volume file and the output: a store (.pvs), or
+    /// raw voxels with a JSON sidecar (.raw, for other renderers); with
     /// --scene, only `OUT`.
     #[arg(required = true, num_args = 1..=2, value_name = "IN OUT")]
     pub paths: Vec<PathBuf>,
@@ -34,6 +35,38 @@ pub struct ConvertArgs {
     pub verify: bool,
 }
 
+/// Writes the whole volume as raw voxels (x fastest, little-endian) and a
+/// JSON sidecar; a store input is read back cell by cell.
+fn write_raw(
+    args: &ConvertArgs,
+    input: Option<&std::path::Path>,
+    output: &std::path::Path,
+) -> Result<()> {
+    let volume = match (input, &args.scene) {
+        (Some(path), _) if path.extension().is_some_and(|e| e == "pvs") => {
+            read_whole_volume(&StoreSource::open(path)?)?
+        }
+        (Some(path), _) => format::read_volume(path)?,
+        (None, scene) => {
+            let scene =
+                paravol_common::scene::make_scene(scene.as_deref().unwrap_or("capsid"), args.size)?;
+            paravol_common::scene::scene_volume(scene.as_ref())
+        }
+    };
+    format::write_raw(&volume, output).with_context(|| format!("writing {}", output.display()))?;
+    let info = format::info(&volume);
+    output::line(&format!(
+        "wrote {} and its JSON sidecar: {}x{}x{} {:?}, sha256 {}",
+        output.display(),
+        info.dims[0],
+        info.dims[1],
+        info.dims[2],
+        info.voxel_type,
+        info.sha256
+    ));
+    Ok(())
+}
+
 /// Runs `paravol convert`.
 pub fn run(args: ConvertArgs) -> Result<()> {
     let (input_path, output) = match (&args.scene, args.paths.as_slice()) {
@@ -44,8 +77,14 @@ pub fn run(args: ConvertArgs) -> Result<()> {
             bail!("with --scene, give only the output store: `paravol convert --scene NAME OUT`")
         }
     };
+    if output.extension().is_some_and(|e| e == "raw") {
+        return write_raw(&args, input_path.as_deref(), &output);
+    }
     if output.extension().is_none_or(|e| e != "pvs") {
-        bail!("the output {} must end in .pvs", output.display());
+        bail!(
+            "the output {} must end in .pvs (a bricked store) or .raw (raw + JSON sidecar)",
+            output.display()
+        );
     }
     let input = InputArgs {
         scene: args.scene.clone(),

@@ -86,6 +86,18 @@ pub async fn run(
             quic: quic_addr,
         });
     }
+    for (what, bound, advertised) in [
+        ("grpc", grpc_addr, &settings.config.advertise_grpc),
+        ("quic", quic_addr, &settings.config.advertise_quic),
+    ] {
+        if bound.ip().is_unspecified() && advertised.is_none() {
+            tracing::warn!(
+                transport = what,
+                %bound,
+                "listening on all interfaces without an advertised address: peers on other hosts cannot reach {bound}; set advertise_{what}"
+            );
+        }
+    }
     let advertise_grpc = settings
         .config
         .advertise_grpc
@@ -407,7 +419,7 @@ impl Worker {
             .map(|p| PeerAddr {
                 id: NodeId(p.worker_id),
                 grpc: p.grpc_addr.clone(),
-                quic: p.quic_addr.parse().ok(),
+                quic: resolve(&p.quic_addr),
                 cert: p.quic_cert.clone(),
             })
             .collect();
@@ -454,6 +466,22 @@ impl Worker {
             "job epoch assigned"
         );
         Ok(runner)
+    }
+}
+
+/// A peer's QUIC address: `IP:port` or `host:port` (resolved once, at the
+/// start of the epoch). `None`, with a warning, when it does not resolve.
+fn resolve(addr: &str) -> Option<SocketAddr> {
+    use std::net::ToSocketAddrs;
+    if let Ok(a) = addr.parse() {
+        return Some(a);
+    }
+    match addr.to_socket_addrs() {
+        Ok(mut list) => list.next(),
+        Err(e) => {
+            tracing::warn!(addr, error = %e, "a peer's QUIC address does not resolve");
+            None
+        }
     }
 }
 

@@ -1,0 +1,49 @@
+# paravol images, built FROM scratch: no base image is pulled. The build
+# context is the directory deploy/docker/build.sh assembles: rootfs/ holds the
+# release binary, the shared libraries `ldd` lists for it and the dynamic
+# loader, at the paths the binary expects, plus an nsswitch.conf; state/
+# holds the empty directories the unprivileged user writes (/tmp and the
+# state directories).
+#
+#   stage `paravol`      the binary alone; runs any subcommand (CLI use)
+#   stage `coordinator`  `paravol coordinator`, gRPC API on TCP 7700
+#   stage `worker`       `paravol worker`, cells on TCP 7701 (gRPC) and UDP 7702 (QUIC)
+#
+# Settings come from PARAVOL_* variables (override them with `-e` or in
+# compose.yaml), or mount a TOML file and pass `--config FILE`.
+
+FROM scratch AS paravol
+COPY rootfs/ /
+COPY --chown=65534:65534 state/ /
+# Unprivileged (nobody:nogroup); the state directories are theirs.
+USER 65534:65534
+ENV PARAVOL_LOG=info
+ENTRYPOINT ["/usr/local/bin/paravol"]
+CMD ["--help"]
+
+FROM paravol AS coordinator
+ENV PARAVOL_LISTEN=0.0.0.0:7700 \
+    PARAVOL_STATE_DIR=/var/lib/paravol \
+    PARAVOL_DATA_ROOT=/srv/paravol/data
+WORKDIR /var/lib/paravol
+EXPOSE 7700/tcp
+# The job database and the jobs' frames: keep them in a volume so a
+# restarted container resumes its jobs.
+VOLUME ["/var/lib/paravol"]
+STOPSIGNAL SIGTERM
+CMD ["coordinator"]
+
+FROM paravol AS worker
+# Advertised addresses are per container (see compose.yaml): peers must be
+# able to reach them. advertise_quic must be a literal IP:port.
+ENV PARAVOL_COORDINATOR=http://coordinator:7700 \
+    PARAVOL_LISTEN_GRPC=0.0.0.0:7701 \
+    PARAVOL_LISTEN_QUIC=0.0.0.0:7702 \
+    PARAVOL_DATA_ROOT=/srv/paravol/data
+WORKDIR /var/lib/paravol-worker
+EXPOSE 7701/tcp 7702/udp
+# SIGTERM: the worker leaves the cluster (waiting at most drain_ms, 2 s by
+# default, for the coordinator) and exits 0; `docker stop -t` must allow
+# longer than that.
+STOPSIGNAL SIGTERM
+CMD ["worker"]
