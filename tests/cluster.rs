@@ -587,3 +587,35 @@ fn the_demo_runs_and_prints_its_summary() {
     }
     assert!(out.join("animation.gif").is_file());
 }
+
+/// `paravol bench cluster` runs end to end (tiny settings) and reports
+/// every row with frames identical to the single-process render.
+#[test]
+fn bench_cluster_reports_every_row_with_identical_frames() {
+    let o = Command::new(exe())
+        .args([
+            "bench",
+            "cluster",
+            "--json",
+            "--size",
+            "32",
+            "--frames",
+            "2",
+            "--runs",
+            "1",
+            "--workers",
+            "1",
+        ])
+        .env("PARAVOL_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let rows = report["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 6, "2 transports x 3 algorithms");
+    for r in rows {
+        assert_eq!(r["identical"], true, "{r}");
+        assert!(r["ms_per_frame"]["median"].as_f64().unwrap() > 0.0);
+    }
+    assert!(report["psnr_db"].as_f64().unwrap() > 30.0);
+}

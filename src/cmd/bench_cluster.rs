@@ -62,6 +62,8 @@ struct Row {
     blocked_ms_per_frame: f64,
     /// Blocked share of the workers' (busy + blocked) time.
     blocked_share: f64,
+    /// Frame 0 of every run was byte-identical to the single-process PNG.
+    identical: bool,
 }
 
 /// The whole run.
@@ -73,6 +75,10 @@ struct Report {
     cores: usize,
     /// `paravol render` of the same frames in this process, all cores.
     single_process_ms_per_frame: Spread,
+    /// Error of frame 0 (single process, so of every row: they are
+    /// byte-identical) against the f64 reference at 1/8-voxel steps.
+    psnr_db: f64,
+    max_abs_error: f64,
     rows: Vec<Row>,
 }
 
@@ -106,7 +112,7 @@ async fn one_job(
         tonic::transport::Channel,
     >,
     text: &str,
-) -> Result<(f64, pb::JobStats)> {
+) -> Result<(f64, pb::JobStats, Vec<u8>)> {
     let started = Instant::now();
     let reply = client
         .submit_job(pb::SubmitJobRequest {
@@ -139,7 +145,16 @@ async fn one_job(
         }
     }
     let wall = started.elapsed().as_secs_f64() * 1e3 / f64::from(done.max(1));
-    Ok((wall, stats.unwrap_or_default()))
+    let png = client
+        .fetch_file(pb::FetchFileRequest {
+            job_id: reply.job_id,
+            name: "frame_0000.png".into(),
+        })
+        .await
+        .map_err(rpc_error)?
+        .into_inner()
+        .data;
+    Ok((wall, stats.unwrap_or_default(), png))
 }
 
 /// Runs `paravol bench cluster`.
@@ -156,7 +171,18 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
         16,
         1 << 30,
     )?;
-    renderer.render(&resolved.cameras[0], resolved.width, resolved.height)?;
+    let (first, _) = renderer.render(&resolved.cameras[0], resolved.width, resolved.height)?;
+    let first_png = first.to_png()?;
+    let reference = paravol_common::render::reference::render_reference(
+        source.as_ref(),
+        &resolved.tf,
+        &resolved.settings,
+        &resolved.cameras[0],
+        resolved.width,
+        resolved.height,
+        0.125,
+    )?;
+    let err = paravol_common::image::compare(&first, &reference)?;
     let mut times = Vec::new();
     for c in &resolved.cameras {
         let t = Instant::now();
@@ -192,8 +218,10 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
                     let text = spec(args.size, args.frames, algorithm, transport)?;
                     let mut wall = Vec::new();
                     let mut all = Vec::new();
+                    let mut identical = true;
                     for _ in 0..args.runs.max(1) {
-                        let (w, st) = one_job(&mut client, &text).await?;
+                        let (w, st, png) = one_job(&mut client, &text).await?;
+                        identical &= png == first_png;
                         wall.push(w);
                         all.push((w, st));
                     }
@@ -214,6 +242,7 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
                         } else {
                             0.0
                         },
+                        identical,
                     };
                     tracing::info!(
                         workers = n,
@@ -237,12 +266,28 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
         frames: args.frames,
         cores,
         single_process_ms_per_frame: single,
+        psnr_db: err.psnr_db,
+        max_abs_error: err.max_abs,
         rows,
     };
     if args.json {
         output::line(&serde_json::to_string_pretty(&report)?);
-        return Ok(());
+    } else {
+        print_table(args, &report);
     }
+    if let Some(r) = report.rows.iter().find(|r| !r.identical) {
+        bail!(
+            "frame 0 of {} workers / {} / {} differs from the single-process render",
+            r.workers,
+            r.transport,
+            r.algorithm
+        );
+    }
+    Ok(())
+}
+
+fn print_table(args: &BenchClusterArgs, report: &Report) {
+    let cores = report.cores;
     output::line(&format!(
         "capsid {s}^3 -> {s}^2, {} frames of a y orbit (1 deg steps), {} runs per row, {} cores",
         args.frames,
@@ -251,11 +296,13 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
         s = args.size
     ));
     output::line(&format!(
-        "paravol render (one process, {} threads): {:.1} ms/frame (p10 {:.1}, p90 {:.1})",
+        "paravol render (one process, {} threads): {:.1} ms/frame (p10 {:.1}, p90 {:.1}); error vs the f64 reference: PSNR {:.1} dB, max abs {:.4}",
         rayon::current_num_threads(),
         report.single_process_ms_per_frame.median,
         report.single_process_ms_per_frame.p10,
-        report.single_process_ms_per_frame.p90
+        report.single_process_ms_per_frame.p90,
+        report.psnr_db,
+        report.max_abs_error
     ));
     output::line(&format!(
         "{:>7} {:<9} {:<10} {:>9} {:>15} {:>11} {:>12} {:>8} {:>9}",
@@ -267,7 +314,7 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
         "cells/frame",
         "KiB/frame",
         "blocked",
-        "vs render"
+        "time/render"
     ));
     for r in &report.rows {
         output::line(&format!(
@@ -285,7 +332,14 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
     }
     output::line(
         "ms/frame: submission to last frame written, per frame (median run); \
-         blocked: workers' time waiting for cells over busy + blocked; vs render: ms/frame over the single-process median",
+         blocked: workers' time waiting for cells over busy + blocked; time/render: ms/frame over the single-process median",
     );
-    Ok(())
+    output::line(&format!(
+        "frame 0 of every run {} byte-identical to the single-process render, so every row has its error",
+        if report.rows.iter().all(|r| r.identical) {
+            "is"
+        } else {
+            "is NOT"
+        }
+    ));
 }
