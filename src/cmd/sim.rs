@@ -553,17 +553,18 @@ fn calibrate(args: &CalibrateArgs) -> Result<()> {
                 let (_, s) = r.render(cam, size, size)?;
                 let ns = t.elapsed().as_nanos() as f64;
                 let m = s.march;
-                // Traversal steps cost what a planning walk costs (measured
-                // directly); the rest of the time is fitted.
+                // Every term is fitted, the per-segment cost too: a kernel
+                // segment is not a planning walk step (that one is
+                // measured directly, for the planners).
                 rows.push(vec![
                     m.samples as f64,
                     m.samples_read as f64,
                     m.samples_composited as f64,
                     s.rays as f64,
+                    (m.segments + m.empty_segments) as f64,
                 ]);
-                let traversal_ns = (m.segments + m.empty_segments) as f64 * walk_ns;
-                ys.push((ns - traversal_ns).max(0.0));
-                totals.push((ns, traversal_ns));
+                ys.push(ns);
+                totals.push(ns);
             }
             Ok(())
         })?;
@@ -606,7 +607,7 @@ fn calibrate(args: &CalibrateArgs) -> Result<()> {
         ns_per_sample: coef[0],
         ns_per_read: coef[1],
         ns_per_composited: coef[2],
-        ns_per_segment: walk_ns,
+        ns_per_segment: coef[4],
         ns_per_ray: coef[3],
         ns_per_walk: walk_ns,
         ns_per_cell_load: load_ns,
@@ -615,8 +616,8 @@ fn calibrate(args: &CalibrateArgs) -> Result<()> {
     };
     // How well the model explains the measurements.
     let mut worst = 0.0f64;
-    for (row, (total, traversal)) in rows.iter().zip(&totals) {
-        let p: f64 = row.iter().zip(&coef).map(|(a, b)| a * b).sum::<f64>() + traversal;
+    for (row, total) in rows.iter().zip(&totals) {
+        let p: f64 = row.iter().zip(&coef).map(|(a, b)| a * b).sum::<f64>();
         worst = worst.max(((p - total) / total).abs());
     }
     let text = serde_json::to_string_pretty(&model)?;

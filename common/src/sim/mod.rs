@@ -64,17 +64,21 @@ pub struct CostModel {
 
 impl Default for CostModel {
     /// Measured on the development machine (2-core Xeon, one thread) by
-    /// `paravol sim calibrate`; see docs/simulation.md.
+    /// `paravol sim calibrate` on 2026-12-14, the same values as
+    /// docs/sim/calibration.json; see docs/simulation.md.
     fn default() -> CostModel {
+        // `paravol sim calibrate` (6 frames per configuration), 2026-12-14.
+        // The fit put all of the sampling time on composited samples; its
+        // worst relative error was 63% (docs/simulation.md says why).
         CostModel {
-            ns_per_sample: 8.04,
-            ns_per_read: 20.25,
-            ns_per_composited: 3.28,
-            ns_per_segment: 1.18,
-            ns_per_ray: 258.3,
-            ns_per_walk: 101.9,
-            ns_per_cell_load: 98_085.0,
-            ns_per_cell_receive: 69_583.0,
+            ns_per_sample: 0.0,
+            ns_per_read: 0.0,
+            ns_per_composited: 38.039_722_326_776_8,
+            ns_per_segment: 93.321_228_425_594_61,
+            ns_per_ray: 0.0,
+            ns_per_walk: 93.321_228_425_594_61,
+            ns_per_cell_load: 93_197.342_741_935_48,
+            ns_per_cell_receive: 68_884.270_161_290_32,
             slowdown: 1.0,
         }
     }
