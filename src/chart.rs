@@ -6,6 +6,10 @@ use std::sync::Once;
 
 use anyhow::{Context, Result, anyhow};
 use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
+
+/// Where a chart's legend goes.
+pub use plotters::prelude::SeriesLabelPosition;
 
 static FONT: &[u8] = include_bytes!("../assets/fonts/DejaVuSans.ttf");
 
@@ -27,6 +31,15 @@ pub struct Series {
     pub points: Vec<(f64, f64)>,
     /// Draw points only (no line).
     pub scatter: bool,
+    /// Text drawn beside each point, in order (fewer labels than points
+    /// leave the rest unlabelled).
+    pub labels: Vec<String>,
+    /// Marker radius in pixels; 0 picks the default (4 for scatter, 3 on
+    /// lines).
+    pub marker_px: u32,
+    /// Draw markers as rings rather than dots, so a point drawn earlier at
+    /// the same place stays visible (used to mark one point of a scatter).
+    pub ring: bool,
 }
 
 impl Series {
@@ -36,16 +49,48 @@ impl Series {
             name: name.to_string(),
             points,
             scatter: false,
+            labels: Vec::new(),
+            marker_px: 0,
+            ring: false,
         }
     }
 
     /// A scatter series.
-    #[cfg_attr(not(test), allow(dead_code))]
     pub fn scatter(name: &str, points: Vec<(f64, f64)>) -> Series {
         Series {
-            name: name.to_string(),
-            points,
             scatter: true,
+            ..Series::line(name, points)
+        }
+    }
+
+    /// The series with a label beside each point.
+    pub fn labelled(mut self, labels: Vec<String>) -> Series {
+        self.labels = labels;
+        self
+    }
+
+    /// The series drawn with rings of radius `px` as markers.
+    pub fn rings(mut self, px: u32) -> Series {
+        self.marker_px = px;
+        self.ring = true;
+        self
+    }
+
+    /// Marker radius in pixels.
+    fn radius(&self) -> i32 {
+        match (self.marker_px, self.scatter) {
+            (0, true) => 4,
+            (0, false) => 3,
+            (px, _) => px.min(64) as i32,
+        }
+    }
+
+    /// Marker style in `colour`.
+    fn marker_style(&self, colour: RGBColor) -> ShapeStyle {
+        if self.ring {
+            colour.stroke_width(2)
+        } else {
+            colour.filled()
         }
     }
 }
@@ -65,6 +110,8 @@ pub struct Chart {
     pub log_x: bool,
     /// Logarithmic y axis.
     pub log_y: bool,
+    /// Where the legend goes (plotters' default: middle right).
+    pub legend_position: SeriesLabelPosition,
 }
 
 const COLOURS: [RGBColor; 8] = [
@@ -88,6 +135,7 @@ impl Chart {
             series: Vec::new(),
             log_x: false,
             log_y: false,
+            legend_position: SeriesLabelPosition::MiddleRight,
         }
     }
 
@@ -176,33 +224,66 @@ impl Chart {
                     .map_err(|e| anyhow!("{e}"))?;
                 for (i, s) in self.series.iter().enumerate() {
                     let colour = COLOURS[i % COLOURS.len()];
-                    let pts: Vec<(f64, f64)> = s
+                    // Labels follow their points through the filter.
+                    let pts: Vec<((f64, f64), Option<&str>)> = s
                         .points
                         .iter()
                         .copied()
-                        .filter(|(x, y)| x.is_finite() && y.is_finite())
+                        .enumerate()
+                        .filter(|(_, (x, y))| x.is_finite() && y.is_finite())
+                        .map(|(j, p)| (p, s.labels.get(j).map(String::as_str)))
                         .collect();
-                    if s.scatter {
+                    let radius = s.radius();
+                    let style = s.marker_style(colour);
+                    let legend_style = style;
+                    if !s.scatter {
+                        let line: Vec<(f64, f64)> = pts.iter().map(|(p, _)| *p).collect();
                         chart
-                            .draw_series(pts.iter().map(|p| Circle::new(*p, 4, colour.filled())))
-                            .map_err(|e| anyhow!("{e}"))?
-                            .label(s.name.clone())
-                            .legend(move |(x, y)| Circle::new((x + 10, y), 4, colour.filled()));
-                    } else {
-                        chart
-                            .draw_series(LineSeries::new(pts.clone(), colour.stroke_width(2)))
+                            .draw_series(LineSeries::new(line, colour.stroke_width(2)))
                             .map_err(|e| anyhow!("{e}"))?
                             .label(s.name.clone())
                             .legend(move |(x, y)| {
                                 PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
                             });
-                        chart
-                            .draw_series(pts.iter().map(|p| Circle::new(*p, 3, colour.filled())))
-                            .map_err(|e| anyhow!("{e}"))?;
                     }
+                    let markers = chart
+                        .draw_series(pts.iter().map(|(p, _)| {
+                            EmptyElement::at(*p) + Circle::new((0, 0), radius, style)
+                        }))
+                        .map_err(|e| anyhow!("{e}"))?;
+                    if s.scatter {
+                        markers.label(s.name.clone()).legend(move |(x, y)| {
+                            Circle::new((x + 10, y), radius.min(6), legend_style)
+                        });
+                    }
+                    // Labels of points at about one height alternate above
+                    // and below them, in x order, so neighbours overlap less;
+                    // in the right quarter they go left of their points, so
+                    // the plot's edge does not cut them.
+                    let offsets = label_offsets(&pts, y0, y1, radius);
+                    let right_from = if self.log_x {
+                        (x0.ln() + (x1.ln() - x0.ln()) * 0.75).exp()
+                    } else {
+                        x0 + (x1 - x0) * 0.75
+                    };
+                    chart
+                        .draw_series(pts.iter().zip(offsets).filter_map(|((p, label), dy)| {
+                            let label = (*label)?;
+                            let font = ("sans-serif", 12).into_font().color(&BLACK);
+                            let (dx, font) = if p.0 > right_from {
+                                (-radius - 3, font.pos(Pos::new(HPos::Right, VPos::Top)))
+                            } else {
+                                (radius + 3, font)
+                            };
+                            Some(
+                                EmptyElement::at(*p) + Text::new(label.to_string(), (dx, dy), font),
+                            )
+                        }))
+                        .map_err(|e| anyhow!("{e}"))?;
                 }
                 chart
                     .configure_series_labels()
+                    .position(self.legend_position.clone())
                     .background_style(WHITE.mix(0.85))
                     .border_style(BLACK)
                     .label_font(("sans-serif", 14))
@@ -236,9 +317,55 @@ impl Chart {
     }
 }
 
+/// Vertical pixel offsets of point labels: points within 2% of the y span
+/// of each other form a row; along a row, in x order, labels take turns
+/// above and below, one line further out each round.
+fn label_offsets(points: &[((f64, f64), Option<&str>)], y0: f64, y1: f64, radius: i32) -> Vec<i32> {
+    let near = (y1 - y0).abs() * 0.02;
+    let slots = [
+        -radius - 14,
+        radius + 2,
+        -radius - 28,
+        radius + 16,
+        -radius - 42,
+        radius + 30,
+    ];
+    points
+        .iter()
+        .enumerate()
+        .map(|(i, ((x, y), _))| {
+            let rank = points
+                .iter()
+                .enumerate()
+                .filter(|(j, ((xo, yo), _))| {
+                    (yo - y).abs() <= near && (xo < x || (xo == x && *j < i))
+                })
+                .count();
+            slots[rank % slots.len()]
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn labels_in_a_row_alternate() {
+        let pts = [
+            ((3.0, 10.0), None),
+            ((1.0, 10.0), None),
+            ((2.0, 10.05), None),
+            ((2.0, 20.0), None),
+            ((1.0, 10.0), None),
+        ];
+        // Row at 10: x order 1.0 (#1), 1.0 (#4), 2.0, 3.0; the point at 20
+        // is alone.
+        assert_eq!(
+            label_offsets(&pts, 0.0, 20.0, 4),
+            vec![20, -18, -32, -18, 6]
+        );
+    }
 
     #[test]
     fn writes_png_and_svg() {
@@ -249,15 +376,19 @@ mod tests {
             "ideal",
             vec![(1.0, 1.0), (2.0, 2.0), (4.0, 4.0)],
         ));
-        c.series.push(Series::scatter(
-            "measured",
-            vec![(1.0, 1.0), (2.0, 1.9), (4.0, 3.5)],
-        ));
+        c.series.push(
+            Series::scatter("measured", vec![(1.0, 1.0), (2.0, 1.9), (4.0, 3.5)])
+                .labelled(vec!["one".into(), "two".into()]),
+        );
+        c.series
+            .push(Series::scatter("marked", vec![(2.0, 1.9)]).rings(9));
+        c.legend_position = SeriesLabelPosition::LowerRight;
         c.log_x = true;
         c.write(&dir.join("c")).unwrap();
         let png = std::fs::read(dir.join("c.png")).unwrap();
         assert_eq!(&png[1..4], b"PNG");
         let svg = std::fs::read_to_string(dir.join("c.svg")).unwrap();
         assert!(svg.contains("speedup") && svg.contains("<svg"));
+        assert!(svg.contains("two") && svg.contains("marked"));
     }
 }

@@ -197,12 +197,26 @@ impl Lut {
     /// Samples `tf` for a step of `step_voxels` voxel lengths.
     pub fn new(tf: &TransferFunction, step_voxels: f32) -> Lut {
         let (lo, hi) = tf.domain();
+        // The span in f64: control points near ±f32::MAX must not overflow.
+        let (lo, hi) = (f64::from(lo), f64::from(hi));
         let span = if hi > lo { hi - lo } else { 1.0 };
-        let step = f64::from(span) / (LUT_SIZE - 1) as f64;
+        // A step at the lowest control value (two points there) must not
+        // leak to the values below it, which the table clamps to entry 0:
+        // then the table starts one entry lower, where the held value is.
+        let below = lo - span;
+        let step_at_lo =
+            tf.opacity_at(below) != tf.opacity_at(lo) || tf.color_at(below) != tf.color_at(lo);
+        let (start, step, inv_step) = if step_at_lo {
+            let d = span / (LUT_SIZE - 2) as f64;
+            (lo - d, d, 1.0 / d)
+        } else {
+            let n = (LUT_SIZE - 1) as f64;
+            (lo, span / n, n / span)
+        };
         let exponent = f64::from(step_voxels);
         let entries: Vec<Vec4> = (0..LUT_SIZE)
             .map(|i| {
-                let v = f64::from(lo) + step * i as f64;
+                let v = start + step * i as f64;
                 let a = tf.opacity_at(v).clamp(0.0, 1.0);
                 let corrected = if a == 0.0 {
                     0.0
@@ -226,8 +240,8 @@ impl Lut {
             };
         }
         Lut {
-            lo,
-            inv_step: ((LUT_SIZE - 1) as f64 / f64::from(span)) as f32,
+            lo: start as f32,
+            inv_step: inv_step as f32,
             entries,
             next_opaque,
         }
@@ -385,6 +399,42 @@ pub fn preset(name: &str, range: ValueRange) -> Result<TransferFunction, TfError
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_step_at_the_lowest_value_does_not_leak_below_it() {
+        let tf = TransferFunction {
+            opacity: vec![[100.0, 0.0], [100.0, 0.5]],
+            color: vec![[100.0, 1.0, 1.0, 1.0]],
+        };
+        let lut = Lut::new(&tf, 1.0);
+        assert_eq!(lut.alpha(99.0), 0.0);
+        assert_eq!(lut.alpha(0.0), 0.0);
+        // The table is linear between entries: at the step itself it is
+        // within one part in a thousand of the upper side.
+        assert!(
+            (lut.alpha(100.0) - 0.5).abs() < 1e-3,
+            "{}",
+            lut.alpha(100.0)
+        );
+        assert_eq!(lut.alpha(200.0), 0.5);
+        assert!(!lut.is_transparent(ValueRange {
+            min: 100.0,
+            max: 100.0
+        }));
+    }
+
+    #[test]
+    fn a_domain_wider_than_f32_can_span_builds_a_table() {
+        let tf = TransferFunction {
+            opacity: vec![[-2e38, 0.0], [2e38, 1.0]],
+            color: vec![[-2e38, 0.0, 0.0, 0.0], [2e38, 1.0, 1.0, 1.0]],
+        };
+        let lut = Lut::new(&tf, 1.0);
+        let mid = lut.alpha(0.0);
+        assert!((0.45..=0.55).contains(&mid), "{mid}");
+        assert_eq!(lut.alpha(-3e38), 0.0);
+        assert_eq!(lut.alpha(3e38), 1.0);
+    }
 
     #[test]
     fn parses_and_rejects_toml() {

@@ -23,6 +23,8 @@ pub enum BenchCommand {
     Render(BenchRenderArgs),
     /// The loopback cluster (1, 2, 4 workers; gRPC and QUIC; each algorithm) against `paravol render`.
     Cluster(super::bench_cluster::BenchClusterArgs),
+    /// Speed against accuracy: every quality knob, PSNR against the reference, the Pareto front.
+    Accuracy(super::bench_accuracy::BenchAccuracyArgs),
 }
 
 /// Arguments of `paravol bench render`.
@@ -65,7 +67,7 @@ struct CaseResult {
 }
 
 /// The capsid/simple transfer function with opacity `alpha` per occupied voxel.
-fn seed_tf(alpha: f32, colour: [f32; 3]) -> TransferFunction {
+pub(super) fn seed_tf(alpha: f32, colour: [f32; 3]) -> TransferFunction {
     TransferFunction {
         opacity: vec![[0.0, 0.0], [40.0, 0.0], [128.0, alpha], [255.0, alpha]],
         color: vec![
@@ -138,6 +140,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Render(args) => bench_render(&args),
         BenchCommand::Cluster(args) => super::bench_cluster::run(&args),
+        BenchCommand::Accuracy(args) => super::bench_accuracy::run(&args),
     }
 }
 

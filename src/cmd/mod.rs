@@ -1,6 +1,7 @@
 //! Command-line interface: argument types and dispatch.
 
 mod bench;
+mod bench_accuracy;
 mod bench_cluster;
 mod cluster;
 mod convert;

@@ -1,0 +1,1122 @@
+//! `paravol bench accuracy`: speed against accuracy for every quality knob.
+//!
+//! For each scene the command renders one orbit with a set of settings: the
+//! default, each knob varied alone from the default, and a few combined
+//! "fast" and "accurate" corners (not the cartesian product, so a full run
+//! stays short). It times every frame, compares two or three frames with the
+//! f64 reference renderer, prints a table, and writes `accuracy.json` and one
+//! chart per scene (ms/frame against PSNR, the Pareto front drawn, the
+//! default marked).
+//!
+//! Invariants:
+//! - every setting of a scene is compared with the same reference images
+//!   (the default's look: its shading, the scene's transfer function, the
+//!   f64 renderer at [`REFERENCE_STEP`]), so a scene's PSNR figures share one
+//!   target and its front means something; a setting that turns shading off
+//!   is scored by how far it is from the shaded picture;
+//! - settings are interleaved frame by frame (in a rotating order), so a
+//!   change of load on a shared machine falls on every setting alike;
+//! - [`pareto_front`] is a pure function of the figures.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use paravol_common::camera::{Axis, Camera, Projection, ViewPath};
+use paravol_common::cell::DEFAULT_CELL_SIZE;
+use paravol_common::image::{Image, ImageDiff, compare};
+use paravol_common::render::reference::{REFERENCE_STEP, render_reference};
+use paravol_common::render::sample::Interp;
+use paravol_common::render::{FrameRenderer, RenderSettings};
+use paravol_common::scene::{SceneSource, make_scene};
+use paravol_common::source::CellSource;
+use paravol_common::tf::TransferFunction;
+use paravol_common::tile::DEFAULT_TILE_SIZE;
+use serde::Serialize;
+
+use super::input::InputArgs;
+use super::render::Spread;
+use crate::chart::{Chart, Series, SeriesLabelPosition};
+use crate::output;
+
+/// Arguments of `paravol bench accuracy`.
+#[derive(Debug, Args)]
+pub struct BenchAccuracyArgs {
+    /// Print the JSON report on stdout instead of the table.
+    #[arg(long)]
+    pub json: bool,
+    /// Directory for `accuracy.json` and the charts (`<scene>.png`, `.svg`).
+    #[arg(long, default_value = "docs/accuracy")]
+    pub out: PathBuf,
+    /// A short, noisy run for development: half-size scenes, 3 frames after
+    /// 1 warm-up, one reference frame.
+    #[arg(long)]
+    pub quick: bool,
+    /// Measured frames per setting (after warm-up); default 20 (at least the
+    /// number of settings, so each takes every place in the rotating order),
+    /// or 3 with --quick.
+    #[arg(long)]
+    pub frames: Option<u32>,
+    /// Warm-up frames per setting; default 2, or 1 with --quick.
+    #[arg(long)]
+    pub warmup: Option<u32>,
+    /// Frames compared with the reference (spread over the orbit); default
+    /// 3, or 1 with --quick.
+    #[arg(long)]
+    pub reference_frames: Option<u32>,
+    /// Directory with the real volumes (see its README); skipped when
+    /// missing.
+    #[arg(long, default_value = "../shared/data")]
+    pub data: PathBuf,
+    /// Only these scenes (capsid, simple, or a file stem such as
+    /// colin27_t1_head); repeatable.
+    #[arg(long = "scene")]
+    pub scenes: Vec<String>,
+    /// Relative time difference below which two settings count as equally
+    /// fast when deciding the front (timings repeat to about this much).
+    #[arg(long, default_value_t = 0.02)]
+    pub time_tie: f64,
+}
+
+/// How close two figures must be to count as a tie when deciding dominance.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Ties {
+    /// Relative: `q` is clearly faster than `p` when
+    /// `q_ms < p_ms * (1 - time_rel)`.
+    pub time_rel: f64,
+    /// Absolute: `q` is clearly more accurate when
+    /// `q_psnr > p_psnr + psnr_db`.
+    pub psnr_db: f64,
+}
+
+/// Whether each point `(ms, psnr_db)` lies on the Pareto front, where lower
+/// time and higher PSNR are better.
+///
+/// `q` dominates `p` when it is no slower and no less accurate, and clearly
+/// better in one of the two (by more than `ties`); with zero ties this is
+/// plain Pareto dominance. A point with a time that is not a finite
+/// non-negative number, or a NaN PSNR, is never on the front and dominates
+/// nothing; an infinite PSNR (identical to the reference) beats every
+/// finite one. Because a dominating point is also dominating without ties,
+/// the front is never empty when one point is valid.
+pub fn pareto_front(points: &[(f64, f64)], ties: Ties) -> Vec<bool> {
+    points
+        .iter()
+        .map(|&p| valid(p) && !points.iter().any(|&q| dominates(q, p, ties)))
+        .collect()
+}
+
+/// The front's points ordered by time, for drawing it as a line.
+pub fn front_line(points: &[(f64, f64)], on_front: &[bool]) -> Vec<(f64, f64)> {
+    let mut line: Vec<(f64, f64)> = points
+        .iter()
+        .zip(on_front)
+        .filter(|(_, on)| **on)
+        .map(|(p, _)| *p)
+        .collect();
+    line.sort_by(|a, b| a.0.total_cmp(&b.0).then(b.1.total_cmp(&a.1)));
+    line
+}
+
+fn valid((ms, psnr): (f64, f64)) -> bool {
+    ms.is_finite() && ms >= 0.0 && !psnr.is_nan()
+}
+
+fn dominates(q: (f64, f64), p: (f64, f64), ties: Ties) -> bool {
+    valid(q)
+        && valid(p)
+        && q.0 <= p.0
+        && q.1 >= p.1
+        && (q.0 < p.0 * (1.0 - ties.time_rel) || q.1 > p.1 + ties.psnr_db)
+}
+
+/// PSNR differences below this count as ties (far below what any knob
+/// changes, far above f32 noise in the comparison).
+const PSNR_TIE_DB: f64 = 0.01;
+
+/// How a setting relates to the default.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+enum Kind {
+    /// The default (`RenderSettings::default()`, default cell and tile).
+    Default,
+    /// One knob changed from the default.
+    Knob,
+    /// Several knobs changed together.
+    Corner,
+    /// The default measured a second time: not a point of the chart or the
+    /// front, only a gauge of timing noise.
+    Control,
+}
+
+/// One point of the sweep: the render settings plus the execution
+/// parameters that change speed but, by the determinism invariant, never a
+/// pixel.
+#[derive(Debug, Clone, Serialize)]
+struct Setting {
+    name: String,
+    kind: Kind,
+    render: RenderSettings,
+    cell: u32,
+    tile: u32,
+}
+
+impl Setting {
+    fn default_setting() -> Setting {
+        Setting {
+            name: "default".into(),
+            kind: Kind::Default,
+            render: RenderSettings::default(),
+            cell: DEFAULT_CELL_SIZE,
+            tile: DEFAULT_TILE_SIZE,
+        }
+    }
+
+    fn same_as(&self, other: &Setting) -> bool {
+        self.render == other.render && self.cell == other.cell && self.tile == other.tile
+    }
+
+    /// "trilinear, step 1, shading, ET 0.99, cell 16, tile 16".
+    fn describe(&self) -> String {
+        let r = &self.render;
+        format!(
+            "{}, step {}, {}, ET {}, cell {}, tile {}",
+            interp_name(r.interp),
+            r.step_voxels,
+            if r.shading.is_some() {
+                "shading"
+            } else {
+                "no shading"
+            },
+            et_name(r.early_termination),
+            self.cell,
+            self.tile
+        )
+    }
+}
+
+fn interp_name(interp: Interp) -> &'static str {
+    match interp {
+        Interp::Nearest => "nearest",
+        Interp::Trilinear => "trilinear",
+    }
+}
+
+fn et_name(threshold: f32) -> String {
+    if threshold >= 1.0 {
+        "off".into()
+    } else {
+        threshold.to_string()
+    }
+}
+
+/// The sweep: the default first, then each knob alone, then the corners.
+/// Variants equal to the default, or to an earlier variant, are dropped.
+fn sweep() -> Vec<Setting> {
+    let base = Setting::default_setting();
+    let mut out = vec![base.clone()];
+    let mut add = |kind: Kind, name: String, change: &dyn Fn(&mut Setting)| {
+        let mut s = base.clone();
+        change(&mut s);
+        s.name = name;
+        s.kind = kind;
+        if !out.iter().any(|o| o.same_as(&s)) {
+            out.push(s);
+        }
+    };
+    for step in [2.0f32, 1.0, 0.5, 0.25] {
+        add(Kind::Knob, format!("step {step}"), &|s| {
+            s.render.step_voxels = step;
+        });
+    }
+    for interp in [Interp::Nearest, Interp::Trilinear] {
+        add(Kind::Knob, interp_name(interp).into(), &|s| {
+            s.render.interp = interp;
+        });
+    }
+    let shading = base.render.shading.clone().unwrap_or_default();
+    add(Kind::Knob, "no shading".into(), &|s| {
+        s.render.shading = None
+    });
+    add(Kind::Knob, "shading".into(), &|s| {
+        s.render.shading = Some(shading.clone());
+    });
+    for threshold in [0.95f32, 0.99, 1.0] {
+        add(Kind::Knob, format!("ET {}", et_name(threshold)), &|s| {
+            s.render.early_termination = threshold;
+        });
+    }
+    for cell in [8u32, 16, 32] {
+        add(Kind::Knob, format!("cell {cell}"), &|s| s.cell = cell);
+    }
+    for tile in [8u32, 16, 32] {
+        add(Kind::Knob, format!("tile {tile}"), &|s| s.tile = tile);
+    }
+    let corner = |interp, step, shade: bool, threshold| {
+        let shading = shading.clone();
+        move |s: &mut Setting| {
+            s.render.interp = interp;
+            s.render.step_voxels = step;
+            s.render.shading = shade.then(|| shading.clone());
+            s.render.early_termination = threshold;
+        }
+    };
+    let corners = [
+        (
+            "fastest: nearest, step 2, no shading, ET 0.95",
+            corner(Interp::Nearest, 2.0, false, 0.95),
+        ),
+        (
+            "fast: nearest, step 2, ET 0.95",
+            corner(Interp::Nearest, 2.0, true, 0.95),
+        ),
+        (
+            "fast: step 2, ET 0.95",
+            corner(Interp::Trilinear, 2.0, true, 0.95),
+        ),
+        (
+            "accurate: step 0.5, ET off",
+            corner(Interp::Trilinear, 0.5, true, 1.0),
+        ),
+        (
+            "accurate: step 0.25, ET off",
+            corner(Interp::Trilinear, 0.25, true, 1.0),
+        ),
+    ];
+    for (name, change) in &corners {
+        add(Kind::Corner, (*name).into(), change);
+    }
+    // The default once more, as a control: the difference between its
+    // time and the default's is the measurement's noise.
+    out.push(Setting {
+        name: "default again (control)".into(),
+        kind: Kind::Control,
+        ..base.clone()
+    });
+    out
+}
+
+/// Where a scene's cells come from.
+#[derive(Debug, Clone)]
+enum Origin {
+    /// A built-in scene at a size.
+    Procedural { scene: &'static str, size: u32 },
+    /// A volume file, opened as `paravol render --input` opens it.
+    File(PathBuf),
+}
+
+/// One scene of the benchmark.
+#[derive(Debug, Clone)]
+struct Scene {
+    /// Short name, also the chart's file stem ("capsid256").
+    name: String,
+    /// Chart and table title.
+    title: String,
+    origin: Origin,
+    tf: TransferFunction,
+}
+
+impl Scene {
+    fn procedural(scene: &'static str, size: u32) -> Scene {
+        Scene {
+            name: format!("{scene}{size}"),
+            title: format!("{scene} {size}³ → {size}², α 0.01, orthographic orbit"),
+            origin: Origin::Procedural { scene, size },
+            tf: super::bench::seed_tf(0.01, [0.6, 0.8, 1.0]),
+        }
+    }
+
+    fn file(path: &Path) -> Result<Scene> {
+        let opened = file_input(path, DEFAULT_CELL_SIZE).open()?;
+        let stem = file_stem(path);
+        let dims = opened.source.grid().dims();
+        let side = image_side(opened.source.as_ref());
+        Ok(Scene {
+            title: format!(
+                "{stem} {}×{}×{} → {side}², preset soft, orthographic orbit",
+                dims.x, dims.y, dims.z
+            ),
+            name: stem,
+            origin: Origin::File(path.to_path_buf()),
+            tf: opened.default_tf,
+        })
+    }
+
+    fn source(&self, cell: u32) -> Result<Arc<dyn CellSource>> {
+        match &self.origin {
+            Origin::Procedural { scene, size } => {
+                let scene = make_scene(scene, *size)?;
+                Ok(Arc::new(SceneSource::new(scene, cell)?))
+            }
+            Origin::File(path) => Ok(file_input(path, cell).open()?.source),
+        }
+    }
+}
+
+fn file_input(path: &Path, cell: u32) -> InputArgs {
+    InputArgs {
+        scene: None,
+        input: Some(path.to_path_buf()),
+        size: 256,
+        cell: Some(cell),
+    }
+}
+
+/// "colin27_t1_head" for "colin27_t1_head.nii.gz".
+fn file_stem(path: &Path) -> String {
+    path.file_name()
+        .map(|n| {
+            n.to_string_lossy()
+                .split('.')
+                .next()
+                .unwrap_or("volume")
+                .to_string()
+        })
+        .unwrap_or_else(|| "volume".into())
+}
+
+/// One pixel per voxel: the image side is the volume's largest dim (as
+/// `paravol render` picks it).
+fn image_side(source: &dyn CellSource) -> u32 {
+    source.grid().dims().max_element().clamp(16, 512)
+}
+
+/// The real volumes of the data directory, in a fixed order; missing files
+/// are skipped.
+fn data_files(dir: &Path) -> Vec<PathBuf> {
+    [
+        "unc_mrbrain_small_128x128x84_u8.json",
+        "colin27_t1_head.nii.gz",
+        "pdb1jzv_density.ccp4",
+    ]
+    .iter()
+    .map(|f| dir.join(f))
+    .filter(|p| p.is_file())
+    .collect()
+}
+
+/// Run-wide options, resolved from the arguments.
+#[derive(Debug, Clone, Serialize)]
+struct Options {
+    quick: bool,
+    frames: u32,
+    warmup: u32,
+    reference_frames: u32,
+    reference_step_voxels: f64,
+    ties: Ties,
+    threads: usize,
+    /// The orbit every scene is rendered along.
+    path: ViewPath,
+    /// Zoom of 1.02: the default framing shows 1.02 volume sides, so this
+    /// gives one pixel per voxel.
+    zoom: f32,
+}
+
+/// The figures of one setting on one scene.
+#[derive(Debug, Serialize)]
+struct SettingResult {
+    setting: Setting,
+    ms_per_frame: Spread,
+    /// Sample positions taken in non-empty cells, per frame.
+    samples_per_frame: f64,
+    /// Of those, samples with non-zero opacity (shaded and composited).
+    samples_composited_per_frame: f64,
+    /// PSNR of the compared frames together (their pooled mean squared
+    /// error), in dB.
+    psnr_db: f64,
+    /// Worst PSNR of a single compared frame.
+    psnr_min_db: f64,
+    /// Largest channel error in any compared frame.
+    max_abs: f64,
+    /// Root mean square channel error over the compared frames.
+    rmse: f64,
+    on_front: bool,
+    /// Names of the settings that dominate this one.
+    dominated_by: Vec<String>,
+}
+
+/// The figures of one scene.
+#[derive(Debug, Serialize)]
+struct SceneResult {
+    name: String,
+    title: String,
+    dims: [u32; 3],
+    image: u32,
+    tf: TransferFunction,
+    /// Orbit frame indices compared with the reference.
+    reference_frames: Vec<usize>,
+    reference_seconds: f64,
+    seconds: f64,
+    /// |default − control| / default, median times: how far apart two
+    /// measurements of one setting came out.
+    timing_noise_rel: f64,
+    settings: Vec<SettingResult>,
+}
+
+impl SceneResult {
+    fn default_result(&self) -> Option<&SettingResult> {
+        self.settings
+            .iter()
+            .find(|r| r.setting.kind == Kind::Default)
+    }
+}
+
+/// The whole report.
+#[derive(Debug, Serialize)]
+struct Report {
+    options: Options,
+    /// The default setting, in words.
+    default: String,
+    /// Design target for the default on capsid (DESIGN §7).
+    target_psnr_db: f64,
+    scenes: Vec<SceneResult>,
+    seconds: f64,
+}
+
+/// DESIGN §7: the default must reach this PSNR on capsid.
+const TARGET_PSNR_DB: f64 = 45.0;
+
+/// Runs `paravol bench accuracy`.
+pub fn run(args: &BenchAccuracyArgs) -> Result<()> {
+    let started = Instant::now();
+    let frames = args
+        .frames
+        .unwrap_or(if args.quick { 3 } else { 20 })
+        .max(1);
+    let warmup = args.warmup.unwrap_or(if args.quick { 1 } else { 2 });
+    let reference_frames = args
+        .reference_frames
+        .unwrap_or(if args.quick { 1 } else { 3 })
+        .clamp(1, frames);
+    if !(args.time_tie.is_finite() && (0.0..0.5).contains(&args.time_tie)) {
+        bail!("--time-tie {} must lie in [0, 0.5)", args.time_tie);
+    }
+    let options = Options {
+        quick: args.quick,
+        frames,
+        warmup,
+        reference_frames,
+        reference_step_voxels: REFERENCE_STEP,
+        ties: Ties {
+            time_rel: args.time_tie,
+            psnr_db: PSNR_TIE_DB,
+        },
+        threads: rayon::current_num_threads(),
+        // Frames of the orbit and the warm-up frames share its start.
+        path: ViewPath::Orbit {
+            axis: Axis::Y,
+            start_deg: 0.0,
+            step_deg: 1.0,
+            frames,
+            distance: 2.5,
+            elevation_deg: 20.0,
+        },
+        zoom: 1.02,
+    };
+    let scale = if args.quick { 2 } else { 1 };
+    let mut scenes = vec![
+        Scene::procedural("capsid", 256 / scale),
+        Scene::procedural("simple", 128 / scale),
+    ];
+    for path in data_files(&args.data) {
+        scenes.push(Scene::file(&path).with_context(|| format!("opening {}", path.display()))?);
+    }
+    if !args.scenes.is_empty() {
+        scenes.retain(|s| {
+            args.scenes
+                .iter()
+                .any(|want| s.name == *want || s.name.starts_with(want.as_str()))
+        });
+        if scenes.is_empty() {
+            bail!("no scene matches --scene {}", args.scenes.join(", "));
+        }
+    }
+    let settings = sweep();
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let mut results = Vec::new();
+    for scene in &scenes {
+        tracing::info!(scene = %scene.name, settings = settings.len(), "benchmarking");
+        let result = run_scene(scene, &settings, &options)
+            .with_context(|| format!("scene {}", scene.name))?;
+        chart(&result, &args.out.join(&result.name))?;
+        results.push(result);
+    }
+    let report = Report {
+        options,
+        default: Setting::default_setting().describe(),
+        target_psnr_db: TARGET_PSNR_DB,
+        scenes: results,
+        seconds: started.elapsed().as_secs_f64(),
+    };
+    let json = serde_json::to_string_pretty(&report)?;
+    let json_path = args.out.join("accuracy.json");
+    std::fs::write(&json_path, &json)
+        .with_context(|| format!("writing {}", json_path.display()))?;
+    if args.json {
+        output::line(&json);
+    } else {
+        print_table(&report, &args.out);
+    }
+    Ok(())
+}
+
+/// Frame indices spread evenly over `frames`: first, middle, last for 3.
+fn reference_indices(frames: u32, n: u32) -> Vec<usize> {
+    let (frames, n) = (frames.max(1) as usize, n.clamp(1, frames.max(1)) as usize);
+    if n == 1 {
+        return vec![0];
+    }
+    let mut out: Vec<usize> = (0..n).map(|i| i * (frames - 1) / (n - 1)).collect();
+    out.dedup();
+    out
+}
+
+/// Per-setting state while a scene runs.
+#[derive(Debug)]
+struct Run {
+    renderer: FrameRenderer,
+    width: u32,
+    times_ms: Vec<f64>,
+    samples: u64,
+    composited: u64,
+    diffs: Vec<ImageDiff>,
+}
+
+/// A setting's figures on one scene, before the front is known.
+#[derive(Debug)]
+struct Figures {
+    ms: Spread,
+    samples: f64,
+    composited: f64,
+    diff: ImageDiff,
+    worst_psnr_db: f64,
+}
+
+fn run_scene(scene: &Scene, settings: &[Setting], options: &Options) -> Result<SceneResult> {
+    let started = Instant::now();
+    let mut sources: BTreeMap<u32, Arc<dyn CellSource>> = BTreeMap::new();
+    for s in settings {
+        if let std::collections::btree_map::Entry::Vacant(e) = sources.entry(s.cell) {
+            e.insert(scene.source(s.cell)?);
+        }
+    }
+    let default = settings
+        .iter()
+        .find(|s| s.kind == Kind::Default)
+        .context("invariant: the sweep holds the default")?;
+    let source = Arc::clone(&sources[&default.cell]);
+    let side = image_side(source.as_ref());
+    let grid = source.grid();
+    let cameras: Vec<Camera> = options.path.cameras(
+        grid.dims(),
+        source.spacing(),
+        Projection::Orthographic,
+        options.zoom,
+    );
+    let compared = reference_indices(options.frames, options.reference_frames);
+
+    // The references first: one per compared camera, shared by every setting.
+    let t = Instant::now();
+    let mut references: BTreeMap<usize, Image> = BTreeMap::new();
+    for &i in &compared {
+        let image = render_reference(
+            source.as_ref(),
+            &scene.tf,
+            &default.render,
+            &cameras[i],
+            side,
+            side,
+            REFERENCE_STEP,
+        )
+        .with_context(|| format!("reference of frame {i}"))?;
+        references.insert(i, image);
+    }
+    let reference_seconds = t.elapsed().as_secs_f64();
+    tracing::info!(scene = %scene.name, seconds = reference_seconds, frames = compared.len(), "references done");
+
+    let mut runs = settings
+        .iter()
+        .map(|s| {
+            let renderer = FrameRenderer::new(
+                Arc::clone(&sources[&s.cell]),
+                &scene.tf,
+                s.render.clone(),
+                s.tile,
+                1 << 30,
+            )
+            .with_context(|| format!("renderer for {}", s.name))?;
+            Ok(Run {
+                renderer,
+                width: side,
+                times_ms: Vec::new(),
+                samples: 0,
+                composited: 0,
+                diffs: Vec::new(),
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let n = runs.len();
+    // Warm-up: the first frames of the orbit fill every renderer's cache.
+    for camera in cameras.iter().take(options.warmup as usize) {
+        for run in &runs {
+            run.renderer.render(camera, run.width, run.width)?;
+        }
+    }
+    for (f, camera) in cameras.iter().enumerate() {
+        // A rotating order, so no setting always runs right after the same
+        // neighbour.
+        for j in 0..n {
+            let run = &mut runs[(f + j) % n];
+            let t = Instant::now();
+            let (image, stats) = run.renderer.render(camera, run.width, run.width)?;
+            run.times_ms.push(t.elapsed().as_secs_f64() * 1e3);
+            run.samples += stats.march.samples;
+            run.composited += stats.march.samples_composited;
+            if let Some(reference) = references.get(&f) {
+                run.diffs.push(compare(&image, reference)?);
+            }
+        }
+    }
+
+    let figures: Vec<Figures> = runs
+        .iter()
+        .map(|run| {
+            let mse = run.diffs.iter().map(|d| d.rmse * d.rmse).sum::<f64>()
+                / run.diffs.len().max(1) as f64;
+            let pooled = ImageDiff {
+                psnr_db: if mse == 0.0 {
+                    f64::INFINITY
+                } else {
+                    10.0 * (1.0 / mse).log10()
+                },
+                max_abs: run.diffs.iter().map(|d| d.max_abs).fold(0.0, f64::max),
+                rmse: mse.sqrt(),
+            };
+            let worst = run
+                .diffs
+                .iter()
+                .map(|d| d.psnr_db)
+                .fold(f64::INFINITY, f64::min);
+            let n = run.times_ms.len().max(1) as f64;
+            Figures {
+                ms: Spread::of(&run.times_ms),
+                samples: run.samples as f64 / n,
+                composited: run.composited as f64 / n,
+                diff: pooled,
+                worst_psnr_db: worst,
+            }
+        })
+        .collect();
+    let points: Vec<(f64, f64)> = figures
+        .iter()
+        .map(|f| (f.ms.median, f.diff.psnr_db))
+        .collect();
+    // The control is no setting of its own: it neither lies on the front
+    // nor dominates (a NaN time takes it out).
+    let points: Vec<(f64, f64)> = points
+        .iter()
+        .zip(settings)
+        .map(|(p, s)| {
+            if s.kind == Kind::Control {
+                (f64::NAN, p.1)
+            } else {
+                *p
+            }
+        })
+        .collect();
+    let on_front = pareto_front(&points, options.ties);
+    let median_of = |kind: Kind| {
+        settings
+            .iter()
+            .zip(&figures)
+            .find(|(s, _)| s.kind == kind)
+            .map(|(_, f)| f.ms.median)
+    };
+    let timing_noise_rel = match (median_of(Kind::Default), median_of(Kind::Control)) {
+        (Some(a), Some(b)) if a > 0.0 => (a - b).abs() / a,
+        _ => 0.0,
+    };
+    let results = settings
+        .iter()
+        .zip(&figures)
+        .enumerate()
+        .map(|(i, (s, f))| SettingResult {
+            setting: s.clone(),
+            ms_per_frame: f.ms,
+            samples_per_frame: f.samples,
+            samples_composited_per_frame: f.composited,
+            psnr_db: f.diff.psnr_db,
+            psnr_min_db: f.worst_psnr_db,
+            max_abs: f.diff.max_abs,
+            rmse: f.diff.rmse,
+            on_front: on_front[i],
+            dominated_by: settings
+                .iter()
+                .zip(&points)
+                .filter(|(_, q)| dominates(**q, points[i], options.ties))
+                .map(|(o, _)| o.name.clone())
+                .collect(),
+        })
+        .collect();
+    let dims = grid.dims();
+    Ok(SceneResult {
+        name: scene.name.clone(),
+        title: scene.title.clone(),
+        dims: [dims.x, dims.y, dims.z],
+        image: side,
+        tf: scene.tf.clone(),
+        reference_frames: compared,
+        reference_seconds,
+        seconds: started.elapsed().as_secs_f64(),
+        timing_noise_rel,
+        settings: results,
+    })
+}
+
+/// Writes `stem.png` and `stem.svg`: every setting, the front, the default.
+fn chart(result: &SceneResult, stem: &Path) -> Result<()> {
+    let mut chart = Chart::new(
+        &result.title,
+        "median ms/frame",
+        "PSNR against the reference (dB)",
+    );
+    // Slow and inaccurate, the lower right is dominated and empty.
+    chart.legend_position = SeriesLabelPosition::LowerRight;
+    let shown: Vec<&SettingResult> = result
+        .settings
+        .iter()
+        .filter(|r| r.setting.kind != Kind::Control)
+        .collect();
+    let points: Vec<(f64, f64)> = shown
+        .iter()
+        .map(|r| (r.ms_per_frame.median, r.psnr_db))
+        .collect();
+    let on_front: Vec<bool> = shown.iter().map(|r| r.on_front).collect();
+    let labels: Vec<String> = shown.iter().map(|r| short_label(&r.setting)).collect();
+    chart
+        .series
+        .push(Series::scatter("setting", points.clone()).labelled(labels));
+    chart
+        .series
+        .push(Series::line("Pareto front", front_line(&points, &on_front)));
+    if let Some(d) = result.default_result() {
+        chart.series.push(
+            Series::scatter(
+                &format!("default ({})", d.setting.describe()),
+                vec![(d.ms_per_frame.median, d.psnr_db)],
+            )
+            .rings(9),
+        );
+    }
+    let (lo, hi) = points
+        .iter()
+        .filter(|p| p.0.is_finite() && p.0 > 0.0)
+        .fold((f64::INFINITY, 0.0f64), |(lo, hi), p| {
+            (lo.min(p.0), hi.max(p.0))
+        });
+    if lo.is_finite() && result.name.starts_with("capsid") {
+        chart.series.push(Series::line(
+            &format!("{TARGET_PSNR_DB} dB (DESIGN §7 target on capsid)"),
+            vec![(lo, TARGET_PSNR_DB), (hi, TARGET_PSNR_DB)],
+        ));
+    }
+    chart.write(stem)
+}
+
+/// The label beside a point: the corners' names lose their description.
+fn short_label(s: &Setting) -> String {
+    match s.kind {
+        Kind::Default => "default".into(),
+        Kind::Knob | Kind::Control => s.name.clone(),
+        Kind::Corner => s.name.replace(", ", " "),
+    }
+}
+
+fn print_table(report: &Report, out: &Path) {
+    let o = &report.options;
+    if o.quick {
+        output::line("QUICK RUN: half-size scenes and few frames; timings are noisy.");
+    }
+    output::line(&format!("default = {}", report.default));
+    for scene in &report.scenes {
+        output::line("");
+        output::line(&format!(
+            "{} (reference: frames {:?} at 1/{} voxel, {:.1} s; scene {:.1} s)",
+            scene.title,
+            scene.reference_frames,
+            (1.0 / o.reference_step_voxels).round(),
+            scene.reference_seconds,
+            scene.seconds
+        ));
+        output::line(&format!(
+            "  {:<46} {:>9} {:>8} {:>8} {:>11} {:>8} {:>8} {:>8} {:>5}",
+            "setting",
+            "median ms",
+            "p10 ms",
+            "p90 ms",
+            "Msamples/fr",
+            "PSNR dB",
+            "min dB",
+            "max abs",
+            "front"
+        ));
+        for r in &scene.settings {
+            output::line(&format!(
+                "  {:<46} {:>9.2} {:>8.2} {:>8.2} {:>11.3} {:>8.2} {:>8.2} {:>8.4} {:>5}",
+                r.setting.name,
+                r.ms_per_frame.median,
+                r.ms_per_frame.p10,
+                r.ms_per_frame.p90,
+                r.samples_per_frame / 1e6,
+                r.psnr_db,
+                r.psnr_min_db,
+                r.max_abs,
+                if r.on_front { "*" } else { "" }
+            ));
+        }
+        if let Some(d) = scene.default_result() {
+            let verdict = if d.on_front {
+                "on the front".to_string()
+            } else {
+                format!(
+                    "NOT on the front (dominated by {})",
+                    d.dominated_by.join("; ")
+                )
+            };
+            let target = if scene.name.starts_with("capsid") {
+                format!(
+                    ", {} the {TARGET_PSNR_DB} dB target",
+                    if d.psnr_db >= TARGET_PSNR_DB {
+                        "meets"
+                    } else {
+                        "MISSES"
+                    }
+                )
+            } else {
+                String::new()
+            };
+            output::line(&format!(
+                "  default: {:.2} dB, {:.2} ms/frame, {verdict}{target}",
+                d.psnr_db, d.ms_per_frame.median
+            ));
+        }
+        if scene.timing_noise_rel > o.ties.time_rel {
+            output::line(&format!(
+                "  WARNING: the default and its control differ by {:.1}% (tie: {:.1}%): \
+                 timings are too noisy to rank settings that render the same pixels",
+                scene.timing_noise_rel * 100.0,
+                o.ties.time_rel * 100.0
+            ));
+        }
+    }
+    output::line("");
+    output::line(&format!(
+        "{} frames per setting after {} warm-up, settings interleaved; {} rayon threads; \
+         orthographic orbit about y (1 deg steps, 20 deg elevation), one pixel per voxel; \
+         front: no other setting is no slower and no less accurate and faster by > {}% or better by > {} dB",
+        o.frames,
+        o.warmup,
+        o.threads,
+        o.ties.time_rel * 100.0,
+        o.ties.psnr_db
+    ));
+    output::line(&format!(
+        "wrote {} and a chart per scene in {} ({:.0} s)",
+        out.join("accuracy.json").display(),
+        out.display(),
+        report.seconds
+    ));
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Renders the front as one character per point: `*` on, `.` off.
+    fn check(points: &[(f64, f64)], ties: (f64, f64), expect: &str) {
+        let ties = Ties {
+            time_rel: ties.0,
+            psnr_db: ties.1,
+        };
+        let got: String = pareto_front(points, ties)
+            .iter()
+            .map(|&on| if on { '*' } else { '.' })
+            .collect();
+        assert_eq!(got, expect, "points {points:?}, ties {ties:?}");
+    }
+
+    #[test]
+    fn pareto_front_without_ties() {
+        check(&[], (0.0, 0.0), "");
+        check(&[(10.0, 40.0)], (0.0, 0.0), "*");
+        // Faster-and-worse and slower-and-better both stay; the one that is
+        // slower and worse than another goes.
+        check(
+            &[(10.0, 40.0), (5.0, 30.0), (20.0, 50.0), (12.0, 35.0)],
+            (0.0, 0.0),
+            "***.",
+        );
+        // Equal time: the more accurate wins. Equal PSNR: the faster wins.
+        check(&[(10.0, 40.0), (10.0, 41.0)], (0.0, 0.0), ".*");
+        check(&[(10.0, 40.0), (9.0, 40.0)], (0.0, 0.0), ".*");
+        // Identical points do not dominate each other.
+        check(&[(10.0, 40.0), (10.0, 40.0)], (0.0, 0.0), "**");
+        // Dominance is by the best, not the neighbour in time order.
+        check(
+            &[(30.0, 45.0), (10.0, 50.0), (20.0, 48.0)],
+            (0.0, 0.0),
+            ".*.",
+        );
+    }
+
+    #[test]
+    fn pareto_front_with_ties() {
+        // 1% faster with the same pixels is a tie at 2%, a win at 0%.
+        check(&[(10.0, 40.0), (9.9, 40.0)], (0.02, 0.0), "**");
+        check(&[(10.0, 40.0), (9.9, 40.0)], (0.0, 0.0), ".*");
+        // 10% faster wins whatever the tie.
+        check(&[(10.0, 40.0), (9.0, 40.0)], (0.02, 0.0), ".*");
+        // A hair more accurate and a hair faster: still a tie.
+        check(&[(10.0, 40.0), (9.95, 40.005)], (0.02, 0.01), "**");
+        // Clearly more accurate and no slower: a win.
+        check(&[(10.0, 40.0), (9.95, 40.5)], (0.02, 0.01), ".*");
+        // A tie never lets a slower point dominate.
+        check(&[(10.0, 40.0), (10.1, 45.0)], (0.02, 0.01), "**");
+    }
+
+    #[test]
+    fn pareto_front_odd_values() {
+        // Infinite PSNR beats finite; two exact renders tie on PSNR.
+        check(
+            &[(10.0, f64::INFINITY), (5.0, 30.0), (12.0, f64::INFINITY)],
+            (0.0, 0.0),
+            "**.",
+        );
+        // NaN figures are off the front and dominate nothing.
+        check(
+            &[
+                (f64::NAN, 50.0),
+                (10.0, 40.0),
+                (11.0, f64::NAN),
+                (-1.0, 60.0),
+            ],
+            (0.0, 0.0),
+            ".*..",
+        );
+    }
+
+    #[test]
+    fn front_line_is_ordered_by_time() {
+        let points = [(20.0, 50.0), (5.0, 30.0), (12.0, 35.0), (10.0, 40.0)];
+        let on = pareto_front(
+            &points,
+            Ties {
+                time_rel: 0.0,
+                psnr_db: 0.0,
+            },
+        );
+        assert_eq!(
+            front_line(&points, &on),
+            vec![(5.0, 30.0), (10.0, 40.0), (20.0, 50.0)]
+        );
+    }
+
+    #[test]
+    fn sweep_varies_one_knob_at_a_time() {
+        let settings = sweep();
+        let base = &settings[0];
+        assert_eq!(base.kind, Kind::Default);
+        assert_eq!(
+            settings.iter().filter(|s| s.kind == Kind::Control).count(),
+            1
+        );
+        for (i, s) in settings.iter().enumerate() {
+            for t in settings[i + 1..].iter().filter(|t| t.kind != Kind::Control) {
+                assert!(!s.same_as(t), "{} repeats {}", t.name, s.name);
+            }
+            if s.kind == Kind::Knob {
+                let r = &s.render;
+                let d = &base.render;
+                let changed = [
+                    r.interp != d.interp,
+                    r.step_voxels != d.step_voxels,
+                    r.shading != d.shading,
+                    r.early_termination != d.early_termination,
+                    s.cell != base.cell,
+                    s.tile != base.tile,
+                ];
+                assert_eq!(changed.iter().filter(|c| **c).count(), 1, "{}", s.name);
+            }
+        }
+        let names: Vec<&str> = settings.iter().map(|s| s.name.as_str()).collect();
+        for want in [
+            "step 2",
+            "step 0.25",
+            "nearest",
+            "no shading",
+            "ET 0.95",
+            "cell 8",
+        ] {
+            assert!(names.contains(&want), "{want} missing from {names:?}");
+        }
+    }
+
+    #[test]
+    fn a_tiny_scene_runs_end_to_end() {
+        let frames = 2;
+        let options = Options {
+            quick: true,
+            frames,
+            warmup: 0,
+            reference_frames: 1,
+            reference_step_voxels: REFERENCE_STEP,
+            ties: Ties {
+                time_rel: 0.02,
+                psnr_db: PSNR_TIE_DB,
+            },
+            threads: 1,
+            path: ViewPath::orbit(Axis::Y, 10.0, 1.0, frames),
+            zoom: 1.02,
+        };
+        let result = run_scene(&Scene::procedural("simple", 16), &sweep(), &options).unwrap();
+        let default = result.default_result().unwrap();
+        assert!(
+            default.psnr_db.is_finite() && default.psnr_db > 20.0,
+            "{default:?}"
+        );
+        for r in &result.settings {
+            assert_eq!(r.ms_per_frame.n, frames as usize);
+            // Cell and tile size never change a pixel.
+            let same_pixels = r.setting.render == default.setting.render;
+            if same_pixels {
+                assert_eq!(r.psnr_db, default.psnr_db, "{}", r.setting.name);
+            }
+            if r.setting.kind == Kind::Control {
+                assert!(!r.on_front && r.dominated_by.is_empty());
+            }
+        }
+        assert!(result.settings.iter().any(|r| r.on_front));
+        let finer = result
+            .settings
+            .iter()
+            .find(|r| r.setting.name == "step 0.25")
+            .unwrap();
+        assert!(finer.psnr_db > default.psnr_db, "{finer:?} vs {default:?}");
+        let dir = std::env::temp_dir().join(format!("paravol-accuracy-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        chart(&result, &dir.join("simple16")).unwrap();
+        assert!(dir.join("simple16.png").is_file() && dir.join("simple16.svg").is_file());
+    }
+
+    #[test]
+    fn reference_frames_spread_over_the_orbit() {
+        assert_eq!(reference_indices(12, 3), vec![0, 5, 11]);
+        assert_eq!(reference_indices(3, 1), vec![0]);
+        assert_eq!(reference_indices(2, 3), vec![0, 1]);
+        assert_eq!(reference_indices(1, 3), vec![0]);
+    }
+}
