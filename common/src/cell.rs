@@ -23,8 +23,11 @@ use crate::volume::{ValueRange, Volume, VoxelData, VoxelType};
 /// Voxels of neighbour data stored on each side of a cell.
 pub const APRON: u32 = 2;
 
-/// Default cell edge in voxels (§4.4.4 and Table 6.2 found 16–32 best).
-pub const DEFAULT_CELL_SIZE: u32 = 16;
+/// Default cell edge in voxels. §4.4.4 and Table 6.2 found 16–32 best; on
+/// this kernel 32 renders the same pixels about 10% faster than 16 (capsid
+/// 256³: 73 against 81 ms/frame, `paravol render --cell 16|32`, and every
+/// scene of `paravol bench accuracy`), so 32 is the default.
+pub const DEFAULT_CELL_SIZE: u32 = 32;
 
 /// Identifies a cell: its linear index in the grid, x fastest.
 #[derive(

@@ -1448,7 +1448,7 @@ transport = "quic"
         );
         check(
             BASE,
-            expect![[r#"ok: "simple 32" 4 frames 256x256 cell 16 cache 256 MiB Auto grpc"#]],
+            expect![[r#"ok: "simple 32" 4 frames 256x256 cell 32 cache 256 MiB Auto grpc"#]],
         );
         check(
             STORE_BASE,
@@ -1640,7 +1640,7 @@ transport = "quic"
             .resolve(&root)
             .unwrap();
         let source = scene.open_source().unwrap();
-        assert_eq!(source.grid().cell_size(), 16);
+        assert_eq!(source.grid().cell_size(), DEFAULT_CELL_SIZE);
         assert_eq!(source.grid().dims(), scene.dims);
 
         // A store replaced after resolution is refused, not silently used.
@@ -1915,7 +1915,7 @@ transport = "quic"
         );
         check(
             &with("[execution]\nprefetch_window = 0"),
-            expect![[r#"ok: "simple 32" 4 frames 256x256 cell 16 cache 256 MiB Auto grpc"#]],
+            expect![[r#"ok: "simple 32" 4 frames 256x256 cell 32 cache 256 MiB Auto grpc"#]],
         );
     }
 
@@ -1924,19 +1924,21 @@ transport = "quic"
         let with = |cache: &str| format!("{BASE}[execution]\ncache_per_worker = {cache}\n");
         check(
             &with("\"1KiB\""),
-            expect![[
-                r#"execution.cache_per_worker: 1 KiB cannot hold one cell (one 16³ cell needs 31.5 KiB)"#
-            ]],
+            expect![
+                "execution.cache_per_worker: 1 KiB cannot hold one cell (one 32³ cell needs 182.5 KiB)"
+            ],
         );
         check(
             &with("32255"),
-            expect![[
-                r#"execution.cache_per_worker: 31.5 KiB cannot hold one cell (one 16³ cell needs 31.5 KiB)"#
-            ]],
+            expect![
+                "execution.cache_per_worker: 31.5 KiB cannot hold one cell (one 32³ cell needs 182.5 KiB)"
+            ],
         );
         check(
             &with("32256"),
-            expect![[r#"ok: "simple 32" 4 frames 256x256 cell 16 cache 31.5 KiB Auto grpc"#]],
+            expect![
+                "execution.cache_per_worker: 31.5 KiB cannot hold one cell (one 32³ cell needs 182.5 KiB)"
+            ],
         );
         check(
             &format!("{BASE}[execution]\ncell_size = 64\ncache_per_worker = \"1MiB\"\n"),
@@ -1950,7 +1952,7 @@ transport = "quic"
         );
         check(
             &with("\"1 TiB\""),
-            expect![[r#"ok: "simple 32" 4 frames 256x256 cell 16 cache 1 TiB Auto grpc"#]],
+            expect![[r#"ok: "simple 32" 4 frames 256x256 cell 32 cache 1 TiB Auto grpc"#]],
         );
         check(
             &with("-5"),

@@ -79,7 +79,10 @@ pub(super) fn seed_tf(alpha: f32, colour: [f32; 3]) -> TransferFunction {
 
 fn run_case(case: &Case, frames: u32, warmup: u32) -> Result<CaseResult> {
     let scene = make_scene(case.scene, case.size)?;
-    let source = Arc::new(SceneSource::new(scene, 16)?);
+    let source = Arc::new(SceneSource::new(
+        scene,
+        paravol_common::cell::DEFAULT_CELL_SIZE,
+    )?);
     let tf = seed_tf(case.alpha, [0.6, 0.8, 1.0]);
     let settings = RenderSettings {
         interp: case.interp,

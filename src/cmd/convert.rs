@@ -28,7 +28,7 @@ pub struct ConvertArgs {
     #[arg(long, default_value_t = 256)]
     pub size: u32,
     /// Cell edge in voxels.
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = paravol_common::cell::DEFAULT_CELL_SIZE)]
     pub cell: u32,
     /// Read the store back and check its voxels' SHA-256 against the input's.
     #[arg(long)]

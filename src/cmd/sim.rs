@@ -561,7 +561,8 @@ fn calibrate(args: &CalibrateArgs) -> Result<()> {
                     m.samples_read as f64,
                     m.samples_composited as f64,
                     s.rays as f64,
-                    (m.segments + m.empty_segments) as f64,
+                    m.segments as f64,
+                    m.empty_segments as f64,
                 ]);
                 ys.push(ns);
                 totals.push(ns);
@@ -608,6 +609,7 @@ fn calibrate(args: &CalibrateArgs) -> Result<()> {
         ns_per_read: coef[1],
         ns_per_composited: coef[2],
         ns_per_segment: coef[4],
+        ns_per_empty_segment: coef[5],
         ns_per_ray: coef[3],
         ns_per_walk: walk_ns,
         ns_per_cell_load: load_ns,
@@ -615,17 +617,24 @@ fn calibrate(args: &CalibrateArgs) -> Result<()> {
         slowdown: 1.0,
     };
     // How well the model explains the measurements.
-    let mut worst = 0.0f64;
-    for (row, total) in rows.iter().zip(&totals) {
-        let p: f64 = row.iter().zip(&coef).map(|(a, b)| a * b).sum::<f64>();
-        worst = worst.max(((p - total) / total).abs());
-    }
+    let mut errors: Vec<f64> = rows
+        .iter()
+        .zip(&totals)
+        .map(|(row, total)| {
+            let p: f64 = row.iter().zip(&coef).map(|(a, b)| a * b).sum::<f64>();
+            ((p - total) / total).abs()
+        })
+        .collect();
+    errors.sort_by(f64::total_cmp);
+    let worst = errors.last().copied().unwrap_or(0.0);
+    let median = errors.get(errors.len() / 2).copied().unwrap_or(0.0);
     let text = serde_json::to_string_pretty(&model)?;
     output::line(&text);
     output::line(&format!(
-        "fit over {} frames of {} configurations (1 thread): worst relative error {:.1}%",
+        "fit over {} frames of {} configurations (1 thread): relative error median {:.1}%, worst {:.1}%",
         ys.len(),
         configs.len(),
+        100.0 * median,
         100.0 * worst
     ));
     if let Some(path) = &args.write {

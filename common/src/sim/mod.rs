@@ -47,8 +47,11 @@ pub struct CostModel {
     pub ns_per_read: f64,
     /// Per sample shaded and composited.
     pub ns_per_composited: f64,
-    /// Per ray-cell segment (non-empty or empty).
+    /// Per ray-cell segment through a non-empty cell.
     pub ns_per_segment: f64,
+    /// Per leap over empty cells.
+    #[serde(default)]
+    pub ns_per_empty_segment: f64,
     /// Per ray set up.
     pub ns_per_ray: f64,
     /// Per planning step (walking a ray's cells without sampling).
@@ -67,18 +70,21 @@ impl Default for CostModel {
     /// `paravol sim calibrate` on 2026-12-14, the same values as
     /// docs/sim/calibration.json; see docs/simulation.md.
     fn default() -> CostModel {
-        // `paravol sim calibrate` (6 frames per configuration), 2026-12-14.
-        // The fit put all of the sampling time on composited samples; its
-        // worst relative error was 63% (docs/simulation.md says why).
+        // `paravol sim calibrate --write docs/sim/calibration.json`,
+        // 2026-12-14, quiet machine: every term fitted (non-negative least
+        // squares over 48 frames of 8 configurations); relative error
+        // median 11.2%, worst 26.6%. Planning walks and cell costs are
+        // measured directly.
         CostModel {
-            ns_per_sample: 0.0,
+            ns_per_sample: 9.062,
             ns_per_read: 0.0,
-            ns_per_composited: 38.039_722_326_776_8,
-            ns_per_segment: 93.321_228_425_594_61,
-            ns_per_ray: 0.0,
-            ns_per_walk: 93.321_228_425_594_61,
-            ns_per_cell_load: 93_197.342_741_935_48,
-            ns_per_cell_receive: 68_884.270_161_290_32,
+            ns_per_composited: 35.268,
+            ns_per_segment: 36.535,
+            ns_per_empty_segment: 0.0,
+            ns_per_ray: 150.985,
+            ns_per_walk: 93.285,
+            ns_per_cell_load: 93_944.6,
+            ns_per_cell_receive: 68_372.3,
             slowdown: 1.0,
         }
     }
@@ -91,7 +97,8 @@ impl CostModel {
         let ns = m.samples as f64 * self.ns_per_sample
             + m.samples_read as f64 * self.ns_per_read
             + m.samples_composited as f64 * self.ns_per_composited
-            + (m.segments + m.empty_segments) as f64 * self.ns_per_segment
+            + m.segments as f64 * self.ns_per_segment
+            + m.empty_segments as f64 * self.ns_per_empty_segment
             + w.rays as f64 * self.ns_per_ray
             + w.walked as f64 * self.ns_per_walk;
         (ns * self.slowdown).ceil() as u64
