@@ -244,3 +244,20 @@ fn out_of_core_render_matches_in_core() {
         text(&o).1
     );
 }
+
+/// The job example in README.md is a valid job.
+#[test]
+fn the_readme_job_example_is_a_valid_job() {
+    let readme = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("README.md"))
+        .expect("README.md");
+    let start = readme.find("A job (").expect("the job example section");
+    let block = &readme[start..];
+    let open = block.find("```toml\n").expect("a toml block") + "```toml\n".len();
+    let close = block[open..].find("```").expect("the block's end") + open;
+    let spec = paravol_common::job::JobSpec::from_toml(&block[open..close])
+        .unwrap_or_else(|e| panic!("the README's job example: {e}"));
+    let resolved = spec
+        .resolve(&std::env::temp_dir())
+        .unwrap_or_else(|e| panic!("the README's job example: {e}"));
+    assert_eq!(resolved.cameras.len(), 120);
+}

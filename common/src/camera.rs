@@ -131,6 +131,10 @@ fn default_frames() -> u32 {
     10
 }
 
+fn default_distance() -> f32 {
+    2.5
+}
+
 /// A camera path through an animation.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "lowercase")]
@@ -139,13 +143,15 @@ pub enum ViewPath {
     Orbit {
         /// Rotation axis.
         axis: Axis,
-        /// First angle, degrees.
+        /// First angle, degrees (default 0).
+        #[serde(default)]
         start_deg: f32,
         /// Angle between frames, degrees.
         step_deg: f32,
         /// Number of frames.
         frames: u32,
-        /// Eye distance in bounding radii.
+        /// Eye distance in bounding radii (default 2.5).
+        #[serde(default = "default_distance")]
         distance: f32,
         /// Elevation of the eye above the orbit plane, degrees.
         #[serde(default)]

@@ -1187,9 +1187,11 @@ fn line_column(text: &str, offset: usize) -> (usize, usize) {
 enum StrictPath {
     Orbit {
         axis: Axis,
+        #[serde(default)]
         start_deg: f32,
         step_deg: f32,
         frames: u32,
+        #[serde(default = "default_orbit_distance")]
         distance: f32,
         #[serde(default)]
         elevation_deg: f32,
@@ -1197,6 +1199,10 @@ enum StrictPath {
     Keyframes {
         keys: Vec<StrictKey>,
     },
+}
+
+fn default_orbit_distance() -> f32 {
+    2.5
 }
 
 /// [`Keyframe`]'s serde form with unknown keys denied.
@@ -2102,8 +2108,8 @@ transport = "quic"
             expect![[r#"path: frame 2: eye and target must be finite and distinct"#]],
         );
         check(
-            &edit(BASE, "distance = 2.5\n", ""),
-            expect!["path: missing field `distance` (line 5, column 1)"],
+            &edit(BASE, "step_deg = 1.0\n", ""),
+            expect!["path: missing field `step_deg` (line 5, column 1)"],
         );
         let keyed = |keys: &str| {
             format!(

@@ -73,8 +73,13 @@ struct Report {
     size: u32,
     frames: u32,
     cores: usize,
-    /// `paravol render` of the same frames in this process, all cores.
+    /// `paravol render` of the same frames in this process, all cores,
+    /// with every cell already made (warm).
     single_process_ms_per_frame: Spread,
+    /// The same job from scratch in this process, as the cluster runs it:
+    /// a new source and renderer, cells made on demand, all frames; wall
+    /// time per frame over `runs` runs. The cluster rows compare with this.
+    single_process_cold_ms_per_frame: Spread,
     /// Error of frame 0 (single process, so of every row: they are
     /// byte-identical) against the f64 reference at 1/8-voxel steps.
     psnr_db: f64,
@@ -190,7 +195,23 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
         times.push(t.elapsed().as_secs_f64() * 1e3);
     }
     let single = Spread::of(&times);
-    tracing::info!(median_ms = single.median, "single-process render measured");
+    let mut cold = Vec::new();
+    for _ in 0..args.runs.max(1) {
+        let t = Instant::now();
+        let source = resolved.open_source()?;
+        let renderer =
+            FrameRenderer::new(source, &resolved.tf, resolved.settings.clone(), 16, 1 << 30)?;
+        for c in &resolved.cameras {
+            renderer.render(c, resolved.width, resolved.height)?;
+        }
+        cold.push(t.elapsed().as_secs_f64() * 1e3 / resolved.cameras.len().max(1) as f64);
+    }
+    let cold = Spread::of(&cold);
+    tracing::info!(
+        warm_ms = single.median,
+        cold_ms = cold.median,
+        "single-process render measured"
+    );
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;
@@ -266,6 +287,7 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
         frames: args.frames,
         cores,
         single_process_ms_per_frame: single,
+        single_process_cold_ms_per_frame: cold,
         psnr_db: err.psnr_db,
         max_abs_error: err.max_abs,
         rows,
@@ -296,13 +318,19 @@ fn print_table(args: &BenchClusterArgs, report: &Report) {
         s = args.size
     ));
     output::line(&format!(
-        "paravol render (one process, {} threads): {:.1} ms/frame (p10 {:.1}, p90 {:.1}); error vs the f64 reference: PSNR {:.1} dB, max abs {:.4}",
+        "paravol render (one process, {} threads): {:.1} ms/frame with every cell made (p10 {:.1}, p90 {:.1}); \
+         {:.1} ms/frame for the whole job from scratch, as the cluster runs it (min {:.1}, max {:.1})",
         rayon::current_num_threads(),
         report.single_process_ms_per_frame.median,
         report.single_process_ms_per_frame.p10,
         report.single_process_ms_per_frame.p90,
-        report.psnr_db,
-        report.max_abs_error
+        report.single_process_cold_ms_per_frame.median,
+        report.single_process_cold_ms_per_frame.min,
+        report.single_process_cold_ms_per_frame.max,
+    ));
+    output::line(&format!(
+        "error of every frame below vs the f64 reference (frame 0): PSNR {:.1} dB, max abs {:.4}",
+        report.psnr_db, report.max_abs_error
     ));
     output::line(&format!(
         "{:>7} {:<9} {:<10} {:>9} {:>15} {:>11} {:>12} {:>8} {:>9}",
@@ -327,12 +355,12 @@ fn print_table(args: &BenchClusterArgs, report: &Report) {
             r.cells_per_frame,
             r.kib_per_frame,
             100.0 * r.blocked_share,
-            r.ms_per_frame.median / report.single_process_ms_per_frame.median
+            r.ms_per_frame.median / report.single_process_cold_ms_per_frame.median
         ));
     }
     output::line(
         "ms/frame: submission to last frame written, per frame (median run); \
-         blocked: workers' time waiting for cells over busy + blocked; time/render: ms/frame over the single-process median",
+         blocked: workers' time waiting for cells over busy + blocked; time/render: ms/frame over the single-process job from scratch",
     );
     output::line(&format!(
         "frame 0 of every run {} byte-identical to the single-process render, so every row has its error",

@@ -101,14 +101,43 @@ impl RayFrontPhase {
             sink.finish(slot, pi, bg, out);
         }
         sink.flush_empty(None, out);
-        // The FTBL: every non-empty cell a queued ray can enter.
-        let mut walked = 0;
-        let mut cells: BTreeSet<(u64, CellId)> = BTreeSet::new();
-        for ray in front.rays() {
-            walked += walk_cells(&ray.setup, ctx.traversal, dt, |id, c| {
-                cells.insert((order.rank(c, &plan.grid), id));
-            });
-        }
+        // The FTBL: every non-empty cell a queued ray can enter, in FTB
+        // order. The walk runs on rayon (rays are independent; the result is
+        // a set, so it does not depend on how the rays were split).
+        let (seen, walked) = {
+            use rayon::prelude::*;
+            let n = plan.grid.n_cells() as usize;
+            let traversal = ctx.traversal;
+            front
+                .rays()
+                .par_chunks(2048)
+                .map(|chunk| {
+                    let mut seen = vec![false; n];
+                    let mut walked = 0;
+                    for ray in chunk {
+                        walked += walk_cells(&ray.setup, traversal, dt, |id, _| {
+                            seen[id.0 as usize] = true;
+                        });
+                    }
+                    (seen, walked)
+                })
+                .reduce(
+                    || (vec![false; n], 0),
+                    |(mut a, wa), (b, wb)| {
+                        for (x, y) in a.iter_mut().zip(b) {
+                            *x |= y;
+                        }
+                        (a, wa + wb)
+                    },
+                )
+        };
+        let mut cells: Vec<(u64, CellId)> = plan
+            .grid
+            .ids()
+            .filter(|id| seen[id.0 as usize])
+            .map(|id| (order.rank(plan.grid.coords(id), &plan.grid), id))
+            .collect();
+        cells.sort_unstable();
         let ftbl: Vec<CellId> = cells.into_iter().map(|(_, id)| id).collect();
         let per_cell = ctx.cells.cell_bytes().max(1);
         let fits = (ctx.cells.budget() / per_cell).max(1) as usize;
