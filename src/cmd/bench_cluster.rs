@@ -12,8 +12,8 @@ use paravol_common::render::FrameRenderer;
 use paravol_proto::pb;
 use serde::Serialize;
 
-use super::cluster::{connect, rpc_error, wait_for_workers};
-use super::demo::LocalCluster;
+use super::cluster::{rpc_error, wait_for_workers};
+use super::demo::{LocalCluster, connect_retry};
 use super::render::Spread;
 use crate::output;
 
@@ -223,16 +223,7 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
         let dir = std::env::temp_dir().join(format!("paravol-bench-{}-{n}", std::process::id()));
         let cluster = LocalCluster::start(&dir, n, (cores / n as usize).max(1))?;
         let result: Result<()> = rt.block_on(async {
-            let mut client = {
-                let started = Instant::now();
-                loop {
-                    match connect(&cluster.url).await {
-                        Ok(c) => break c,
-                        Err(e) if started.elapsed() > Duration::from_secs(20) => return Err(e),
-                        Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
-                    }
-                }
-            };
+            let mut client = connect_retry(&cluster.url).await?;
             wait_for_workers(&mut client, n as usize, Duration::from_secs(60)).await?;
             for transport in &args.transports {
                 for algorithm in &args.algorithms {

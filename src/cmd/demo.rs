@@ -397,7 +397,8 @@ async fn demo(args: &DemoArgs, cluster: &LocalCluster) -> Result<()> {
     Ok(())
 }
 
-async fn connect_retry(
+/// Connects to a coordinator that may still be starting (up to 20 s).
+pub async fn connect_retry(
     url: &str,
 ) -> Result<paravol_proto::pb::coordinator_client::CoordinatorClient<tonic::transport::Channel>> {
     let started = Instant::now();
