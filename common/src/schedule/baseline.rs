@@ -9,8 +9,8 @@
 use crate::render::kernel::{FrameShading, MarchStats};
 use crate::schedule::cells::Policy;
 use crate::schedule::{
-    Action, Ctx, LocalRay, Phase, PhasePoll, RayOutcome, SchedulerKind, TileSink, Work, background,
-    frame_params, frame_rays, kernel_params,
+    Action, Ctx, InOrderEnd, InOrderRays, Phase, PhasePoll, SchedulerKind, TileSink, Work,
+    background, frame_params, frame_rays, kernel_params,
 };
 use crate::tile::TileOrder;
 
@@ -22,10 +22,8 @@ pub struct BaselinePhase {
     tiles: Vec<u32>,
     order: TileOrder,
     sink: TileSink,
-    rays: Vec<LocalRay>,
-    next: usize,
+    rays: InOrderRays,
     frame: Option<(f32, Option<FrameShading>)>,
-    waiting: Option<crate::cell::CellId>,
 }
 
 impl BaselinePhase {
@@ -55,10 +53,8 @@ impl BaselinePhase {
             ),
             tiles,
             order,
-            rays: Vec::new(),
-            next: 0,
+            rays: InOrderRays::default(),
             frame: None,
-            waiting: None,
         }
     }
 
@@ -71,7 +67,7 @@ impl BaselinePhase {
             }
             let f = self.frames[self.frame_i];
             self.frame = Some(frame_params(plan, f));
-            self.rays = frame_rays(
+            self.rays.start(frame_rays(
                 plan,
                 f,
                 self.frame_i,
@@ -79,52 +75,25 @@ impl BaselinePhase {
                 false,
                 Some(self.order),
                 &mut self.sink,
-            );
-            self.next = 0;
+            ));
             self.sink.flush_empty(Some(self.frame_i), out);
             return PhasePoll::Worked(Work {
-                rays: self.rays.len() as u64,
+                rays: self.rays.rays.len() as u64,
                 ..Work::default()
             });
         };
         let params = kernel_params(plan, dt, shade);
         let mut march = MarchStats::default();
-        let bg = glam::Vec3::from(plan.settings.background);
-        for _ in 0..plan.params.rays_per_chunk.max(1) {
-            let Some(ray) = self.rays.get_mut(self.next) else {
+        match self
+            .rays
+            .advance(ctx, &mut self.sink, &params, false, &mut march, out)
+        {
+            InOrderEnd::Blocked => return PhasePoll::Blocked,
+            InOrderEnd::FrameDone => {
                 self.frame = None;
                 self.frame_i += 1;
-                break;
-            };
-            match ray.advance(ctx.cells, ctx.traversal, &params, &mut march) {
-                RayOutcome::Finished => {
-                    if let Some(w) = self.waiting.take() {
-                        ctx.cells.unpin(w);
-                    }
-                    self.sink.finish(
-                        ray.slot as usize,
-                        ray.pixel as usize,
-                        ray.state.pixel(bg),
-                        out,
-                    );
-                    self.next += 1;
-                }
-                RayOutcome::Needs(cell) => {
-                    if self.waiting != Some(cell) {
-                        // Pinned until the ray has used it.
-                        if let Some(w) = self.waiting.replace(cell) {
-                            ctx.cells.unpin(w);
-                        }
-                        ctx.cells.pin(cell);
-                        ctx.stats.postponed_rays += 1;
-                    }
-                    ctx.cells.request(cell, false, out);
-                    if march.samples == 0 && march.segments == 0 {
-                        return PhasePoll::Blocked;
-                    }
-                    break;
-                }
             }
+            InOrderEnd::Worked => {}
         }
         PhasePoll::Worked(Work {
             march,

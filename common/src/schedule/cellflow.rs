@@ -23,7 +23,7 @@ use crate::cell::CellId;
 use crate::render::kernel::{FrameShading, MarchStats};
 use crate::schedule::cells::Policy;
 use crate::schedule::{
-    Action, Ctx, LocalRay, NodeId, Phase, PhasePoll, RayOutcome, TileSink, Work, background,
+    Action, Ctx, InOrderEnd, InOrderRays, NodeId, Phase, PhasePoll, TileSink, Work, background,
     frame_params, frame_rays, kernel_params, walk_cells,
 };
 
@@ -37,10 +37,8 @@ pub struct CellFlowPhase {
     padding: BTreeSet<CellId>,
     pinned: Vec<CellId>,
     next_padding: Option<Vec<CellId>>,
-    rays: Vec<LocalRay>,
-    next: usize,
+    rays: InOrderRays,
     frame: Option<(f32, Option<FrameShading>)>,
-    waiting_on: Option<CellId>,
     setup_work: Option<Work>,
 }
 
@@ -130,10 +128,8 @@ impl CellFlowPhase {
             padding,
             pinned,
             next_padding,
-            rays: Vec::new(),
-            next: 0,
+            rays: InOrderRays::default(),
             frame: None,
-            waiting_on: None,
             setup_work: Some(Work {
                 walked,
                 ..Work::default()
@@ -154,7 +150,7 @@ impl CellFlowPhase {
         }
         let plan = ctx.plan;
         // The padding must be in place before the phase renders.
-        if self.frame.is_none() && self.frame_i == 0 && self.rays.is_empty() {
+        if self.frame.is_none() && self.frame_i == 0 && self.rays.rays.is_empty() {
             let missing = self
                 .pinned
                 .iter()
@@ -170,7 +166,7 @@ impl CellFlowPhase {
             }
             let f = self.frames[self.frame_i];
             self.frame = Some(frame_params(plan, f));
-            self.rays = frame_rays(
+            self.rays.start(frame_rays(
                 plan,
                 f,
                 self.frame_i,
@@ -178,56 +174,25 @@ impl CellFlowPhase {
                 true,
                 None,
                 &mut self.sink,
-            );
-            self.next = 0;
+            ));
             self.sink.flush_empty(Some(self.frame_i), out);
             return PhasePoll::Worked(Work {
-                rays: self.rays.len() as u64,
+                rays: self.rays.rays.len() as u64,
                 ..Work::default()
             });
         };
         let params = kernel_params(plan, dt, shade);
         let mut march = MarchStats::default();
-        let bg = glam::Vec3::from(plan.settings.background);
-        for _ in 0..plan.params.rays_per_chunk.max(1) {
-            let Some(ray) = self.rays.get_mut(self.next) else {
+        match self
+            .rays
+            .advance(ctx, &mut self.sink, &params, true, &mut march, out)
+        {
+            InOrderEnd::Blocked => return PhasePoll::Blocked,
+            InOrderEnd::FrameDone => {
                 self.frame = None;
                 self.frame_i += 1;
-                break;
-            };
-            match ray.advance(ctx.cells, ctx.traversal, &params, &mut march) {
-                RayOutcome::Finished => {
-                    if let Some(w) = self.waiting_on.take() {
-                        ctx.cells.unpin(w);
-                    }
-                    self.sink.finish(
-                        ray.slot as usize,
-                        ray.pixel as usize,
-                        ray.state.pixel(bg),
-                        out,
-                    );
-                    self.next += 1;
-                }
-                RayOutcome::Needs(cell) => {
-                    if self.waiting_on != Some(cell) {
-                        // Pinned until the ray has used it, so other arrivals
-                        // cannot push it out first.
-                        if let Some(w) = self.waiting_on.replace(cell) {
-                            ctx.cells.unpin(w);
-                        }
-                        ctx.cells.pin(cell);
-                        ctx.stats.postponed_rays += 1;
-                        if !ctx.cells.is_requested(cell) {
-                            ctx.stats.demand_fetches += 1;
-                        }
-                    }
-                    ctx.cells.request(cell, false, out);
-                    if march.samples == 0 && march.segments == 0 {
-                        return PhasePoll::Blocked;
-                    }
-                    break;
-                }
             }
+            InOrderEnd::Worked => {}
         }
         PhasePoll::Worked(Work {
             march,
@@ -237,9 +202,7 @@ impl CellFlowPhase {
 
     /// Releases the padding; cells that leave it are discarded.
     fn finish(&mut self, ctx: &mut Ctx<'_>) {
-        if let Some(w) = self.waiting_on.take() {
-            ctx.cells.unpin(w);
-        }
+        self.rays.release(ctx.cells);
         let keep: BTreeSet<CellId> = self.next_padding.iter().flatten().copied().collect();
         for id in std::mem::take(&mut self.pinned) {
             ctx.cells.unpin(id);

@@ -689,6 +689,99 @@ pub fn kernel_params(
     }
 }
 
+/// How a chunk of [`InOrderRays::advance`] ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum InOrderEnd {
+    /// Rays advanced; some of the frame's are left.
+    Worked,
+    /// The frame's last ray finished (or it had none left).
+    FrameDone,
+    /// The next ray waits for a cell and nothing was done.
+    Blocked,
+}
+
+/// One frame's rays rendered one after another, waiting on the first
+/// missing cell (CellFlow and the baselines). The cell a ray waits for is
+/// pinned until the ray has used it, so other arrivals cannot push it out
+/// first.
+#[derive(Debug, Default)]
+pub struct InOrderRays {
+    /// The frame's rays.
+    pub rays: Vec<LocalRay>,
+    /// The next ray to advance.
+    pub next: usize,
+    /// The pinned cell the next ray waits for.
+    pub waiting: Option<CellId>,
+}
+
+impl InOrderRays {
+    /// Starts a frame.
+    pub fn start(&mut self, rays: Vec<LocalRay>) {
+        self.rays = rays;
+        self.next = 0;
+    }
+
+    /// Unpins the cell waited for, if any.
+    pub fn release(&mut self, cells: &mut CellManager) {
+        if let Some(w) = self.waiting.take() {
+            cells.unpin(w);
+        }
+    }
+
+    /// Advances up to `rays_per_chunk` rays; finished pixels go to `sink`.
+    /// `count_demand` counts requests for cells nobody had asked for yet
+    /// (CellFlow's fetches outside its padding).
+    #[allow(clippy::too_many_arguments)]
+    pub fn advance(
+        &mut self,
+        ctx: &mut Ctx<'_>,
+        sink: &mut TileSink,
+        params: &crate::render::kernel::KernelParams<'_>,
+        count_demand: bool,
+        march: &mut MarchStats,
+        out: &mut Vec<Action>,
+    ) -> InOrderEnd {
+        let bg = glam::Vec3::from(ctx.plan.settings.background);
+        for _ in 0..ctx.plan.params.rays_per_chunk.max(1) {
+            let Some(ray) = self.rays.get_mut(self.next) else {
+                return InOrderEnd::FrameDone;
+            };
+            match ray.advance(ctx.cells, ctx.traversal, params, march) {
+                RayOutcome::Finished => {
+                    if let Some(w) = self.waiting.take() {
+                        ctx.cells.unpin(w);
+                    }
+                    sink.finish(
+                        ray.slot as usize,
+                        ray.pixel as usize,
+                        ray.state.pixel(bg),
+                        out,
+                    );
+                    self.next += 1;
+                }
+                RayOutcome::Needs(cell) => {
+                    if self.waiting != Some(cell) {
+                        if let Some(w) = self.waiting.replace(cell) {
+                            ctx.cells.unpin(w);
+                        }
+                        ctx.cells.pin(cell);
+                        ctx.stats.postponed_rays += 1;
+                        if count_demand && !ctx.cells.is_requested(cell) {
+                            ctx.stats.demand_fetches += 1;
+                        }
+                    }
+                    ctx.cells.request(cell, false, out);
+                    if march.samples == 0 && march.segments == 0 {
+                        return InOrderEnd::Blocked;
+                    }
+                    return InOrderEnd::Worked;
+                }
+            }
+        }
+        InOrderEnd::Worked
+    }
+}
+
 /// Sets up the rays of one frame over some regions: returns the rays to
 /// trace and finishes (into `sink`) the tiles no ray of which meets the
 /// volume.
