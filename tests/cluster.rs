@@ -229,6 +229,34 @@ async fn run_job(client: &mut CoordinatorClient<Channel>, spec_text: &str) -> (u
     (reply.job_id, wait_job(client, reply.job_id).await)
 }
 
+/// Submits a job and returns once `frames` of its frames are written.
+async fn submit_and_wait_for_frames(
+    client: &mut CoordinatorClient<Channel>,
+    text: &str,
+    frames: u32,
+) -> u64 {
+    let job = client
+        .submit_job(pb::SubmitJobRequest {
+            spec_toml: text.into(),
+            token: String::new(),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .job_id;
+    let mut stream = client
+        .watch_job(pb::WatchJobRequest { job_id: job })
+        .await
+        .unwrap()
+        .into_inner();
+    while let Some(e) = stream.message().await.unwrap() {
+        if e.frames_done >= frames {
+            break;
+        }
+    }
+    job
+}
+
 async fn wait_job(client: &mut CoordinatorClient<Channel>, job: u64) -> pb::JobEvent {
     let mut stream = client
         .watch_job(pb::WatchJobRequest { job_id: job })
@@ -316,31 +344,12 @@ async fn a_killed_worker_is_replaced_and_the_frames_are_identical() {
     cluster.wait_workers(&mut client, 3).await;
     let frames = 24;
     let text = spec("activeray", "grpc", frames, 96);
-    let reply = client
-        .submit_job(pb::SubmitJobRequest {
-            spec_toml: text.clone(),
-            token: String::new(),
-        })
-        .await
-        .unwrap()
-        .into_inner();
     // Wait for the first frame, then kill a worker outright.
-    let mut stream = client
-        .watch_job(pb::WatchJobRequest {
-            job_id: reply.job_id,
-        })
-        .await
-        .unwrap()
-        .into_inner();
-    while let Some(e) = stream.message().await.unwrap() {
-        if e.frames_done >= 1 {
-            break;
-        }
-    }
+    let job = submit_and_wait_for_frames(&mut client, &text, 1).await;
     let mut victim = cluster.workers[1].take().unwrap();
     victim.kill().unwrap();
     let _ = victim.wait();
-    let end = wait_job(&mut client, reply.job_id).await;
+    let end = wait_job(&mut client, job).await;
     assert_eq!(end.state, "finished", "{}", end.message);
     let stats = end.stats.unwrap_or_default();
     assert!(stats.worker_losses >= 1, "the loss was not noticed");
@@ -351,7 +360,7 @@ async fn a_killed_worker_is_replaced_and_the_frames_are_identical() {
     );
     eprintln!("worker loss detected after {} ms", stats.lost_detect_ms);
     let want = expected_pngs(&text, &cluster.dir);
-    let got = frames_of(&mut client, reply.job_id, frames as usize).await;
+    let got = frames_of(&mut client, job, frames as usize).await;
     for (f, (a, b)) in got.iter().zip(&want).enumerate() {
         assert!(a == b, "frame {f} differs after the worker loss");
     }
@@ -367,26 +376,7 @@ async fn a_worker_stopped_with_sigterm_leaves_and_the_frames_are_identical() {
     cluster.wait_workers(&mut client, 3).await;
     let frames = 24;
     let text = spec("rayfront", "quic", frames, 96);
-    let reply = client
-        .submit_job(pb::SubmitJobRequest {
-            spec_toml: text.clone(),
-            token: String::new(),
-        })
-        .await
-        .unwrap()
-        .into_inner();
-    let mut stream = client
-        .watch_job(pb::WatchJobRequest {
-            job_id: reply.job_id,
-        })
-        .await
-        .unwrap()
-        .into_inner();
-    while let Some(e) = stream.message().await.unwrap() {
-        if e.frames_done >= 1 {
-            break;
-        }
-    }
+    let job = submit_and_wait_for_frames(&mut client, &text, 1).await;
     let mut victim = cluster.workers[2].take().unwrap();
     let stopped = Instant::now();
     let status = Command::new("kill")
@@ -401,10 +391,10 @@ async fn a_worker_stopped_with_sigterm_leaves_and_the_frames_are_identical() {
         "the worker took {:?} to stop",
         stopped.elapsed()
     );
-    let end = wait_job(&mut client, reply.job_id).await;
+    let end = wait_job(&mut client, job).await;
     assert_eq!(end.state, "finished", "{}", end.message);
     let want = expected_pngs(&text, &cluster.dir);
-    let got = frames_of(&mut client, reply.job_id, frames as usize).await;
+    let got = frames_of(&mut client, job, frames as usize).await;
     for (f, (a, b)) in got.iter().zip(&want).enumerate() {
         assert!(a == b, "frame {f} differs after the worker left");
     }
@@ -422,26 +412,7 @@ async fn a_restarted_coordinator_resumes_without_losing_or_duplicating_frames() 
     cluster.wait_workers(&mut client, 2).await;
     let frames = 24;
     let text = spec("rayfront", "grpc", frames, 96);
-    let reply = client
-        .submit_job(pb::SubmitJobRequest {
-            spec_toml: text.clone(),
-            token: String::new(),
-        })
-        .await
-        .unwrap()
-        .into_inner();
-    let mut stream = client
-        .watch_job(pb::WatchJobRequest {
-            job_id: reply.job_id,
-        })
-        .await
-        .unwrap()
-        .into_inner();
-    while let Some(e) = stream.message().await.unwrap() {
-        if e.frames_done >= 2 {
-            break;
-        }
-    }
+    let job = submit_and_wait_for_frames(&mut client, &text, 2).await;
     let mut old = cluster.coordinator.take().unwrap();
     old.kill().unwrap();
     let _ = old.wait();
@@ -449,11 +420,11 @@ async fn a_restarted_coordinator_resumes_without_losing_or_duplicating_frames() 
     assert_eq!(url, cluster.url);
     cluster.coordinator = Some(c);
     let mut client = cluster.client().await;
-    let end = wait_job(&mut client, reply.job_id).await;
+    let end = wait_job(&mut client, job).await;
     assert_eq!(end.state, "finished", "{}", end.message);
     assert_eq!(end.frames_done, frames);
     let want = expected_pngs(&text, &cluster.dir);
-    let got = frames_of(&mut client, reply.job_id, frames as usize).await;
+    let got = frames_of(&mut client, job, frames as usize).await;
     for (f, (a, b)) in got.iter().zip(&want).enumerate() {
         assert!(a == b, "frame {f} differs after the restart");
     }
