@@ -164,6 +164,9 @@ async fn one_job(
 
 /// Runs `paravol bench cluster`.
 pub fn run(args: &BenchClusterArgs) -> Result<()> {
+    if let Some(n) = args.workers.iter().find(|&&n| n == 0 || n > 64) {
+        bail!("--workers {n}: a loopback cluster has 1 to 64 workers");
+    }
     let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
     // The single-process render of the same frames.
     let text = spec(args.size, args.frames, "rayfront", "grpc")?;
@@ -217,9 +220,6 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
         .build()?;
     let mut rows = Vec::new();
     for &n in &args.workers {
-        if n == 0 {
-            bail!("--workers: a cluster needs at least one worker");
-        }
         let dir = std::env::temp_dir().join(format!("paravol-bench-{}-{n}", std::process::id()));
         let cluster = LocalCluster::start(&dir, n, (cores / n as usize).max(1))?;
         let result: Result<()> = rt.block_on(async {

@@ -10,7 +10,8 @@
 //! - one job epoch runs at a time; a new assignment stops the previous one,
 //!   and messages and tiles of other epochs are dropped or refused;
 //! - `run` takes its configuration as values and a shutdown future, so
-//!   tests run workers with their own settings.
+//!   tests run workers with their own settings; it needs tokio's
+//!   multi-thread runtime (job set-up runs in `block_in_place`).
 
 pub mod config;
 pub mod net;
@@ -343,7 +344,9 @@ impl Worker {
         match a.kind {
             Some(pb::assignment::Kind::Start(start)) => {
                 self.stop_current(current);
-                match self.start(start, reg, tiles) {
+                // Resolving the job, opening its dataset and planning it
+                // are blocking work: keep them off the runtime's other tasks.
+                match tokio::task::block_in_place(|| self.start(start, reg, tiles)) {
                     Ok(runner) => *current.lock().unwrap_or_else(|e| e.into_inner()) = Some(runner),
                     Err(e) => tracing::error!(error = %e, "cannot start the job"),
                 }
