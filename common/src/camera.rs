@@ -61,12 +61,25 @@ impl Camera {
     }
 }
 
+/// Default orbit distance, in units of the volume's bounding radius.
+pub const DEFAULT_ORBIT_DISTANCE: f32 = 2.5;
+/// Largest orbit distance or eye coordinate, in bounding radii.
+pub const MAX_ORBIT_DISTANCE: f32 = 1e4;
+/// Largest image side, pixels.
+pub const MAX_IMAGE_SIDE: u32 = 16384;
+/// Largest zoom factor.
+pub const MAX_ZOOM: f32 = 1e4;
+/// Most frames on a view path.
+pub const MAX_FRAMES: u32 = 100_000;
+
 /// Errors describing a view.
 #[derive(Debug, thiserror::Error, PartialEq)]
 #[non_exhaustive]
 pub enum CameraError {
     /// The image has no pixels or absurdly many.
-    #[error("image size {0} x {1} is invalid: each side must be between 1 and 16384 pixels")]
+    #[error(
+        "image size {0} x {1} is invalid: each side must be between 1 and {MAX_IMAGE_SIDE} pixels"
+    )]
     BadImage(u32, u32),
     /// A camera parameter is not usable.
     #[error("camera: {0}")]
@@ -132,7 +145,7 @@ fn default_frames() -> u32 {
 }
 
 fn default_distance() -> f32 {
-    2.5
+    DEFAULT_ORBIT_DISTANCE
 }
 
 /// A camera path through an animation.
@@ -172,7 +185,7 @@ impl ViewPath {
             start_deg,
             step_deg,
             frames,
-            distance: 2.5,
+            distance: DEFAULT_ORBIT_DISTANCE,
             elevation_deg: 0.0,
         }
     }
@@ -204,15 +217,15 @@ impl ViewPath {
                 elevation_deg,
                 ..
             } => {
-                if *frames == 0 || *frames > 100_000 {
+                if *frames == 0 || *frames > MAX_FRAMES {
                     return Err(CameraError::Bad(format!(
-                        "orbit frames {frames}: must be between 1 and 100000"
+                        "orbit frames {frames}: must be between 1 and {MAX_FRAMES}"
                     )));
                 }
                 if !(step_deg.is_finite() && start_deg.is_finite() && elevation_deg.is_finite()) {
                     return Err(CameraError::Bad("orbit angles must be finite".into()));
                 }
-                if !(distance.is_finite() && *distance > 0.0 && *distance < 1e4) {
+                if !(distance.is_finite() && *distance > 0.0 && *distance < MAX_ORBIT_DISTANCE) {
                     return Err(CameraError::Bad(format!(
                         "orbit distance {distance}: must be positive"
                     )));
@@ -235,8 +248,8 @@ impl ViewPath {
                         return Err(CameraError::Bad(format!("keyframe {i}: eye equals target")));
                     }
                 }
-                if self.n_frames() > 100_000 {
-                    return Err(CameraError::Bad("more than 100000 frames".into()));
+                if self.n_frames() > MAX_FRAMES {
+                    return Err(CameraError::Bad(format!("more than {MAX_FRAMES} frames")));
                 }
             }
         }
@@ -449,7 +462,7 @@ impl FrameGeometry {
         spacing: Vec3,
         step_voxels: f32,
     ) -> Result<FrameGeometry, CameraError> {
-        if width == 0 || height == 0 || width > 16384 || height > 16384 {
+        if width == 0 || height == 0 || width > MAX_IMAGE_SIDE || height > MAX_IMAGE_SIDE {
             return Err(CameraError::BadImage(width, height));
         }
         if !(step_voxels.is_finite() && (0.01..=64.0).contains(&step_voxels)) {

@@ -60,8 +60,7 @@ pub const MAX_SPEC_BYTES: usize = 1 << 20;
 pub const MAX_SCENE_SIZE: u32 = 4096;
 /// Default scene size.
 pub const DEFAULT_SCENE_SIZE: u32 = 256;
-/// Largest image side, pixels.
-pub const MAX_IMAGE_SIDE: u32 = 16384;
+pub use crate::camera::{MAX_FRAMES, MAX_IMAGE_SIDE, MAX_ZOOM};
 /// Default image side, pixels.
 pub const DEFAULT_IMAGE_SIDE: u32 = 256;
 /// Largest tile edge, pixels.
@@ -72,8 +71,6 @@ pub const DEFAULT_TILE_SIZE: u32 = 16;
 pub const MAX_CELL_SIZE: u32 = 256;
 /// Most cells a job's grid may have (a 4096³ volume in 16³ cells).
 pub const MAX_CELLS: u64 = 1 << 24;
-/// Most frames on a path.
-pub const MAX_FRAMES: u32 = 100_000;
 /// Most frames per phase.
 pub const MAX_FRAMES_PER_PHASE: u32 = 1000;
 /// Largest RayFront prefetch window.
@@ -82,8 +79,6 @@ pub const MAX_PREFETCH_WINDOW: u32 = 1024;
 pub const MAX_CACHE_BYTES: u64 = 1 << 40;
 /// Default cache per worker, bytes (256 MiB).
 pub const DEFAULT_CACHE_BYTES: u64 = 256 << 20;
-/// Largest zoom.
-pub const MAX_ZOOM: f32 = 1e4;
 /// Longest job name, characters.
 pub const MAX_NAME_CHARS: usize = 200;
 
@@ -1202,7 +1197,7 @@ enum StrictPath {
 }
 
 fn default_orbit_distance() -> f32 {
-    2.5
+    crate::camera::DEFAULT_ORBIT_DISTANCE
 }
 
 /// [`Keyframe`]'s serde form with unknown keys denied.

@@ -511,7 +511,7 @@ pub fn run(args: &BenchAccuracyArgs) -> Result<()> {
             start_deg: 0.0,
             step_deg: 1.0,
             frames,
-            distance: 2.5,
+            distance: paravol_common::camera::DEFAULT_ORBIT_DISTANCE,
             elevation_deg: 20.0,
         },
         zoom: 1.02,

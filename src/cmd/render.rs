@@ -223,7 +223,7 @@ impl ViewArgs {
                 start_deg: self.orbit_start,
                 step_deg: self.orbit_step,
                 frames: self.frames,
-                distance: 2.5,
+                distance: paravol_common::camera::DEFAULT_ORBIT_DISTANCE,
                 elevation_deg: self.elevation,
             },
         };

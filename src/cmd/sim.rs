@@ -209,7 +209,7 @@ impl Scenario {
                 start_deg: 5.0,
                 step_deg: self.step_deg,
                 frames: self.frames,
-                distance: 2.5,
+                distance: paravol_common::camera::DEFAULT_ORBIT_DISTANCE,
                 elevation_deg: 0.0,
             };
             return path.cameras(dims, src.spacing(), Projection::Orthographic, 1.02);
@@ -225,9 +225,9 @@ impl Scenario {
             let eye = |t: f32| {
                 let a = a + (self.step_deg * t).to_radians();
                 [
-                    a.sin() * b.cos() * 2.5,
-                    b.sin() * 2.5,
-                    a.cos() * b.cos() * 2.5,
+                    a.sin() * b.cos() * paravol_common::camera::DEFAULT_ORBIT_DISTANCE,
+                    b.sin() * paravol_common::camera::DEFAULT_ORBIT_DISTANCE,
+                    a.cos() * b.cos() * paravol_common::camera::DEFAULT_ORBIT_DISTANCE,
                 ]
             };
             keys.push(Keyframe {
