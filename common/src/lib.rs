@@ -19,6 +19,7 @@ pub mod scene;
 pub mod schedule;
 pub mod sim;
 pub mod source;
+pub mod stats;
 pub mod store;
 pub mod tf;
 pub mod tile;

@@ -5,7 +5,8 @@
 //! This is the engine of the single-process renderer (per tile, so a cell's
 //! data stays hot while all the tile's rays cross it), of out-of-core
 //! rendering (per phase, reading each cell once) and of the distributed
-//! RayFront (per node and phase).
+//! RayFront algorithm (per node and phase). The queues are [`RayQueues`];
+//! "RayFront" names only the algorithm (`schedule::rayfront`).
 //!
 //! Invariants:
 //! - [`FtbOrder`] ranks cells so that every ray of the phase visits cells in
@@ -117,7 +118,7 @@ pub struct FrontRay {
 
 /// Rays waiting at cells, activated in front-to-back order.
 #[derive(Debug, Default)]
-pub struct RayFront {
+pub struct RayQueues {
     rays: Vec<FrontRay>,
     queues: IdMap<CellId, Vec<u32>>,
     heap: BinaryHeap<Reverse<(u64, CellId)>>,
@@ -126,10 +127,10 @@ pub struct RayFront {
     pub activations: u64,
 }
 
-impl RayFront {
+impl RayQueues {
     /// An empty front.
-    pub fn new() -> RayFront {
-        RayFront::default()
+    pub fn new() -> RayQueues {
+        RayQueues::default()
     }
 
     /// Adds a ray; it is queued at its first non-empty cell and `true` is

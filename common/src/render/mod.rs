@@ -24,7 +24,7 @@ use crate::camera::{Camera, CameraError, FrameGeometry};
 use crate::cell::CellId;
 use crate::image::Image;
 use crate::render::cache::{CacheStats, CellCache};
-use crate::render::front::{FtbOrder, RayFront};
+use crate::render::front::{FtbOrder, RayQueues};
 use crate::render::kernel::{FrameShading, KernelParams, MarchStats, RayState, Shading, Traversal};
 use crate::render::sample::Interp;
 use crate::source::{CellSource, SourceError};
@@ -309,7 +309,7 @@ impl FrameRenderer {
         let grid = self.traversal.grid();
         let order = FtbOrder::for_frame(&ctx.geometry, grid);
         let mut stats = FrameStats::default();
-        let mut front = RayFront::new();
+        let mut front = RayQueues::new();
         for (i, (x, y)) in rect.pixels().enumerate() {
             if let Some(setup) = ctx.geometry.ray(x, y) {
                 stats.rays += 1;

@@ -24,7 +24,7 @@ use crate::render::cache::IdMap;
 use crate::render::kernel::{FrameShading, MarchStats};
 use crate::schedule::cells::Policy;
 use crate::schedule::{
-    Action, Ctx, LocalRay, Phase, PhasePoll, RayOutcome, TileSink, Work, background, frame_params,
+    Action, Ctx, OwnedRay, Phase, PhasePoll, RayOutcome, TileSink, Work, background, frame_params,
     frame_rays, kernel_params,
 };
 
@@ -35,7 +35,7 @@ pub struct ActiveRayPhase {
     frame_i: usize,
     tiles: Vec<u32>,
     sink: TileSink,
-    rays: Vec<LocalRay>,
+    rays: Vec<OwnedRay>,
     runnable: VecDeque<(u32, Option<CellId>)>,
     waiting: IdMap<CellId, Vec<u32>>,
     /// Cells pinned until the rays their arrival reactivated have run.

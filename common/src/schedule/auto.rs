@@ -16,19 +16,62 @@
 //! Invariant: the choice never changes a pixel; it is logged with its reason
 //! and recorded in the phase.
 
-use crate::camera::Projection;
-use crate::render::front::FtbOrder;
-use crate::schedule::plan::{JobPlan, Phase, SchedulerKind};
+use serde::{Deserialize, Serialize};
 
-/// Bytes a node keeps per prepared cell (f32 block plus bookkeeping).
-pub fn prepared_cell_bytes(plan: &JobPlan) -> u64 {
-    let side = u64::from(plan.grid.block_side());
-    side * side * side * 4 + 256
+use crate::camera::{Camera, FrameGeometry, Projection};
+use crate::cell::CellGrid;
+use crate::render::front::FtbOrder;
+use crate::schedule::params::{AlgoParams, SchedulerKind};
+
+/// Consecutive frames rendered together.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Phase {
+    /// Phase number.
+    pub index: u32,
+    /// Frame numbers, ascending.
+    pub frames: Vec<u32>,
+    /// The front-to-back order every frame of the phase shares.
+    #[serde(skip)]
+    pub order: Option<FtbOrder>,
+    /// The algorithm that renders it.
+    pub algorithm: SchedulerKind,
+    /// Why that algorithm (for `auto`).
+    pub reason: String,
+    /// True when the phase starts with an abrupt jump of the camera.
+    pub jump: bool,
+}
+
+/// What the phase planner reads of a job (the parts of a plan that exist
+/// before its phases).
+#[derive(Clone, Copy, Debug)]
+pub struct PhaseInputs<'a> {
+    /// The cell grid.
+    pub grid: &'a CellGrid,
+    /// Voxel spacing.
+    pub spacing: glam::Vec3,
+    /// Cameras of every frame.
+    pub cameras: &'a [Camera],
+    /// Ray geometry of every frame.
+    pub frames: &'a [FrameGeometry],
+    /// Per-cell emptiness for the transfer function.
+    pub empty: &'a [bool],
+    /// Number of nodes.
+    pub n_nodes: usize,
+    /// Algorithm parameters.
+    pub params: &'a AlgoParams,
+}
+
+/// Transitional: bytes a node keeps per prepared cell of a plan's grid
+/// ([`params::prepared_cell_bytes`](crate::schedule::params::prepared_cell_bytes)),
+/// under its old name: src/cmd/render.rs and a job.rs test still call it
+/// with a plan. Remove once they call `JobPlan::cell_bytes`.
+pub fn prepared_cell_bytes(grid: &impl AsRef<CellGrid>) -> u64 {
+    crate::schedule::params::prepared_cell_bytes(grid.as_ref())
 }
 
 /// Splits the frames into phases and chooses each phase's algorithm.
-pub fn plan_phases(plan: &JobPlan) -> Vec<Phase> {
-    let params = &plan.params;
+pub fn plan_phases(plan: &PhaseInputs<'_>) -> Vec<Phase> {
+    let params = plan.params;
     let fpp = params.frames_per_phase.max(1) as usize;
     let radius = crate::camera::bounding_radius(plan.grid.dims(), plan.spacing);
     let mut phases: Vec<Phase> = Vec::new();
@@ -36,7 +79,7 @@ pub fn plan_phases(plan: &JobPlan) -> Vec<Phase> {
     let mut current_order: Option<FtbOrder> = None;
     let mut current_jump = false;
     for (i, g) in plan.frames.iter().enumerate() {
-        let order = FtbOrder::for_frame(g, &plan.grid);
+        let order = FtbOrder::for_frame(g, plan.grid);
         let jump = i > 0 && {
             let prev = &plan.cameras[i - 1];
             let cam = &plan.cameras[i];
@@ -73,13 +116,15 @@ pub fn plan_phases(plan: &JobPlan) -> Vec<Phase> {
         });
     }
     let non_empty = plan.empty.iter().filter(|e| !**e).count() as u64;
-    let cell_bytes = prepared_cell_bytes(plan);
+    let cell_bytes = crate::schedule::params::prepared_cell_bytes(plan.grid);
     // With tiles dealt cyclically every node sees nearly every visible cell.
     let working_set = non_empty * cell_bytes;
-    let padding = working_set
-        .div_ceil(plan.nodes.len() as u64)
-        .saturating_mul(2);
+    let padding = working_set.div_ceil(plan.n_nodes as u64).saturating_mul(2);
     let budget = params.cache_bytes;
+    let projection = plan
+        .frames
+        .first()
+        .map_or(Projection::Orthographic, |f| f.projection);
     for phase in &mut phases {
         if params.kind != SchedulerKind::Auto {
             phase.reason = "chosen by the job".into();
@@ -100,7 +145,7 @@ pub fn plan_phases(plan: &JobPlan) -> Vec<Phase> {
                 "the camera jumps into this phase: ActiveRay hides the latency of unexpected cells"
                     .into(),
             )
-        } else if padding <= budget && plan.projection() == Projection::Orthographic {
+        } else if padding <= budget && projection == Projection::Orthographic {
             (
                 SchedulerKind::CellFlow,
                 format!(

@@ -6,24 +6,14 @@
 //! Invariant: the same tiles and the same kernel as every other algorithm,
 //! so only the order of work (and so the cache traffic) differs.
 
-use crate::render::kernel::{FrameShading, MarchStats};
 use crate::schedule::cells::Policy;
-use crate::schedule::{
-    Action, Ctx, InOrderEnd, InOrderRays, Phase, PhasePoll, SchedulerKind, TileSink, Work,
-    background, frame_params, frame_rays, kernel_params,
-};
+use crate::schedule::{Action, Ctx, InOrderFrames, Phase, PhasePoll, SchedulerKind};
 use crate::tile::TileOrder;
 
 /// A baseline's state for one phase on one node.
 #[derive(Debug)]
 pub struct BaselinePhase {
-    frames: Vec<u32>,
-    frame_i: usize,
-    tiles: Vec<u32>,
-    order: TileOrder,
-    sink: TileSink,
-    rays: InOrderRays,
-    frame: Option<(f32, Option<FrameShading>)>,
+    frames: InOrderFrames,
 }
 
 impl BaselinePhase {
@@ -42,62 +32,12 @@ impl BaselinePhase {
             _ => TileOrder::Scanline,
         };
         BaselinePhase {
-            frames: phase.frames.clone(),
-            frame_i: 0,
-            sink: TileSink::new(
-                phase.frames.clone(),
-                tiles.clone(),
-                false,
-                ctx.plan,
-                background(ctx.plan),
-            ),
-            tiles,
-            order,
-            rays: InOrderRays::default(),
-            frame: None,
+            frames: InOrderFrames::new(phase.frames.clone(), tiles, false, Some(order), ctx.plan),
         }
     }
 
     /// Advances up to `rays_per_chunk` rays, or waits for a missing cell.
     pub fn poll(&mut self, ctx: &mut Ctx<'_>, out: &mut Vec<Action>) -> PhasePoll {
-        let plan = ctx.plan;
-        let Some((dt, shade)) = self.frame else {
-            if self.frame_i >= self.frames.len() {
-                return PhasePoll::Finished;
-            }
-            let f = self.frames[self.frame_i];
-            self.frame = Some(frame_params(plan, f));
-            self.rays.start(frame_rays(
-                plan,
-                f,
-                self.frame_i,
-                &self.tiles,
-                false,
-                Some(self.order),
-                &mut self.sink,
-            ));
-            self.sink.flush_empty(Some(self.frame_i), out);
-            return PhasePoll::Worked(Work {
-                rays: self.rays.rays.len() as u64,
-                ..Work::default()
-            });
-        };
-        let params = kernel_params(plan, dt, shade);
-        let mut march = MarchStats::default();
-        match self
-            .rays
-            .advance(ctx, &mut self.sink, &params, false, &mut march, out)
-        {
-            InOrderEnd::Blocked => return PhasePoll::Blocked,
-            InOrderEnd::FrameDone => {
-                self.frame = None;
-                self.frame_i += 1;
-            }
-            InOrderEnd::Worked => {}
-        }
-        PhasePoll::Worked(Work {
-            march,
-            ..Work::default()
-        })
+        self.frames.poll(ctx, false, out)
     }
 }

@@ -20,25 +20,16 @@
 use std::collections::BTreeSet;
 
 use crate::cell::CellId;
-use crate::render::kernel::{FrameShading, MarchStats};
 use crate::schedule::cells::Policy;
-use crate::schedule::{
-    Action, Ctx, InOrderEnd, InOrderRays, NodeId, Phase, PhasePoll, TileSink, Work, background,
-    frame_params, frame_rays, kernel_params, walk_cells,
-};
+use crate::schedule::{Action, Ctx, InOrderFrames, NodeId, Phase, PhasePoll, Work, walk_cells};
 
 /// CellFlow's state for one phase on one node.
 #[derive(Debug)]
 pub struct CellFlowPhase {
-    frames: Vec<u32>,
-    frame_i: usize,
-    stripes: Vec<u32>,
-    sink: TileSink,
+    frames: InOrderFrames,
     padding: BTreeSet<CellId>,
     pinned: Vec<CellId>,
     next_padding: Option<Vec<CellId>>,
-    rays: InOrderRays,
-    frame: Option<(f32, Option<FrameShading>)>,
     setup_work: Option<Work>,
 }
 
@@ -115,21 +106,10 @@ impl CellFlowPhase {
                 cells.into_iter().collect::<Vec<_>>()
             });
         CellFlowPhase {
-            frames: phase.frames.clone(),
-            frame_i: 0,
-            sink: TileSink::new(
-                phase.frames.clone(),
-                stripes.clone(),
-                true,
-                ctx.plan,
-                background(ctx.plan),
-            ),
-            stripes,
+            frames: InOrderFrames::new(phase.frames.clone(), stripes, true, None, ctx.plan),
             padding,
             pinned,
             next_padding,
-            rays: InOrderRays::default(),
-            frame: None,
             setup_work: Some(Work {
                 walked,
                 ..Work::default()
@@ -148,9 +128,8 @@ impl CellFlowPhase {
         if let Some(w) = self.setup_work.take() {
             return PhasePoll::Worked(w);
         }
-        let plan = ctx.plan;
         // The padding must be in place before the phase renders.
-        if self.frame.is_none() && self.frame_i == 0 && self.rays.rays.is_empty() {
+        if !self.frames.started() {
             let missing = self
                 .pinned
                 .iter()
@@ -159,50 +138,16 @@ impl CellFlowPhase {
                 return PhasePoll::Blocked;
             }
         }
-        let Some((dt, shade)) = self.frame else {
-            if self.frame_i >= self.frames.len() {
-                self.finish(ctx);
-                return PhasePoll::Finished;
-            }
-            let f = self.frames[self.frame_i];
-            self.frame = Some(frame_params(plan, f));
-            self.rays.start(frame_rays(
-                plan,
-                f,
-                self.frame_i,
-                &self.stripes,
-                true,
-                None,
-                &mut self.sink,
-            ));
-            self.sink.flush_empty(Some(self.frame_i), out);
-            return PhasePoll::Worked(Work {
-                rays: self.rays.rays.len() as u64,
-                ..Work::default()
-            });
-        };
-        let params = kernel_params(plan, dt, shade);
-        let mut march = MarchStats::default();
-        match self
-            .rays
-            .advance(ctx, &mut self.sink, &params, true, &mut march, out)
-        {
-            InOrderEnd::Blocked => return PhasePoll::Blocked,
-            InOrderEnd::FrameDone => {
-                self.frame = None;
-                self.frame_i += 1;
-            }
-            InOrderEnd::Worked => {}
+        let result = self.frames.poll(ctx, true, out);
+        if result == PhasePoll::Finished {
+            self.finish(ctx);
         }
-        PhasePoll::Worked(Work {
-            march,
-            ..Work::default()
-        })
+        result
     }
 
     /// Releases the padding; cells that leave it are discarded.
     fn finish(&mut self, ctx: &mut Ctx<'_>) {
-        self.rays.release(ctx.cells);
+        self.frames.release(ctx.cells);
         let keep: BTreeSet<CellId> = self.next_padding.iter().flatten().copied().collect();
         for id in std::mem::take(&mut self.pinned) {
             ctx.cells.unpin(id);

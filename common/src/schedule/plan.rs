@@ -15,10 +15,15 @@ use serde::{Deserialize, Serialize};
 
 use crate::camera::{Camera, FrameGeometry, Projection};
 use crate::cell::{CellGrid, CellId};
-use crate::render::front::FtbOrder;
+use crate::job::ResolvedJob;
 use crate::render::{RenderError, RenderSettings};
+use crate::schedule::auto::{PhaseInputs, plan_phases};
+use crate::source::CellSource;
 use crate::tf::{Lut, TransferFunction};
 use crate::tile::{TileGrid, TileRect};
+
+pub use crate::schedule::auto::Phase;
+pub use crate::schedule::params::{AlgoParams, SchedulerKind};
 
 /// A node (worker) of the cluster.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
@@ -27,57 +32,6 @@ pub struct NodeId(pub u32);
 impl std::fmt::Display for NodeId {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(f, "node {}", self.0)
-    }
-}
-
-/// Which scheduling algorithm renders a phase.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
-#[serde(rename_all = "lowercase")]
-pub enum SchedulerKind {
-    /// Choose per phase (§7.1).
-    #[default]
-    Auto,
-    /// CellFlow (§3): stripes, padding, ring-neighbour prefetch.
-    CellFlow,
-    /// ActiveRay (§4): cache-only memory with a distributed directory.
-    ActiveRay,
-    /// RayFront (§5): thrashless front-to-back cell activation.
-    RayFront,
-    /// Baseline: scan-line pixel order with an LRU demand cache.
-    Scanline,
-    /// Baseline: spiral pixel order with an LRU demand cache.
-    Spiral,
-    /// Baseline: Hilbert pixel order with an LRU demand cache.
-    Hilbert,
-}
-
-impl SchedulerKind {
-    /// The lowercase name.
-    pub fn name(self) -> &'static str {
-        match self {
-            SchedulerKind::Auto => "auto",
-            SchedulerKind::CellFlow => "cellflow",
-            SchedulerKind::ActiveRay => "activeray",
-            SchedulerKind::RayFront => "rayfront",
-            SchedulerKind::Scanline => "scanline",
-            SchedulerKind::Spiral => "spiral",
-            SchedulerKind::Hilbert => "hilbert",
-        }
-    }
-
-    /// Parses a name.
-    pub fn parse(s: &str) -> Option<SchedulerKind> {
-        [
-            SchedulerKind::Auto,
-            SchedulerKind::CellFlow,
-            SchedulerKind::ActiveRay,
-            SchedulerKind::RayFront,
-            SchedulerKind::Scanline,
-            SchedulerKind::Spiral,
-            SchedulerKind::Hilbert,
-        ]
-        .into_iter()
-        .find(|k| k.name() == s)
     }
 }
 
@@ -209,64 +163,6 @@ impl TileAssignment {
     }
 }
 
-/// Consecutive frames rendered together.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Phase {
-    /// Phase number.
-    pub index: u32,
-    /// Frame numbers, ascending.
-    pub frames: Vec<u32>,
-    /// The front-to-back order every frame of the phase shares.
-    #[serde(skip)]
-    pub order: Option<FtbOrder>,
-    /// The algorithm that renders it.
-    pub algorithm: SchedulerKind,
-    /// Why that algorithm (for `auto`).
-    pub reason: String,
-    /// True when the phase starts with an abrupt jump of the camera.
-    pub jump: bool,
-}
-
-/// Parameters of the algorithms.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct AlgoParams {
-    /// Algorithm (or auto).
-    pub kind: SchedulerKind,
-    /// Most frames rendered in one phase.
-    pub frames_per_phase: u32,
-    /// RayFront prefetch window: non-home cells requested ahead.
-    pub prefetch_window: u32,
-    /// Cache budget per node, bytes.
-    pub cache_bytes: u64,
-    /// Tiles per block of the block-cyclic deal.
-    pub tile_block: u32,
-    /// CellFlow stripes per node.
-    pub stripe_cyclicity: u32,
-    /// Rays per ActiveRay work chunk (messages are handled between chunks).
-    pub rays_per_chunk: u32,
-    /// Angle between consecutive view directions (degrees) above which the
-    /// camera is said to jump.
-    pub jump_degrees: f32,
-    /// Seed of the home placement.
-    pub seed: u64,
-}
-
-impl Default for AlgoParams {
-    fn default() -> AlgoParams {
-        AlgoParams {
-            kind: SchedulerKind::Auto,
-            frames_per_phase: 10,
-            prefetch_window: 4,
-            cache_bytes: 64 << 20,
-            tile_block: 1,
-            stripe_cyclicity: 4,
-            rays_per_chunk: 16,
-            jump_degrees: 15.0,
-            seed: 0x5eed,
-        }
-    }
-}
-
 /// Everything every node of a job agrees on.
 #[derive(Clone, Debug)]
 pub struct JobPlan {
@@ -307,8 +203,45 @@ pub struct JobPlan {
 }
 
 impl JobPlan {
-    /// Plans a job. `cell_range` gives each cell's conservative value range
-    /// (from the source) so emptiness is known without loading voxels.
+    /// Plans a resolved job over `nodes`, the cells from `source` (each
+    /// cell's conservative value range decides emptiness without loading
+    /// voxels). The source must be the job's dataset: a grid of other dims
+    /// is an error.
+    pub fn for_job(
+        job: &ResolvedJob,
+        source: &dyn CellSource,
+        nodes: &[NodeId],
+    ) -> Result<JobPlan, RenderError> {
+        let grid = source.grid();
+        if grid.dims() != job.dims {
+            return Err(RenderError::Settings(format!(
+                "the source ({}) has {}x{}x{} voxels but the job was resolved for {}x{}x{}",
+                source.describe(),
+                grid.dims().x,
+                grid.dims().y,
+                grid.dims().z,
+                job.dims.x,
+                job.dims.y,
+                job.dims.z
+            )));
+        }
+        JobPlan::new(
+            grid,
+            job.spacing,
+            &|id| source.cell_range(id),
+            &job.tf,
+            &job.settings,
+            &job.cameras,
+            job.width,
+            job.height,
+            job.tile_size,
+            nodes,
+            job.params.clone(),
+        )
+    }
+
+    /// Plans a job from its parts (prefer [`JobPlan::for_job`]; this long
+    /// form stays for the callers that have no resolved job yet).
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         grid: CellGrid,
@@ -364,8 +297,28 @@ impl JobPlan {
             tiles,
             stripes,
         };
-        plan.phases = super::auto::plan_phases(&plan);
+        plan.phases = plan_phases(&PhaseInputs {
+            grid: &plan.grid,
+            spacing: plan.spacing,
+            cameras: &plan.cameras,
+            frames: &plan.frames,
+            empty: &plan.empty,
+            n_nodes: plan.nodes.len(),
+            params: &plan.params,
+        });
         Ok(plan)
+    }
+
+    /// Bytes a node keeps per prepared cell of this job.
+    pub fn cell_bytes(&self) -> u64 {
+        crate::schedule::params::prepared_cell_bytes(&self.grid)
+    }
+
+    /// The region a finished tile covers: tile `tile` of the stripes or of
+    /// the square tiles (as [`Action::TileDone`](crate::schedule::Action) names it).
+    pub fn region(&self, stripes: bool, tile: u32) -> TileRect {
+        let regions = if stripes { &self.stripes } else { &self.tiles };
+        regions.tiles[tile as usize]
     }
 
     /// The regions an algorithm renders.
@@ -386,6 +339,12 @@ impl JobPlan {
         self.frames
             .first()
             .map_or(Projection::Orthographic, |f| f.projection)
+    }
+}
+
+impl AsRef<CellGrid> for JobPlan {
+    fn as_ref(&self) -> &CellGrid {
+        &self.grid
     }
 }
 

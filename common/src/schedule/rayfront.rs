@@ -25,7 +25,7 @@ use std::collections::BTreeSet;
 
 use crate::camera::RaySetup;
 use crate::cell::CellId;
-use crate::render::front::{FtbOrder, RayFront};
+use crate::render::front::{FtbOrder, RayQueues};
 use crate::render::kernel::{FrameShading, KernelParams, MarchStats};
 use crate::schedule::{
     Action, Ctx, Phase, PhasePoll, TileSink, Work, background, tag, untag, walk_cells,
@@ -35,7 +35,7 @@ use crate::schedule::{
 #[derive(Debug)]
 pub struct RayFrontPhase {
     order: FtbOrder,
-    front: RayFront,
+    front: RayQueues,
     sink: TileSink,
     /// Frame index (in the phase) of each slot.
     slot_frame: Vec<usize>,
@@ -63,7 +63,7 @@ impl RayFrontPhase {
             .unwrap_or_else(|| FtbOrder::for_frame(&plan.frames[frames[0] as usize], &plan.grid));
         let bg = background(plan);
         let mut sink = TileSink::new(frames.clone(), tiles.clone(), false, plan, bg);
-        let mut front = RayFront::new();
+        let mut front = RayQueues::new();
         let mut march = MarchStats::default();
         let mut slot_frame = Vec::new();
         let mut rays: Vec<(RaySetup, usize, usize)> = Vec::new();

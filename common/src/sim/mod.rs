@@ -17,7 +17,9 @@
 //! - with `check_invariants`, the directory invariants of `schedule::cells`
 //!   are checked after every event, accounting for messages in flight.
 
+pub mod fit;
 pub mod net;
+pub mod scenario;
 
 use std::cmp::Reverse;
 use std::collections::{BTreeMap, BinaryHeap, HashMap, VecDeque};
@@ -30,7 +32,8 @@ use crate::image::Image;
 use crate::render::kernel::Traversal;
 use crate::render::sample::PreparedCell;
 use crate::schedule::{
-    Action, Event, JobPlan, MSG_KINDS, Msg, MsgKind, Node, NodeId, NodeStats, Poll, Work,
+    ActionHandler, Event, JobPlan, MSG_KINDS, Msg, MsgKind, Node, NodeId, NodeStats, Poll, Work,
+    dispatch,
 };
 use crate::source::{CellSource, SourceError};
 pub use net::{Medium, Network, NetworkConfig};
@@ -123,6 +126,26 @@ pub enum SimError {
     /// A cell could not be loaded.
     #[error(transparent)]
     Source(#[from] SourceError),
+    /// The scenario's job spec does not resolve.
+    #[error(transparent)]
+    Job(#[from] crate::job::JobError),
+    /// The job cannot be planned.
+    #[error(transparent)]
+    Plan(#[from] crate::render::RenderError),
+    /// The scenario names a network that has no preset.
+    #[error("unknown network `{name}` (known: {known})")]
+    UnknownNetwork {
+        /// The name given.
+        name: String,
+        /// The presets.
+        known: String,
+    },
+    /// The scenario is inconsistent.
+    #[error("scenario: {detail}")]
+    Scenario {
+        /// What is wrong.
+        detail: String,
+    },
     /// The run stopped making progress.
     #[error("the simulation stalled at {time_ns} ns: {detail}")]
     Stalled {
@@ -316,9 +339,7 @@ pub fn simulate(
         .map(|&id| Node::new(id, Arc::clone(&plan), Arc::clone(&traversal)))
         .collect();
     let mut network = Network::new(config.network.clone(), n);
-    let mut queue: BinaryHeap<Reverse<(u64, u64, Kind, usize)>> = BinaryHeap::new();
-    let mut payloads: HashMap<u64, Payload> = HashMap::new();
-    let mut seq = 0u64;
+    let mut queue = EventQueue::default();
     let mut inbox: Vec<VecDeque<(Event, u64)>> = (0..n).map(|_| VecDeque::new()).collect();
     let mut state = vec![NodeState::Idle; n];
     let mut free_at = vec![0u64; n];
@@ -337,39 +358,22 @@ pub fn simulate(
             bytes_to: vec![0; n],
         })
         .collect();
-    // Frame assembly.
-    let bg = crate::schedule::background(&plan);
-    let mut images: Vec<Image> = plan
-        .frames
-        .iter()
-        .map(|_| Image::new(plan.width, plan.height, bg))
-        .collect();
-    let mut frame_of_phase = vec![0u32; plan.frames.len()];
-    for p in &plan.phases {
-        for &f in &p.frames {
-            frame_of_phase[f as usize] = p.index;
-        }
-    }
-    let mut tiles_left: Vec<usize> = frame_of_phase
-        .iter()
-        .map(|&p| plan.regions(plan.phases[p as usize].algorithm).tiles.len())
-        .collect();
-    let mut frame_done = vec![0u64; plan.frames.len()];
+    let mut assembly = Assembly::new(&plan);
     let mut in_flight = InFlight::default();
     let mut cell_loads = 0u64;
 
     for (i, st) in state.iter_mut().enumerate() {
-        push(&mut queue, &mut seq, 0, Kind::Ready, i);
+        queue.push(0, Kind::Ready, i);
         *st = NodeState::Scheduled;
     }
     let mut now = 0u64;
     let mut events = 0u64;
-    while let Some(Reverse((t, s, kind, i))) = queue.pop() {
+    while let Some(Reverse((t, s, kind, i))) = queue.heap.pop() {
         now = t;
         events += 1;
         match kind {
             Kind::Deliver | Kind::Loaded => {
-                let event = match payloads.remove(&s) {
+                let event = match queue.payloads.remove(&s) {
                     Some(Payload::Msg { from, msg, bytes }) => {
                         reports[i].bytes_received += bytes;
                         Event::Message { from, msg }
@@ -378,19 +382,11 @@ pub fn simulate(
                     _ => continue,
                 };
                 inbox[i].push_back((event, t));
-                wake(
-                    &mut state,
-                    &mut queue,
-                    &mut seq,
-                    &mut reports,
-                    &free_at,
-                    i,
-                    t,
-                );
+                wake(&mut state, &mut queue, &mut reports, &free_at, i, t);
             }
             Kind::Ready => {
                 if free_at[i] > t {
-                    push(&mut queue, &mut seq, free_at[i], Kind::Ready, i);
+                    queue.push(free_at[i], Kind::Ready, i);
                     continue;
                 }
                 let mut clock = t;
@@ -420,67 +416,35 @@ pub fn simulate(
                 };
                 clock += work_ns;
                 // Dispatch what the node asked for, at the end of its chunk.
-                for action in out {
-                    match action {
-                        Action::Send { to, msg } => {
-                            let j = index_of[&to];
-                            let bytes = if msg.carries_cell() {
-                                shared.get(msg.cell())?.1
-                            } else {
-                                SMALL_MESSAGE_BYTES
-                            };
-                            clock += config.network.startup_ns;
-                            let arrival = network.send(i, j, bytes, clock);
-                            let r = &mut reports[i];
-                            r.bytes_sent += bytes;
-                            r.bytes_to[j] += bytes;
-                            *r.messages_sent.entry(msg.kind()).or_default() += 1;
-                            in_flight.depart(&msg, to);
-                            let id = push(&mut queue, &mut seq, arrival, Kind::Deliver, j);
-                            payloads.insert(
-                                id,
-                                Payload::Msg {
-                                    from: plan.nodes[i],
-                                    msg,
-                                    bytes,
-                                },
-                            );
-                        }
-                        Action::LoadHome { cell } => {
-                            cell_loads += 1;
-                            let (c, _) = shared.get(cell)?;
-                            let at = clock
-                                + (config.cost.ns_per_cell_load * config.cost.slowdown) as u64;
-                            let id = push(&mut queue, &mut seq, at, Kind::Loaded, i);
-                            payloads.insert(id, Payload::Loaded(c));
-                        }
-                        Action::TileDone {
-                            frame,
-                            tile,
-                            stripes,
-                            pixels,
-                        } => {
-                            let regions = if stripes { &plan.stripes } else { &plan.tiles };
-                            images[frame as usize].put_tile(&regions.tiles[tile as usize], &pixels);
-                            tiles_left[frame as usize] -= 1;
-                            if tiles_left[frame as usize] == 0 {
-                                frame_done[frame as usize] = clock;
-                            }
-                        }
-                    }
-                }
+                dispatch(
+                    out,
+                    &mut SimActions {
+                        i,
+                        clock: &mut clock,
+                        plan: &plan,
+                        config,
+                        shared: &shared,
+                        index_of: &index_of,
+                        network: &mut network,
+                        queue: &mut queue,
+                        reports: &mut reports,
+                        in_flight: &mut in_flight,
+                        assembly: &mut assembly,
+                        cell_loads: &mut cell_loads,
+                    },
+                )?;
                 reports[i].busy_ns += clock - t;
                 free_at[i] = clock;
                 match poll {
                     Poll::Worked(_) => {
-                        push(&mut queue, &mut seq, clock, Kind::Ready, i);
+                        queue.push(clock, Kind::Ready, i);
                         state[i] = NodeState::Scheduled;
                     }
                     Poll::Blocked => {
                         if inbox[i].is_empty() {
                             state[i] = NodeState::Blocked(clock);
                         } else {
-                            push(&mut queue, &mut seq, clock, Kind::Ready, i);
+                            queue.push(clock, Kind::Ready, i);
                             state[i] = NodeState::Scheduled;
                         }
                     }
@@ -491,7 +455,7 @@ pub fn simulate(
                         state[i] = if inbox[i].is_empty() {
                             NodeState::Done
                         } else {
-                            push(&mut queue, &mut seq, clock, Kind::Ready, i);
+                            queue.push(clock, Kind::Ready, i);
                             NodeState::Scheduled
                         };
                         if state[i] == NodeState::Done {
@@ -525,7 +489,7 @@ pub fn simulate(
             )
         })
         .collect();
-    if !stuck.is_empty() || tiles_left.iter().any(|&t| t > 0) {
+    if !stuck.is_empty() || assembly.tiles_left.iter().any(|&t| t > 0) {
         return Err(SimError::Stalled {
             time_ns: now,
             detail: if stuck.is_empty() {
@@ -545,8 +509,8 @@ pub fn simulate(
         frames: (0..plan.frames.len())
             .map(|f| FrameReport {
                 frame: f as u32,
-                phase: frame_of_phase[f],
-                done_ns: frame_done[f],
+                phase: assembly.frame_of_phase[f],
+                done_ns: assembly.frame_done[f],
             })
             .collect(),
         per_node: reports,
@@ -561,27 +525,142 @@ pub fn simulate(
             })
             .collect(),
         cell_loads,
-        images,
+        images: assembly.images,
     })
 }
 
-fn push(
-    queue: &mut BinaryHeap<Reverse<(u64, u64, Kind, usize)>>,
-    seq: &mut u64,
-    t: u64,
-    kind: Kind,
-    i: usize,
-) -> u64 {
-    *seq += 1;
-    queue.push(Reverse((t, *seq, kind, i)));
-    *seq
+/// The simulator's events in time order (ties by sequence number), with
+/// the payloads of deliveries and loads by sequence number.
+#[derive(Debug, Default)]
+struct EventQueue {
+    heap: BinaryHeap<Reverse<(u64, u64, Kind, usize)>>,
+    seq: u64,
+    payloads: HashMap<u64, Payload>,
 }
 
-#[allow(clippy::too_many_arguments)]
+impl EventQueue {
+    /// Schedules an event for node `i` at `t`; returns its sequence number.
+    fn push(&mut self, t: u64, kind: Kind, i: usize) -> u64 {
+        self.seq += 1;
+        self.heap.push(Reverse((t, self.seq, kind, i)));
+        self.seq
+    }
+
+    /// Schedules the arrival of `payload` at node `i` at `t`.
+    fn push_payload(&mut self, t: u64, kind: Kind, i: usize, payload: Payload) {
+        let id = self.push(t, kind, i);
+        self.payloads.insert(id, payload);
+    }
+}
+
+/// Frames assembled from the tiles the nodes emit.
+#[derive(Debug)]
+struct Assembly {
+    images: Vec<Image>,
+    frame_of_phase: Vec<u32>,
+    tiles_left: Vec<usize>,
+    frame_done: Vec<u64>,
+}
+
+impl Assembly {
+    fn new(plan: &JobPlan) -> Assembly {
+        let bg = crate::schedule::background(plan);
+        let images = plan
+            .frames
+            .iter()
+            .map(|_| Image::new(plan.width, plan.height, bg))
+            .collect();
+        let mut frame_of_phase = vec![0u32; plan.frames.len()];
+        for p in &plan.phases {
+            for &f in &p.frames {
+                frame_of_phase[f as usize] = p.index;
+            }
+        }
+        let tiles_left = frame_of_phase
+            .iter()
+            .map(|&p| plan.regions(plan.phases[p as usize].algorithm).tiles.len())
+            .collect();
+        Assembly {
+            images,
+            frame_of_phase,
+            tiles_left,
+            frame_done: vec![0u64; plan.frames.len()],
+        }
+    }
+}
+
+/// Carries out one node's actions at the end of its work chunk: sends go
+/// on the virtual network, loads complete after the load cost, tiles go
+/// into the frames.
+struct SimActions<'s, 'a> {
+    i: usize,
+    clock: &'s mut u64,
+    plan: &'s JobPlan,
+    config: &'s SimConfig,
+    shared: &'s SharedCells<'a>,
+    index_of: &'s HashMap<NodeId, usize>,
+    network: &'s mut Network,
+    queue: &'s mut EventQueue,
+    reports: &'s mut [NodeReport],
+    in_flight: &'s mut InFlight,
+    assembly: &'s mut Assembly,
+    cell_loads: &'s mut u64,
+}
+
+impl ActionHandler for SimActions<'_, '_> {
+    type Error = SimError;
+
+    fn send(&mut self, to: NodeId, msg: Msg) -> Result<(), SimError> {
+        let (i, j) = (self.i, self.index_of[&to]);
+        let bytes = if msg.carries_cell() {
+            self.shared.get(msg.cell())?.1
+        } else {
+            SMALL_MESSAGE_BYTES
+        };
+        *self.clock += self.config.network.startup_ns;
+        let arrival = self.network.send(i, j, bytes, *self.clock);
+        let r = &mut self.reports[i];
+        r.bytes_sent += bytes;
+        r.bytes_to[j] += bytes;
+        *r.messages_sent.entry(msg.kind()).or_default() += 1;
+        self.in_flight.depart(&msg, to);
+        let from = self.plan.nodes[i];
+        self.queue
+            .push_payload(arrival, Kind::Deliver, j, Payload::Msg { from, msg, bytes });
+        Ok(())
+    }
+
+    fn load_home(&mut self, cell: CellId) -> Result<(), SimError> {
+        *self.cell_loads += 1;
+        let (c, _) = self.shared.get(cell)?;
+        let cost = &self.config.cost;
+        let at = *self.clock + (cost.ns_per_cell_load * cost.slowdown) as u64;
+        self.queue
+            .push_payload(at, Kind::Loaded, self.i, Payload::Loaded(c));
+        Ok(())
+    }
+
+    fn tile_done(
+        &mut self,
+        frame: u32,
+        tile: u32,
+        stripes: bool,
+        pixels: Vec<[f32; 4]>,
+    ) -> Result<(), SimError> {
+        let f = frame as usize;
+        let a = &mut *self.assembly;
+        a.images[f].put_tile(&self.plan.region(stripes, tile), &pixels);
+        a.tiles_left[f] -= 1;
+        if a.tiles_left[f] == 0 {
+            a.frame_done[f] = *self.clock;
+        }
+        Ok(())
+    }
+}
+
 fn wake(
     state: &mut [NodeState],
-    queue: &mut BinaryHeap<Reverse<(u64, u64, Kind, usize)>>,
-    seq: &mut u64,
+    queue: &mut EventQueue,
     reports: &mut [NodeReport],
     free_at: &[u64],
     i: usize,
@@ -592,11 +671,11 @@ fn wake(
         NodeState::Blocked(since) => {
             let at = t.max(free_at[i]);
             reports[i].blocked_ns += at.saturating_sub(since);
-            push(queue, seq, at, Kind::Ready, i);
+            queue.push(at, Kind::Ready, i);
             state[i] = NodeState::Scheduled;
         }
         NodeState::Idle | NodeState::Done => {
-            push(queue, seq, t.max(free_at[i]), Kind::Ready, i);
+            queue.push(t.max(free_at[i]), Kind::Ready, i);
             state[i] = NodeState::Scheduled;
         }
     }

@@ -1,8 +1,8 @@
-//! A local driver: one node, no network, cells from a source. This is
-//! out-of-core rendering (ch. 6): the RayFront node of a one-node job asks
-//! for its cells one at a time in front-to-back order, each read and
-//! decompressed once per phase under a memory budget far below the
-//! volume's size, while the next cells of the window load in parallel.
+//! The out-of-core driver (ch. 6): one node, no network, cells from a
+//! source. The RayFront node of a one-node job asks for its cells one at a
+//! time in front-to-back order, each read and decompressed once per phase
+//! under a memory budget far below the volume's size, while the next cells
+//! of the window load in parallel.
 //!
 //! Invariants:
 //! - the driver only moves cells and tiles; the pixels are the node's,
@@ -16,12 +16,14 @@ use std::sync::mpsc;
 use crate::cell::CellId;
 use crate::render::kernel::Traversal;
 use crate::render::sample::PreparedCell;
-use crate::schedule::{Action, Event, JobPlan, Node, NodeId, NodeStats, Poll};
+use crate::schedule::{
+    ActionHandler, Event, JobPlan, Msg, Node, NodeId, NodeStats, Poll, dispatch, spawn_home_load,
+};
 use crate::source::{CellSource, SourceError};
 
-/// A finished tile from the local driver.
+/// A finished tile of an out-of-core run.
 #[derive(Debug)]
-pub struct LocalTile {
+pub struct FinishedTile {
     /// Frame number.
     pub frame: u32,
     /// The region rendered.
@@ -30,60 +32,80 @@ pub struct LocalTile {
     pub pixels: Vec<[f32; 4]>,
 }
 
+type Loaded = Result<Arc<PreparedCell>, SourceError>;
+
+/// Carries out the node's actions in one process.
+struct OneProcess<'a, F> {
+    plan: &'a JobPlan,
+    source: &'a Arc<dyn CellSource>,
+    loaded: &'a mpsc::Sender<Loaded>,
+    in_flight: &'a mut usize,
+    on_tile: &'a mut F,
+}
+
+impl<F: FnMut(FinishedTile)> ActionHandler for OneProcess<'_, F> {
+    type Error = std::convert::Infallible;
+
+    // One node sends nothing: every cell is its own.
+    fn send(&mut self, _to: NodeId, _msg: Msg) -> Result<(), Self::Error> {
+        Ok(())
+    }
+
+    fn load_home(&mut self, cell: CellId) -> Result<(), Self::Error> {
+        *self.in_flight += 1;
+        let tx = self.loaded.clone();
+        spawn_home_load(self.source, &self.plan.lut, cell, move |loaded| {
+            let _ = tx.send(loaded);
+        });
+        Ok(())
+    }
+
+    fn tile_done(
+        &mut self,
+        frame: u32,
+        tile: u32,
+        stripes: bool,
+        pixels: Vec<[f32; 4]>,
+    ) -> Result<(), Self::Error> {
+        (self.on_tile)(FinishedTile {
+            frame,
+            rect: self.plan.region(stripes, tile),
+            pixels,
+        });
+        Ok(())
+    }
+}
+
 /// Runs a one-node plan to completion, calling `on_tile` for each tile as
 /// it finishes. Returns the node's counters.
-pub fn run_local(
+pub fn run_out_of_core(
     plan: Arc<JobPlan>,
     source: Arc<dyn CellSource>,
-    mut on_tile: impl FnMut(LocalTile),
+    mut on_tile: impl FnMut(FinishedTile),
 ) -> Result<NodeStats, SourceError> {
     let me = plan.nodes[0];
-    debug_assert_eq!(plan.nodes, vec![me], "the local driver runs one node");
+    debug_assert_eq!(plan.nodes, vec![me], "the out-of-core driver runs one node");
     let traversal = Arc::new(Traversal::new(plan.grid, plan.empty.as_ref().clone()));
     let mut node = Node::new(NodeId(me.0), Arc::clone(&plan), traversal);
-    let (tx, rx) = mpsc::channel::<(CellId, Result<Arc<PreparedCell>, SourceError>)>();
+    let (tx, rx) = mpsc::channel::<Loaded>();
     let mut in_flight = 0usize;
     let mut out = Vec::new();
     loop {
         let poll = node.poll(&mut out);
-        for action in out.drain(..) {
-            match action {
-                Action::LoadHome { cell } => {
-                    in_flight += 1;
-                    let (tx, source, lut) =
-                        (tx.clone(), Arc::clone(&source), Arc::clone(&plan.lut));
-                    rayon::spawn(move || {
-                        let loaded = source
-                            .load_cell(cell)
-                            .map(|raw| Arc::new(PreparedCell::new(&raw, Some(&lut))));
-                        let _ = tx.send((cell, loaded));
-                    });
-                }
-                Action::TileDone {
-                    frame,
-                    tile,
-                    stripes,
-                    pixels,
-                } => {
-                    let regions = if stripes { &plan.stripes } else { &plan.tiles };
-                    on_tile(LocalTile {
-                        frame,
-                        rect: regions.tiles[tile as usize],
-                        pixels,
-                    });
-                }
-                // One node sends nothing: every cell is its own.
-                Action::Send { .. } => {}
-            }
-        }
+        let mut handler = OneProcess {
+            plan: &plan,
+            source: &source,
+            loaded: &tx,
+            in_flight: &mut in_flight,
+            on_tile: &mut on_tile,
+        };
+        let Ok(()) = dispatch(out.drain(..), &mut handler);
         // Take in whatever has loaded; wait only when blocked.
-        let deliver = |node: &mut Node,
-                       loaded: Result<Arc<PreparedCell>, SourceError>,
-                       out: &mut Vec<Action>| {
+        let deliver = |node: &mut Node, loaded: Loaded, out: &mut Vec<_>| {
             loaded.map(|cell| node.handle(Event::HomeLoaded { cell }, out))
         };
         let mut delivered = false;
-        while let Ok((_, loaded)) = rx.try_recv() {
+        while let Ok(loaded) = rx.try_recv() {
             in_flight -= 1;
             delivered = true;
             deliver(&mut node, loaded, &mut out)?;
@@ -98,12 +120,12 @@ pub fn run_local(
                     return Err(SourceError::Store {
                         path: source.describe(),
                         message:
-                            "the local driver stalled: the node waits for a cell nobody is loading"
+                            "the out-of-core driver stalled: the node waits for a cell nobody is loading"
                                 .into(),
                     });
                 }
                 if out.is_empty()
-                    && let Ok((_, loaded)) = rx.recv()
+                    && let Ok(loaded) = rx.recv()
                 {
                     in_flight -= 1;
                     deliver(&mut node, loaded, &mut out)?;
@@ -205,7 +227,7 @@ mod tests {
             .iter()
             .map(|_| crate::image::Image::new(40, 32, crate::schedule::background(&plan)))
             .collect();
-        let stats = run_local(plan.clone(), counting.clone(), |t| {
+        let stats = run_out_of_core(plan.clone(), counting.clone(), |t| {
             frames[t.frame as usize].put_tile(&t.rect, &t.pixels)
         })
         .unwrap();

@@ -1,0 +1,108 @@
+//! The knobs of the scheduling algorithms: which algorithm ([`SchedulerKind`])
+//! and its parameters ([`AlgoParams`]). A leaf module: the job model and the
+//! planner both read it, and it reads neither.
+//!
+//! Invariant: no parameter changes a pixel; they change only the order of
+//! work, where cells live and what travels.
+
+use serde::{Deserialize, Serialize};
+
+use crate::cell::CellGrid;
+
+/// Which scheduling algorithm renders a phase.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum SchedulerKind {
+    /// Choose per phase (§7.1).
+    #[default]
+    Auto,
+    /// CellFlow (§3): stripes, padding, ring-neighbour prefetch.
+    CellFlow,
+    /// ActiveRay (§4): cache-only memory with a distributed directory.
+    ActiveRay,
+    /// RayFront (§5): thrashless front-to-back cell activation.
+    RayFront,
+    /// Baseline: scan-line pixel order with an LRU demand cache.
+    Scanline,
+    /// Baseline: spiral pixel order with an LRU demand cache.
+    Spiral,
+    /// Baseline: Hilbert pixel order with an LRU demand cache.
+    Hilbert,
+}
+
+impl SchedulerKind {
+    /// The lowercase name.
+    pub fn name(self) -> &'static str {
+        match self {
+            SchedulerKind::Auto => "auto",
+            SchedulerKind::CellFlow => "cellflow",
+            SchedulerKind::ActiveRay => "activeray",
+            SchedulerKind::RayFront => "rayfront",
+            SchedulerKind::Scanline => "scanline",
+            SchedulerKind::Spiral => "spiral",
+            SchedulerKind::Hilbert => "hilbert",
+        }
+    }
+
+    /// Parses a name.
+    pub fn parse(s: &str) -> Option<SchedulerKind> {
+        [
+            SchedulerKind::Auto,
+            SchedulerKind::CellFlow,
+            SchedulerKind::ActiveRay,
+            SchedulerKind::RayFront,
+            SchedulerKind::Scanline,
+            SchedulerKind::Spiral,
+            SchedulerKind::Hilbert,
+        ]
+        .into_iter()
+        .find(|k| k.name() == s)
+    }
+}
+
+/// Parameters of the algorithms.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AlgoParams {
+    /// Algorithm (or auto).
+    pub kind: SchedulerKind,
+    /// Most frames rendered in one phase.
+    pub frames_per_phase: u32,
+    /// RayFront prefetch window: non-home cells requested ahead.
+    pub prefetch_window: u32,
+    /// Cache budget per node, bytes.
+    pub cache_bytes: u64,
+    /// Tiles per block of the block-cyclic deal.
+    pub tile_block: u32,
+    /// CellFlow stripes per node.
+    pub stripe_cyclicity: u32,
+    /// Rays per ActiveRay work chunk (messages are handled between chunks).
+    pub rays_per_chunk: u32,
+    /// Angle between consecutive view directions (degrees) above which the
+    /// camera is said to jump.
+    pub jump_degrees: f32,
+    /// Seed of the home placement.
+    pub seed: u64,
+}
+
+impl Default for AlgoParams {
+    fn default() -> AlgoParams {
+        AlgoParams {
+            kind: SchedulerKind::Auto,
+            frames_per_phase: 10,
+            prefetch_window: 4,
+            cache_bytes: 64 << 20,
+            tile_block: 1,
+            stripe_cyclicity: 4,
+            rays_per_chunk: 16,
+            jump_degrees: 15.0,
+            seed: 0x5eed,
+        }
+    }
+}
+
+/// Bytes a node keeps per prepared cell of `grid` (the f32 block with its
+/// apron, plus bookkeeping): the unit of `AlgoParams::cache_bytes`.
+pub fn prepared_cell_bytes(grid: &CellGrid) -> u64 {
+    let side = u64::from(grid.block_side());
+    side * side * side * 4 + 256
+}

@@ -1,0 +1,469 @@
+//! The per-ray helpers every algorithm shares: rays owned whole by one
+//! node ([`OwnedRay`]), a frame's rays rendered in order ([`InOrderRays`],
+//! [`InOrderFrames`]), the tile buffers they finish into ([`TileSink`]), ray
+//! tags, fetch-planning walks and a frame's kernel parameters.
+//!
+//! Invariant: every pixel is marched with `render::kernel::march` on the
+//! same samples as the single-process renderer; these helpers only decide
+//! when, never how.
+
+use crate::cell::CellId;
+use crate::render::kernel::{FrameShading, MarchStats, Traversal};
+use crate::schedule::cells::CellManager;
+use crate::schedule::phase::{Ctx, PhasePoll, Work};
+use crate::schedule::plan::JobPlan;
+use crate::schedule::protocol::Action;
+
+/// Collects finished rays into tiles and emits tiles when complete.
+#[derive(Debug)]
+pub struct TileSink {
+    frames: Vec<u32>,
+    tiles: Vec<u32>,
+    stripes: bool,
+    buffers: Vec<Vec<[f32; 4]>>,
+    remaining: Vec<u32>,
+}
+
+impl TileSink {
+    /// Buffers for every (frame, tile) pair; `rays[f][t]` rays will arrive
+    /// for slot `f * tiles + t`.
+    pub fn new(
+        frames: Vec<u32>,
+        tiles: Vec<u32>,
+        stripes: bool,
+        plan: &JobPlan,
+        background: [f32; 4],
+    ) -> TileSink {
+        let regions = if stripes { &plan.stripes } else { &plan.tiles };
+        let mut buffers = Vec::with_capacity(frames.len() * tiles.len());
+        for _ in &frames {
+            for &t in &tiles {
+                buffers.push(vec![background; regions.tiles[t as usize].n_pixels()]);
+            }
+        }
+        let n = buffers.len();
+        TileSink {
+            frames,
+            tiles,
+            stripes,
+            buffers,
+            remaining: vec![0; n],
+        }
+    }
+
+    /// Slot of (frame index in phase, tile index in my tiles).
+    pub fn slot(&self, frame_i: usize, tile_i: usize) -> usize {
+        frame_i * self.tiles.len() + tile_i
+    }
+
+    /// One more ray will arrive for `slot`.
+    pub fn expect(&mut self, slot: usize) {
+        self.remaining[slot] += 1;
+    }
+
+    /// A ray finished.
+    pub fn finish(&mut self, slot: usize, pixel: usize, value: [f32; 4], out: &mut Vec<Action>) {
+        self.buffers[slot][pixel] = value;
+        self.remaining[slot] -= 1;
+        if self.remaining[slot] == 0 {
+            self.emit(slot, out);
+        }
+    }
+
+    fn emit(&mut self, slot: usize, out: &mut Vec<Action>) {
+        let f = slot / self.tiles.len();
+        let t = slot % self.tiles.len();
+        out.push(Action::TileDone {
+            frame: self.frames[f],
+            tile: self.tiles[t],
+            stripes: self.stripes,
+            pixels: std::mem::take(&mut self.buffers[slot]),
+        });
+    }
+
+    /// Emits every tile of frame `frame_i` (index in the phase) no ray was
+    /// expected for (all background); `None` flushes every frame.
+    pub fn flush_empty(&mut self, frame_i: Option<usize>, out: &mut Vec<Action>) {
+        let n = self.tiles.len();
+        let slots = match frame_i {
+            Some(f) => f * n..(f + 1) * n,
+            None => 0..self.remaining.len(),
+        };
+        for slot in slots {
+            if self.remaining[slot] == 0 && !self.buffers[slot].is_empty() {
+                self.emit(slot, out);
+            }
+        }
+    }
+}
+
+/// Encodes a ray's tag: slot and pixel.
+pub fn tag(slot: usize, pixel: usize) -> u64 {
+    ((slot as u64) << 24) | pixel as u64
+}
+
+/// Decodes a ray's tag.
+pub fn untag(tag: u64) -> (usize, usize) {
+    ((tag >> 24) as usize, (tag & 0xFF_FFFF) as usize)
+}
+
+/// The background pixel of a job.
+pub fn background(plan: &JobPlan) -> [f32; 4] {
+    let b = plan.settings.background;
+    [b[0], b[1], b[2], 0.0]
+}
+
+/// Walks a ray's non-empty cells without sampling (for fetch planning),
+/// calling `f` for each; returns the number of steps.
+pub fn walk_cells(
+    setup: &crate::camera::RaySetup,
+    traversal: &Traversal,
+    dt: f32,
+    mut f: impl FnMut(CellId, glam::UVec3),
+) -> u64 {
+    let mut state = crate::render::kernel::RayState::start(setup);
+    let mut scratch = MarchStats::default();
+    let mut steps = 0;
+    while let Some((c, id)) = traversal.next_cell(&mut state, setup, dt, &mut scratch) {
+        f(id, c);
+        steps += 1;
+        state.k = traversal.segment_end(setup, state.k, c, dt);
+    }
+    steps
+}
+
+/// A ray owned whole by one node, advanced until it needs a cell the node
+/// does not hold (ActiveRay, CellFlow, the baselines).
+#[derive(Clone, Copy, Debug)]
+pub struct OwnedRay {
+    /// Geometry.
+    pub setup: crate::camera::RaySetup,
+    /// Compositing state.
+    pub state: crate::render::kernel::RayState,
+    /// The non-empty cell the ray is in, once found.
+    pub at: Option<(glam::UVec3, CellId)>,
+    /// Output slot.
+    pub slot: u32,
+    /// Pixel in the slot's tile.
+    pub pixel: u32,
+}
+
+/// What advancing an owned ray led to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RayOutcome {
+    /// The ray is finished.
+    Finished,
+    /// The ray waits for this cell.
+    Needs(CellId),
+}
+
+impl OwnedRay {
+    /// A fresh ray.
+    pub fn new(setup: crate::camera::RaySetup, slot: usize, pixel: usize) -> OwnedRay {
+        OwnedRay {
+            setup,
+            state: crate::render::kernel::RayState::start(&setup),
+            at: None,
+            slot: slot as u32,
+            pixel: pixel as u32,
+        }
+    }
+
+    /// Marches through every held cell until the ray ends or needs a cell.
+    pub fn advance(
+        &mut self,
+        cells: &mut CellManager,
+        traversal: &Traversal,
+        params: &crate::render::kernel::KernelParams<'_>,
+        stats: &mut MarchStats,
+    ) -> RayOutcome {
+        loop {
+            let (c, id) = match self.at {
+                Some(at) => at,
+                None => match traversal.next_cell(&mut self.state, &self.setup, params.dt, stats) {
+                    Some(at) => at,
+                    None => return RayOutcome::Finished,
+                },
+            };
+            self.at = Some((c, id));
+            let Some(cell) = cells.get(id) else {
+                return RayOutcome::Needs(id);
+            };
+            if !crate::render::kernel::march(
+                &mut self.state,
+                &self.setup,
+                c,
+                &cell,
+                traversal,
+                params,
+                stats,
+            ) {
+                return RayOutcome::Finished;
+            }
+            self.at = None;
+        }
+    }
+}
+
+/// Kernel parameters of one frame of a plan.
+pub fn frame_params(
+    plan: &JobPlan,
+    frame: u32,
+) -> (f32, Option<crate::render::kernel::FrameShading>) {
+    let g = &plan.frames[frame as usize];
+    let shade = plan
+        .settings
+        .shading
+        .as_ref()
+        .map(|s| crate::render::kernel::FrameShading::new(s, g, plan.spacing));
+    (g.dt, shade)
+}
+
+/// Builds the kernel parameters from [`frame_params`].
+pub fn kernel_params(
+    plan: &JobPlan,
+    dt: f32,
+    shade: Option<crate::render::kernel::FrameShading>,
+) -> crate::render::kernel::KernelParams<'_> {
+    crate::render::kernel::KernelParams {
+        lut: &plan.lut,
+        dt,
+        interp: plan.settings.interp,
+        threshold: plan.settings.kernel_threshold(),
+        shade,
+    }
+}
+
+/// How a chunk of [`InOrderRays::advance`] ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum InOrderEnd {
+    /// Rays advanced; some of the frame's are left.
+    Worked,
+    /// The frame's last ray finished (or it had none left).
+    FrameDone,
+    /// The next ray waits for a cell and nothing was done.
+    Blocked,
+}
+
+/// One frame's rays rendered one after another, waiting on the first
+/// missing cell (CellFlow and the baselines). The cell a ray waits for is
+/// pinned until the ray has used it, so other arrivals cannot push it out
+/// first.
+#[derive(Debug, Default)]
+pub struct InOrderRays {
+    /// The frame's rays.
+    pub rays: Vec<OwnedRay>,
+    /// The next ray to advance.
+    pub next: usize,
+    /// The pinned cell the next ray waits for.
+    pub waiting: Option<CellId>,
+}
+
+impl InOrderRays {
+    /// Starts a frame.
+    pub fn start(&mut self, rays: Vec<OwnedRay>) {
+        self.rays = rays;
+        self.next = 0;
+    }
+
+    /// Unpins the cell waited for, if any.
+    pub fn release(&mut self, cells: &mut CellManager) {
+        if let Some(w) = self.waiting.take() {
+            cells.unpin(w);
+        }
+    }
+
+    /// Advances up to `rays_per_chunk` rays; finished pixels go to `sink`.
+    /// `count_demand` counts requests for cells nobody had asked for yet
+    /// (CellFlow's fetches outside its padding).
+    #[allow(clippy::too_many_arguments)]
+    pub fn advance(
+        &mut self,
+        ctx: &mut Ctx<'_>,
+        sink: &mut TileSink,
+        params: &crate::render::kernel::KernelParams<'_>,
+        count_demand: bool,
+        march: &mut MarchStats,
+        out: &mut Vec<Action>,
+    ) -> InOrderEnd {
+        let bg = glam::Vec3::from(ctx.plan.settings.background);
+        for _ in 0..ctx.plan.params.rays_per_chunk.max(1) {
+            let Some(ray) = self.rays.get_mut(self.next) else {
+                return InOrderEnd::FrameDone;
+            };
+            match ray.advance(ctx.cells, ctx.traversal, params, march) {
+                RayOutcome::Finished => {
+                    if let Some(w) = self.waiting.take() {
+                        ctx.cells.unpin(w);
+                    }
+                    sink.finish(
+                        ray.slot as usize,
+                        ray.pixel as usize,
+                        ray.state.pixel(bg),
+                        out,
+                    );
+                    self.next += 1;
+                }
+                RayOutcome::Needs(cell) => {
+                    if self.waiting != Some(cell) {
+                        if let Some(w) = self.waiting.replace(cell) {
+                            ctx.cells.unpin(w);
+                        }
+                        ctx.cells.pin(cell);
+                        ctx.stats.postponed_rays += 1;
+                        if count_demand && !ctx.cells.is_requested(cell) {
+                            ctx.stats.demand_fetches += 1;
+                        }
+                    }
+                    ctx.cells.request(cell, false, out);
+                    if march.samples == 0 && march.segments == 0 {
+                        return InOrderEnd::Blocked;
+                    }
+                    return InOrderEnd::Worked;
+                }
+            }
+        }
+        InOrderEnd::Worked
+    }
+}
+
+/// Sets up the rays of one frame over some regions: returns the rays to
+/// trace and finishes (into `sink`) the tiles no ray of which meets the
+/// volume.
+pub fn frame_rays(
+    plan: &JobPlan,
+    frame: u32,
+    frame_i: usize,
+    regions: &[u32],
+    stripes: bool,
+    order: Option<crate::tile::TileOrder>,
+    sink: &mut TileSink,
+) -> Vec<OwnedRay> {
+    let geometry = &plan.frames[frame as usize];
+    let assignment = if stripes { &plan.stripes } else { &plan.tiles };
+    let mut rays = Vec::new();
+    for (ti, &t) in regions.iter().enumerate() {
+        let rect = assignment.tiles[t as usize];
+        let slot = sink.slot(frame_i, ti);
+        let pixels: Vec<u32> = match order {
+            None | Some(crate::tile::TileOrder::Scanline) => (0..rect.n_pixels() as u32).collect(),
+            Some(o) => crate::tile::TileGrid::new(rect.w, rect.h, 1)
+                .order(o)
+                .into_iter()
+                .map(|t| t.0)
+                .collect(),
+        };
+        for p in pixels {
+            let (x, y) = (rect.x + p % rect.w, rect.y + p / rect.w);
+            if let Some(setup) = geometry.ray(x, y) {
+                sink.expect(slot);
+                rays.push(OwnedRay::new(setup, slot, p as usize));
+            }
+        }
+    }
+    rays
+}
+
+/// A phase's frames over some regions, rendered one after another with
+/// [`InOrderRays`] (CellFlow and the baselines): the shared tail of their
+/// polls.
+#[derive(Debug)]
+pub struct InOrderFrames {
+    frames: Vec<u32>,
+    frame_i: usize,
+    regions: Vec<u32>,
+    stripes: bool,
+    order: Option<crate::tile::TileOrder>,
+    sink: TileSink,
+    rays: InOrderRays,
+    frame: Option<(f32, Option<FrameShading>)>,
+}
+
+impl InOrderFrames {
+    /// The frames of a phase over `regions` (stripes or tiles), pixels of a
+    /// region in `order` (scan-line when `None`).
+    pub fn new(
+        frames: Vec<u32>,
+        regions: Vec<u32>,
+        stripes: bool,
+        order: Option<crate::tile::TileOrder>,
+        plan: &JobPlan,
+    ) -> InOrderFrames {
+        InOrderFrames {
+            sink: TileSink::new(
+                frames.clone(),
+                regions.clone(),
+                stripes,
+                plan,
+                background(plan),
+            ),
+            frames,
+            frame_i: 0,
+            regions,
+            stripes,
+            order,
+            rays: InOrderRays::default(),
+            frame: None,
+        }
+    }
+
+    /// Whether the first frame's rays are set up.
+    pub fn started(&self) -> bool {
+        self.frame.is_some() || self.frame_i > 0 || !self.rays.rays.is_empty()
+    }
+
+    /// Sets up the next frame's rays, or advances up to `rays_per_chunk`
+    /// rays, or waits for a missing cell; `Finished` once every frame is
+    /// done. `count_demand` as in [`InOrderRays::advance`].
+    pub fn poll(
+        &mut self,
+        ctx: &mut Ctx<'_>,
+        count_demand: bool,
+        out: &mut Vec<Action>,
+    ) -> PhasePoll {
+        let plan = ctx.plan;
+        let Some((dt, shade)) = self.frame else {
+            if self.frame_i >= self.frames.len() {
+                return PhasePoll::Finished;
+            }
+            let f = self.frames[self.frame_i];
+            self.frame = Some(frame_params(plan, f));
+            self.rays.start(frame_rays(
+                plan,
+                f,
+                self.frame_i,
+                &self.regions,
+                self.stripes,
+                self.order,
+                &mut self.sink,
+            ));
+            self.sink.flush_empty(Some(self.frame_i), out);
+            return PhasePoll::Worked(Work {
+                rays: self.rays.rays.len() as u64,
+                ..Work::default()
+            });
+        };
+        let params = kernel_params(plan, dt, shade);
+        let mut march = MarchStats::default();
+        match self
+            .rays
+            .advance(ctx, &mut self.sink, &params, count_demand, &mut march, out)
+        {
+            InOrderEnd::Blocked => return PhasePoll::Blocked,
+            InOrderEnd::FrameDone => {
+                self.frame = None;
+                self.frame_i += 1;
+            }
+            InOrderEnd::Worked => {}
+        }
+        PhasePoll::Worked(Work {
+            march,
+            ..Work::default()
+        })
+    }
+
+    /// Unpins the cell the next ray waits for, if any.
+    pub fn release(&mut self, cells: &mut CellManager) {
+        self.rays.release(cells);
+    }
+}

@@ -1,0 +1,196 @@
+//! `paravol sim`: the simulated cluster. `run` simulates one job,
+//! `calibrate` measures the cost model on this machine, `figures`
+//! reproduces the shapes of the seed's results as JSON and charts.
+//!
+//! Invariant: this module parses, calls and prints; scenarios, the fit and
+//! the simulator live in `paravol_common::sim`.
+
+mod calibrate;
+mod figures;
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Subcommand};
+use paravol_common::render::sample::Interp;
+use paravol_common::schedule::SchedulerKind;
+use paravol_common::sim::CostModel;
+use paravol_common::sim::scenario::Scenario;
+use serde_json::json;
+
+use crate::output;
+
+/// `paravol sim` subcommands.
+#[derive(Debug, Subcommand)]
+pub enum SimCommand {
+    /// Simulate one job and print its figures.
+    Run(RunArgs),
+    /// Measure the cost model (ns per sample, per segment, ...) on this machine.
+    Calibrate(CalibrateArgs),
+    /// Reproduce the seed's figures (speedup, frames per phase, traversals, cache size, cell size, jumps).
+    Figures(FiguresArgs),
+}
+
+/// Arguments of `paravol sim run`.
+#[derive(Debug, Args)]
+pub struct RunArgs {
+    /// Scene.
+    #[arg(long, default_value = "capsid")]
+    pub scene: String,
+    /// Scene size.
+    #[arg(long, default_value_t = 128)]
+    pub size: u32,
+    /// Cell edge.
+    #[arg(long, default_value_t = 16)]
+    pub cell: u32,
+    /// Nodes.
+    #[arg(long, default_value_t = 8)]
+    pub nodes: u32,
+    /// Algorithm: auto, cellflow, activeray, rayfront, scanline, spiral, hilbert.
+    #[arg(long, default_value = "auto")]
+    pub algorithm: String,
+    /// Frames of the orbit.
+    #[arg(long, default_value_t = 30)]
+    pub frames: u32,
+    /// Degrees between frames.
+    #[arg(long, default_value_t = 1.0)]
+    pub orbit_step: f32,
+    /// Jump to a new view every N frames (0: smooth).
+    #[arg(long, default_value_t = 0)]
+    pub jump_every: u32,
+    /// Frames per phase.
+    #[arg(long, default_value_t = 10)]
+    pub frames_per_phase: u32,
+    /// Cache per node (e.g. 4MiB).
+    #[arg(long, default_value = "64MiB", value_parser = super::render::parse_bytes)]
+    pub cache: u64,
+    /// RayFront prefetch window.
+    #[arg(long, default_value_t = 4)]
+    pub prefetch: u32,
+    /// Tile edge in pixels.
+    #[arg(long, default_value_t = 8)]
+    pub tile: u32,
+    /// Network preset: t3d, gige, fast-ethernet, ethernet-bus.
+    #[arg(long, default_value = "gige")]
+    pub network: String,
+    /// Multiply compute costs (e.g. to model slower nodes).
+    #[arg(long, default_value_t = 1.0)]
+    pub slowdown: f64,
+    /// Cost model JSON from `paravol sim calibrate` (default: built in).
+    #[arg(long)]
+    pub calibration: Option<PathBuf>,
+    /// Print the full result as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Arguments of `paravol sim calibrate`.
+#[derive(Debug, Args)]
+pub struct CalibrateArgs {
+    /// Also write the JSON to this file.
+    #[arg(long)]
+    pub write: Option<PathBuf>,
+    /// Frames measured per configuration.
+    #[arg(long, default_value_t = 6)]
+    pub frames: u32,
+}
+
+/// Arguments of `paravol sim figures`.
+#[derive(Debug, Args)]
+pub struct FiguresArgs {
+    /// Output directory for JSON and charts.
+    #[arg(long, default_value = "docs/sim")]
+    pub out: PathBuf,
+    /// Smaller runs (fewer frames, fewer node counts) for a quick look.
+    #[arg(long)]
+    pub quick: bool,
+    /// Cost model JSON from `paravol sim calibrate` (default: built in).
+    #[arg(long)]
+    pub calibration: Option<PathBuf>,
+    /// Only these figures (speedup, fpp, traversal, cache, cellsize, jumps).
+    #[arg(long, value_delimiter = ',')]
+    pub only: Vec<String>,
+}
+
+/// Runs `paravol sim`.
+pub fn run(cmd: SimCommand) -> Result<()> {
+    match cmd {
+        SimCommand::Run(args) => run_one(&args),
+        SimCommand::Calibrate(args) => calibrate::calibrate(&args),
+        SimCommand::Figures(args) => figures::figures(&args),
+    }
+}
+
+fn load_cost(path: Option<&Path>) -> Result<CostModel> {
+    match path {
+        None => Ok(CostModel::default()),
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            serde_json::from_str(&text)
+                .with_context(|| format!("{} is not a cost model", p.display()))
+        }
+    }
+}
+
+fn run_one(args: &RunArgs) -> Result<()> {
+    let cost = load_cost(args.calibration.as_deref())?;
+    let algorithm = SchedulerKind::parse(&args.algorithm)
+        .with_context(|| format!("unknown algorithm `{}`", args.algorithm))?;
+    if args.nodes == 0 || args.nodes > 4096 {
+        bail!("--nodes {} must be between 1 and 4096", args.nodes);
+    }
+    let sc = Scenario {
+        scene: args.scene.clone(),
+        size: args.size,
+        cell: args.cell,
+        image: args.size,
+        frames: args.frames,
+        step_deg: args.orbit_step,
+        jump_every: args.jump_every,
+        alpha: 0.01,
+        interp: Interp::Trilinear,
+        shading: true,
+        tile: args.tile,
+        nodes: args.nodes,
+        algorithm,
+        frames_per_phase: args.frames_per_phase,
+        prefetch: args.prefetch,
+        cache_bytes: args.cache,
+        network: args.network.clone(),
+        slowdown: args.slowdown,
+        copy_cells: false,
+    };
+    let started = Instant::now();
+    let r = sc.run(&cost)?;
+    if args.json {
+        output::line(&serde_json::to_string_pretty(
+            &json!({"scenario": sc, "result": r}),
+        )?);
+        return Ok(());
+    }
+    let received: u64 = r.cells_received();
+    output::line(&format!(
+        "simulated {} frames of {} {}^3 on {} nodes ({}, {}): {:.2} ms/frame, {} cells received ({:.1} per node per frame), {:.1}% of node time blocked on cells; {} cell loads; {:.1} s of real time",
+        args.frames,
+        args.scene,
+        args.size,
+        args.nodes,
+        algorithm.name(),
+        args.network,
+        r.ms_per_frame(),
+        received,
+        received as f64 / f64::from(args.nodes) / f64::from(args.frames.max(1)),
+        100.0 * r.blocked_fraction(),
+        r.cell_loads,
+        started.elapsed().as_secs_f64()
+    ));
+    for p in &r.phases {
+        output::line(&format!(
+            "  phase {} ({} frames): {} — {}",
+            p.index, p.frames, p.algorithm, p.reason
+        ));
+    }
+    Ok(())
+}
