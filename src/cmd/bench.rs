@@ -10,11 +10,11 @@ use paravol_common::render::kernel::Shading;
 use paravol_common::render::sample::Interp;
 use paravol_common::render::{FrameRenderer, RenderSettings};
 use paravol_common::scene::{SceneSource, make_scene};
-use paravol_common::tf::TransferFunction;
 use serde::Serialize;
 
-use super::render::Spread;
 use crate::output;
+use paravol_common::sim::scenario::seed_tf;
+use paravol_common::stats::Spread;
 
 /// Benchmarks.
 #[derive(Debug, Subcommand)]
@@ -64,17 +64,6 @@ struct CaseResult {
     march: paravol_common::render::kernel::MarchStats,
     rays_per_frame: f64,
     threads: usize,
-}
-
-/// The capsid/simple transfer function with opacity `alpha` per occupied voxel.
-pub(super) fn seed_tf(alpha: f32, colour: [f32; 3]) -> TransferFunction {
-    TransferFunction {
-        opacity: vec![[0.0, 0.0], [40.0, 0.0], [128.0, alpha], [255.0, alpha]],
-        color: vec![
-            [0.0, colour[0] * 0.5, colour[1] * 0.5, colour[2] * 0.5],
-            [255.0, colour[0], colour[1], colour[2]],
-        ],
-    }
 }
 
 fn run_case(case: &Case, frames: u32, warmup: u32) -> Result<CaseResult> {

@@ -8,5 +8,5 @@
 pub mod pareto;
 pub mod spread;
 
-pub use pareto::{Ties, front_line, pareto_front};
+pub use pareto::{Ties, dominates, front_line, pareto_front};
 pub use spread::Spread;

@@ -49,16 +49,19 @@ pub fn front_line(points: &[(f64, f64)], on_front: &[bool]) -> Vec<(f64, f64)> {
     line
 }
 
-fn valid((ms, psnr): (f64, f64)) -> bool {
-    ms.is_finite() && ms >= 0.0 && !psnr.is_nan()
-}
-
-fn dominates(q: (f64, f64), p: (f64, f64), ties: Ties) -> bool {
+/// Whether `q` dominates `p` (see [`pareto_front`]): no slower, no less
+/// accurate, and clearly better in one of the two; never when either point
+/// is invalid.
+pub fn dominates(q: (f64, f64), p: (f64, f64), ties: Ties) -> bool {
     valid(q)
         && valid(p)
         && q.0 <= p.0
         && q.1 >= p.1
         && (q.0 < p.0 * (1.0 - ties.time_rel) || q.1 > p.1 + ties.psnr_db)
+}
+
+fn valid((ms, psnr): (f64, f64)) -> bool {
+    ms.is_finite() && ms >= 0.0 && !psnr.is_nan()
 }
 
 #[cfg(test)]

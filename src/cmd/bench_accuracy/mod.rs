@@ -16,7 +16,8 @@
 //!   is scored by how far it is from the shaded picture;
 //! - settings are interleaved frame by frame (in a rotating order), so a
 //!   change of load on a shared machine falls on every setting alike;
-//! - [`pareto_front`] is a pure function of the figures.
+//! - the front is `paravol_common::stats::pareto_front` of the figures, a
+//!   pure function.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -28,19 +29,26 @@ use clap::Args;
 use paravol_common::camera::{Axis, Camera, Projection, ViewPath};
 use paravol_common::cell::DEFAULT_CELL_SIZE;
 use paravol_common::image::{Image, ImageDiff, compare};
+use paravol_common::job::{
+    CameraSpec, DatasetSpec, ExecutionSpec, ImageSpec, JobSpec, ResolvedJob, SamplingSpec, TfSpec,
+};
 use paravol_common::render::reference::{REFERENCE_STEP, render_reference};
 use paravol_common::render::sample::Interp;
 use paravol_common::render::{FrameRenderer, RenderSettings};
 use paravol_common::scene::{SceneSource, make_scene};
+use paravol_common::sim::scenario::seed_tf;
 use paravol_common::source::CellSource;
 use paravol_common::tf::TransferFunction;
 use paravol_common::tile::DEFAULT_TILE_SIZE;
 use serde::Serialize;
 
 use super::input::InputArgs;
-use super::render::Spread;
-use crate::chart::{Chart, Series, SeriesLabelPosition};
+use paravol_common::stats::{Spread, Ties, dominates, pareto_front};
+
 use crate::output;
+use report::{chart, print_table};
+
+mod report;
 
 /// Arguments of `paravol bench accuracy`.
 #[derive(Debug, Args)]
@@ -79,58 +87,6 @@ pub struct BenchAccuracyArgs {
     /// fast when deciding the front (timings repeat to about this much).
     #[arg(long, default_value_t = 0.02)]
     pub time_tie: f64,
-}
-
-/// How close two figures must be to count as a tie when deciding dominance.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct Ties {
-    /// Relative: `q` is clearly faster than `p` when
-    /// `q_ms < p_ms * (1 - time_rel)`.
-    pub time_rel: f64,
-    /// Absolute: `q` is clearly more accurate when
-    /// `q_psnr > p_psnr + psnr_db`.
-    pub psnr_db: f64,
-}
-
-/// Whether each point `(ms, psnr_db)` lies on the Pareto front, where lower
-/// time and higher PSNR are better.
-///
-/// `q` dominates `p` when it is no slower and no less accurate, and clearly
-/// better in one of the two (by more than `ties`); with zero ties this is
-/// plain Pareto dominance. A point with a time that is not a finite
-/// non-negative number, or a NaN PSNR, is never on the front and dominates
-/// nothing; an infinite PSNR (identical to the reference) beats every
-/// finite one. Because a dominating point is also dominating without ties,
-/// the front is never empty when one point is valid.
-pub fn pareto_front(points: &[(f64, f64)], ties: Ties) -> Vec<bool> {
-    points
-        .iter()
-        .map(|&p| valid(p) && !points.iter().any(|&q| dominates(q, p, ties)))
-        .collect()
-}
-
-/// The front's points ordered by time, for drawing it as a line.
-pub fn front_line(points: &[(f64, f64)], on_front: &[bool]) -> Vec<(f64, f64)> {
-    let mut line: Vec<(f64, f64)> = points
-        .iter()
-        .zip(on_front)
-        .filter(|(_, on)| **on)
-        .map(|(p, _)| *p)
-        .collect();
-    line.sort_by(|a, b| a.0.total_cmp(&b.0).then(b.1.total_cmp(&a.1)));
-    line
-}
-
-fn valid((ms, psnr): (f64, f64)) -> bool {
-    ms.is_finite() && ms >= 0.0 && !psnr.is_nan()
-}
-
-fn dominates(q: (f64, f64), p: (f64, f64), ties: Ties) -> bool {
-    valid(q)
-        && valid(p)
-        && q.0 <= p.0
-        && q.1 >= p.1
-        && (q.0 < p.0 * (1.0 - ties.time_rel) || q.1 > p.1 + ties.psnr_db)
 }
 
 /// PSNR differences below this count as ties (far below what any knob
@@ -325,7 +281,7 @@ impl Scene {
             name: format!("{scene}{size}"),
             title: format!("{scene} {size}³ → {size}², α 0.01, orthographic orbit"),
             origin: Origin::Procedural { scene, size },
-            tf: super::bench::seed_tf(0.01, [0.6, 0.8, 1.0]),
+            tf: seed_tf(0.01, [0.6, 0.8, 1.0]),
         }
     }
 
@@ -343,6 +299,58 @@ impl Scene {
             origin: Origin::File(path.to_path_buf()),
             tf: opened.default_tf,
         })
+    }
+
+    /// One setting of a built-in scene as a resolved job (images `side`
+    /// pixels square); `None` for a volume file, which a job cannot name
+    /// (a job's dataset is a scene or a store).
+    fn resolve(&self, s: &Setting, options: &Options, side: u32) -> Result<Option<ResolvedJob>> {
+        let Origin::Procedural { scene, size } = &self.origin else {
+            return Ok(None);
+        };
+        let spec = JobSpec {
+            name: Some(format!("{} {}", self.name, s.name)),
+            dataset: DatasetSpec {
+                scene: Some((*scene).to_string()),
+                size: Some(*size),
+                store: None,
+            },
+            transfer_function: Some(TfSpec {
+                preset: None,
+                opacity: Some(self.tf.opacity.clone()),
+                color: Some(self.tf.color.clone()),
+            }),
+            image: ImageSpec {
+                width: side,
+                height: side,
+            },
+            camera: CameraSpec {
+                projection: Projection::Orthographic,
+                zoom: options.zoom,
+            },
+            path: options.path.clone(),
+            sampling: SamplingSpec {
+                interp: s.render.interp,
+                step: s.render.step_voxels,
+                shading: s.render.shading.is_some(),
+                early_termination: s.render.early_termination,
+            },
+            execution: ExecutionSpec {
+                tile_size: s.tile,
+                cell_size: Some(s.cell),
+                ..ExecutionSpec::default()
+            },
+        };
+        let job = spec
+            .resolve(Path::new(""))
+            .with_context(|| format!("setting {}", s.name))?;
+        if job.settings != s.render {
+            bail!(
+                "setting {}: its render settings cannot be written as a job",
+                s.name
+            );
+        }
+        Ok(Some(job))
     }
 
     fn source(&self, cell: u32) -> Result<Arc<dyn CellSource>> {
@@ -611,22 +619,39 @@ fn run_scene(scene: &Scene, settings: &[Setting], options: &Options) -> Result<S
     let source = Arc::clone(&sources[&default.cell]);
     let side = image_side(source.as_ref());
     let grid = source.grid();
-    let cameras: Vec<Camera> = options.path.cameras(
-        grid.dims(),
-        source.spacing(),
-        Projection::Orthographic,
-        options.zoom,
-    );
+    let jobs = settings
+        .iter()
+        .map(|s| scene.resolve(s, options, side))
+        .collect::<Result<Vec<_>>>()?;
+    // What each setting renders: its job's values for a built-in scene.
+    let render_of = |i: usize| match &jobs[i] {
+        Some(job) => (&job.tf, job.settings.clone(), job.tile_size),
+        None => (&scene.tf, settings[i].render.clone(), settings[i].tile),
+    };
+    let default_i = settings
+        .iter()
+        .position(|s| s.kind == Kind::Default)
+        .context("invariant: the sweep holds the default")?;
+    let cameras: Vec<Camera> = match &jobs[default_i] {
+        Some(job) => job.cameras.clone(),
+        None => options.path.cameras(
+            grid.dims(),
+            source.spacing(),
+            Projection::Orthographic,
+            options.zoom,
+        ),
+    };
     let compared = reference_indices(options.frames, options.reference_frames);
 
     // The references first: one per compared camera, shared by every setting.
     let t = Instant::now();
     let mut references: BTreeMap<usize, Image> = BTreeMap::new();
     for &i in &compared {
+        let (tf, render, _) = render_of(default_i);
         let image = render_reference(
             source.as_ref(),
-            &scene.tf,
-            &default.render,
+            tf,
+            &render,
             &cameras[i],
             side,
             side,
@@ -640,15 +665,12 @@ fn run_scene(scene: &Scene, settings: &[Setting], options: &Options) -> Result<S
 
     let mut runs = settings
         .iter()
-        .map(|s| {
-            let renderer = FrameRenderer::new(
-                Arc::clone(&sources[&s.cell]),
-                &scene.tf,
-                s.render.clone(),
-                s.tile,
-                1 << 30,
-            )
-            .with_context(|| format!("renderer for {}", s.name))?;
+        .enumerate()
+        .map(|(i, s)| {
+            let (tf, render, tile) = render_of(i);
+            let renderer =
+                FrameRenderer::new(Arc::clone(&sources[&s.cell]), tf, render, tile, 1 << 30)
+                    .with_context(|| format!("renderer for {}", s.name))?;
             Ok(Run {
                 renderer,
                 width: side,
@@ -777,346 +799,5 @@ fn run_scene(scene: &Scene, settings: &[Setting], options: &Options) -> Result<S
     })
 }
 
-/// Writes `stem.png` and `stem.svg`: every setting, the front, the default.
-fn chart(result: &SceneResult, stem: &Path) -> Result<()> {
-    let mut chart = Chart::new(
-        &result.title,
-        "median ms/frame",
-        "PSNR against the reference (dB)",
-    );
-    // Slow and inaccurate, the lower right is dominated and empty.
-    chart.legend_position = SeriesLabelPosition::LowerRight;
-    let shown: Vec<&SettingResult> = result
-        .settings
-        .iter()
-        .filter(|r| r.setting.kind != Kind::Control)
-        .collect();
-    let points: Vec<(f64, f64)> = shown
-        .iter()
-        .map(|r| (r.ms_per_frame.median, r.psnr_db))
-        .collect();
-    let on_front: Vec<bool> = shown.iter().map(|r| r.on_front).collect();
-    let labels: Vec<String> = shown.iter().map(|r| short_label(&r.setting)).collect();
-    chart
-        .series
-        .push(Series::scatter("setting", points.clone()).labelled(labels));
-    chart
-        .series
-        .push(Series::line("Pareto front", front_line(&points, &on_front)));
-    if let Some(d) = result.default_result() {
-        chart.series.push(
-            Series::scatter(
-                &format!("default ({})", d.setting.describe()),
-                vec![(d.ms_per_frame.median, d.psnr_db)],
-            )
-            .rings(9),
-        );
-    }
-    let (lo, hi) = points
-        .iter()
-        .filter(|p| p.0.is_finite() && p.0 > 0.0)
-        .fold((f64::INFINITY, 0.0f64), |(lo, hi), p| {
-            (lo.min(p.0), hi.max(p.0))
-        });
-    if lo.is_finite() && result.name.starts_with("capsid") {
-        chart.series.push(Series::line(
-            &format!("{TARGET_PSNR_DB} dB (DESIGN §7 target on capsid)"),
-            vec![(lo, TARGET_PSNR_DB), (hi, TARGET_PSNR_DB)],
-        ));
-    }
-    chart.write(stem)
-}
-
-/// The label beside a point: the corners' names lose their description.
-fn short_label(s: &Setting) -> String {
-    match s.kind {
-        Kind::Default => "default".into(),
-        Kind::Knob | Kind::Control => s.name.clone(),
-        Kind::Corner => s.name.replace(", ", " "),
-    }
-}
-
-fn print_table(report: &Report, out: &Path) {
-    let o = &report.options;
-    if o.quick {
-        output::line("QUICK RUN: half-size scenes and few frames; timings are noisy.");
-    }
-    output::line(&format!("default = {}", report.default));
-    for scene in &report.scenes {
-        output::line("");
-        output::line(&format!(
-            "{} (reference: frames {:?} at 1/{} voxel, {:.1} s; scene {:.1} s)",
-            scene.title,
-            scene.reference_frames,
-            (1.0 / o.reference_step_voxels).round(),
-            scene.reference_seconds,
-            scene.seconds
-        ));
-        output::line(&format!(
-            "  {:<46} {:>9} {:>8} {:>8} {:>11} {:>8} {:>8} {:>8} {:>5}",
-            "setting",
-            "median ms",
-            "p10 ms",
-            "p90 ms",
-            "Msamples/fr",
-            "PSNR dB",
-            "min dB",
-            "max abs",
-            "front"
-        ));
-        for r in &scene.settings {
-            output::line(&format!(
-                "  {:<46} {:>9.2} {:>8.2} {:>8.2} {:>11.3} {:>8.2} {:>8.2} {:>8.4} {:>5}",
-                r.setting.name,
-                r.ms_per_frame.median,
-                r.ms_per_frame.p10,
-                r.ms_per_frame.p90,
-                r.samples_per_frame / 1e6,
-                r.psnr_db,
-                r.psnr_min_db,
-                r.max_abs,
-                if r.on_front { "*" } else { "" }
-            ));
-        }
-        if let Some(d) = scene.default_result() {
-            let verdict = if d.on_front {
-                "on the front".to_string()
-            } else {
-                format!(
-                    "NOT on the front (dominated by {})",
-                    d.dominated_by.join("; ")
-                )
-            };
-            let target = if scene.name.starts_with("capsid") {
-                format!(
-                    ", {} the {TARGET_PSNR_DB} dB target",
-                    if d.psnr_db >= TARGET_PSNR_DB {
-                        "meets"
-                    } else {
-                        "MISSES"
-                    }
-                )
-            } else {
-                String::new()
-            };
-            output::line(&format!(
-                "  default: {:.2} dB, {:.2} ms/frame, {verdict}{target}",
-                d.psnr_db, d.ms_per_frame.median
-            ));
-        }
-        if scene.timing_noise_rel > o.ties.time_rel {
-            output::line(&format!(
-                "  WARNING: the default and its control differ by {:.1}% (tie: {:.1}%): \
-                 timings are too noisy to rank settings that render the same pixels",
-                scene.timing_noise_rel * 100.0,
-                o.ties.time_rel * 100.0
-            ));
-        }
-    }
-    output::line("");
-    output::line(&format!(
-        "{} frames per setting after {} warm-up, settings interleaved; {} rayon threads; \
-         orthographic orbit about y (1 deg steps, 20 deg elevation), one pixel per voxel; \
-         front: no other setting is no slower and no less accurate and faster by > {}% or better by > {} dB",
-        o.frames,
-        o.warmup,
-        o.threads,
-        o.ties.time_rel * 100.0,
-        o.ties.psnr_db
-    ));
-    output::line(&format!(
-        "wrote {} and a chart per scene in {} ({:.0} s)",
-        out.join("accuracy.json").display(),
-        out.display(),
-        report.seconds
-    ));
-}
-
 #[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// Renders the front as one character per point: `*` on, `.` off.
-    fn check(points: &[(f64, f64)], ties: (f64, f64), expect: &str) {
-        let ties = Ties {
-            time_rel: ties.0,
-            psnr_db: ties.1,
-        };
-        let got: String = pareto_front(points, ties)
-            .iter()
-            .map(|&on| if on { '*' } else { '.' })
-            .collect();
-        assert_eq!(got, expect, "points {points:?}, ties {ties:?}");
-    }
-
-    #[test]
-    fn pareto_front_without_ties() {
-        check(&[], (0.0, 0.0), "");
-        check(&[(10.0, 40.0)], (0.0, 0.0), "*");
-        // Faster-and-worse and slower-and-better both stay; the one that is
-        // slower and worse than another goes.
-        check(
-            &[(10.0, 40.0), (5.0, 30.0), (20.0, 50.0), (12.0, 35.0)],
-            (0.0, 0.0),
-            "***.",
-        );
-        // Equal time: the more accurate wins. Equal PSNR: the faster wins.
-        check(&[(10.0, 40.0), (10.0, 41.0)], (0.0, 0.0), ".*");
-        check(&[(10.0, 40.0), (9.0, 40.0)], (0.0, 0.0), ".*");
-        // Identical points do not dominate each other.
-        check(&[(10.0, 40.0), (10.0, 40.0)], (0.0, 0.0), "**");
-        // Dominance is by the best, not the neighbour in time order.
-        check(
-            &[(30.0, 45.0), (10.0, 50.0), (20.0, 48.0)],
-            (0.0, 0.0),
-            ".*.",
-        );
-    }
-
-    #[test]
-    fn pareto_front_with_ties() {
-        // 1% faster with the same pixels is a tie at 2%, a win at 0%.
-        check(&[(10.0, 40.0), (9.9, 40.0)], (0.02, 0.0), "**");
-        check(&[(10.0, 40.0), (9.9, 40.0)], (0.0, 0.0), ".*");
-        // 10% faster wins whatever the tie.
-        check(&[(10.0, 40.0), (9.0, 40.0)], (0.02, 0.0), ".*");
-        // A hair more accurate and a hair faster: still a tie.
-        check(&[(10.0, 40.0), (9.95, 40.005)], (0.02, 0.01), "**");
-        // Clearly more accurate and no slower: a win.
-        check(&[(10.0, 40.0), (9.95, 40.5)], (0.02, 0.01), ".*");
-        // A tie never lets a slower point dominate.
-        check(&[(10.0, 40.0), (10.1, 45.0)], (0.02, 0.01), "**");
-    }
-
-    #[test]
-    fn pareto_front_odd_values() {
-        // Infinite PSNR beats finite; two exact renders tie on PSNR.
-        check(
-            &[(10.0, f64::INFINITY), (5.0, 30.0), (12.0, f64::INFINITY)],
-            (0.0, 0.0),
-            "**.",
-        );
-        // NaN figures are off the front and dominate nothing.
-        check(
-            &[
-                (f64::NAN, 50.0),
-                (10.0, 40.0),
-                (11.0, f64::NAN),
-                (-1.0, 60.0),
-            ],
-            (0.0, 0.0),
-            ".*..",
-        );
-    }
-
-    #[test]
-    fn front_line_is_ordered_by_time() {
-        let points = [(20.0, 50.0), (5.0, 30.0), (12.0, 35.0), (10.0, 40.0)];
-        let on = pareto_front(
-            &points,
-            Ties {
-                time_rel: 0.0,
-                psnr_db: 0.0,
-            },
-        );
-        assert_eq!(
-            front_line(&points, &on),
-            vec![(5.0, 30.0), (10.0, 40.0), (20.0, 50.0)]
-        );
-    }
-
-    #[test]
-    fn sweep_varies_one_knob_at_a_time() {
-        let settings = sweep();
-        let base = &settings[0];
-        assert_eq!(base.kind, Kind::Default);
-        assert_eq!(
-            settings.iter().filter(|s| s.kind == Kind::Control).count(),
-            1
-        );
-        for (i, s) in settings.iter().enumerate() {
-            for t in settings[i + 1..].iter().filter(|t| t.kind != Kind::Control) {
-                assert!(!s.same_as(t), "{} repeats {}", t.name, s.name);
-            }
-            if s.kind == Kind::Knob {
-                let r = &s.render;
-                let d = &base.render;
-                let changed = [
-                    r.interp != d.interp,
-                    r.step_voxels != d.step_voxels,
-                    r.shading != d.shading,
-                    r.early_termination != d.early_termination,
-                    s.cell != base.cell,
-                    s.tile != base.tile,
-                ];
-                assert_eq!(changed.iter().filter(|c| **c).count(), 1, "{}", s.name);
-            }
-        }
-        let names: Vec<&str> = settings.iter().map(|s| s.name.as_str()).collect();
-        for want in [
-            "step 2",
-            "step 0.25",
-            "nearest",
-            "no shading",
-            "ET 0.95",
-            "cell 8",
-        ] {
-            assert!(names.contains(&want), "{want} missing from {names:?}");
-        }
-    }
-
-    #[test]
-    fn a_tiny_scene_runs_end_to_end() {
-        let frames = 2;
-        let options = Options {
-            quick: true,
-            frames,
-            warmup: 0,
-            reference_frames: 1,
-            reference_step_voxels: REFERENCE_STEP,
-            ties: Ties {
-                time_rel: 0.02,
-                psnr_db: PSNR_TIE_DB,
-            },
-            threads: 1,
-            path: ViewPath::orbit(Axis::Y, 10.0, 1.0, frames),
-            zoom: 1.02,
-        };
-        let result = run_scene(&Scene::procedural("simple", 16), &sweep(), &options).unwrap();
-        let default = result.default_result().unwrap();
-        assert!(
-            default.psnr_db.is_finite() && default.psnr_db > 20.0,
-            "{default:?}"
-        );
-        for r in &result.settings {
-            assert_eq!(r.ms_per_frame.n, frames as usize);
-            // Cell and tile size never change a pixel.
-            let same_pixels = r.setting.render == default.setting.render;
-            if same_pixels {
-                assert_eq!(r.psnr_db, default.psnr_db, "{}", r.setting.name);
-            }
-            if r.setting.kind == Kind::Control {
-                assert!(!r.on_front && r.dominated_by.is_empty());
-            }
-        }
-        assert!(result.settings.iter().any(|r| r.on_front));
-        let finer = result
-            .settings
-            .iter()
-            .find(|r| r.setting.name == "step 0.25")
-            .unwrap();
-        assert!(finer.psnr_db > default.psnr_db, "{finer:?} vs {default:?}");
-        let dir = std::env::temp_dir().join(format!("paravol-accuracy-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        chart(&result, &dir.join("simple16")).unwrap();
-        assert!(dir.join("simple16.png").is_file() && dir.join("simple16.svg").is_file());
-    }
-
-    #[test]
-    fn reference_frames_spread_over_the_orbit() {
-        assert_eq!(reference_indices(12, 3), vec![0, 5, 11]);
-        assert_eq!(reference_indices(3, 1), vec![0]);
-        assert_eq!(reference_indices(2, 3), vec![0, 1]);
-        assert_eq!(reference_indices(1, 3), vec![0]);
-    }
-}
+mod tests;
