@@ -375,6 +375,68 @@ mod tests {
         }
     }
 
+    /// A plan from a resolved job is the plan of its parts; a source that
+    /// is not the job's dataset is refused.
+    #[test]
+    fn for_job_plans_the_resolved_values() {
+        let spec = crate::job::JobSpec::from_toml(
+            r#"
+[dataset]
+scene = "simple"
+size = 24
+[image]
+width = 30
+height = 20
+[path]
+kind = "orbit"
+axis = "y"
+start_deg = 10.0
+step_deg = 40.0
+frames = 4
+distance = 2.5
+[execution]
+algorithm = "auto"
+tile_size = 8
+cell_size = 8
+frames_per_phase = 2
+"#,
+        )
+        .unwrap();
+        let job = spec.resolve(std::path::Path::new("")).unwrap();
+        let source = job.open_source().unwrap();
+        let nodes = [NodeId(0), NodeId(1)];
+        let plan = JobPlan::for_job(&job, source.as_ref(), &nodes).unwrap();
+        let by_parts = JobPlan::new(
+            source.grid(),
+            job.spacing,
+            &|id| source.cell_range(id),
+            &job.tf,
+            &job.settings,
+            &job.cameras,
+            job.width,
+            job.height,
+            job.tile_size,
+            &nodes,
+            job.params.clone(),
+        )
+        .unwrap();
+        assert_eq!(plan.phases, by_parts.phases);
+        assert_eq!(plan.tiles, by_parts.tiles);
+        assert_eq!(plan.stripes, by_parts.stripes);
+        assert_eq!(plan.empty, by_parts.empty);
+        assert_eq!((plan.width, plan.height, plan.tile_size), (30, 20, 8));
+        assert_eq!(plan.cameras, job.cameras);
+        assert!(plan.phases.iter().all(|p| p.frames.len() <= 2));
+
+        let other =
+            crate::scene::SceneSource::new(crate::scene::make_scene("simple", 32).unwrap(), 8)
+                .unwrap();
+        let e = JobPlan::for_job(&job, &other, &nodes)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("was resolved for"), "{e}");
+    }
+
     #[test]
     fn rendezvous_moves_only_the_lost_nodes_cells() {
         let nodes: Vec<NodeId> = (0..7).map(NodeId).collect();
