@@ -23,4 +23,5 @@ pub mod stats;
 pub mod store;
 pub mod tf;
 pub mod tile;
+pub mod units;
 pub mod volume;
