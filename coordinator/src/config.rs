@@ -4,7 +4,6 @@
 //! Invariant: `load` reads the environment only through the map it is
 //! given, so tests pass their own map.
 
-use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
@@ -13,22 +12,8 @@ use serde::Deserialize;
 /// The fields `PARAVOL_*` variables may set.
 const FIELDS: &[&str] = &["listen", "data_root", "state_dir", "lease_ms", "token"];
 
-/// Errors loading the configuration.
-#[derive(Debug, thiserror::Error)]
-#[non_exhaustive]
-pub enum ConfigError {
-    /// The file or environment could not be read or parsed.
-    #[error("coordinator configuration: {0}")]
-    Load(String),
-    /// A value is out of range.
-    #[error("coordinator configuration: {field}: {reason}")]
-    Field {
-        /// The field.
-        field: &'static str,
-        /// Why.
-        reason: String,
-    },
-}
+pub use paravol_daemon::config::ConfigError;
+use paravol_daemon::config::{Layered, Source};
 
 /// The coordinator's settings with their defaults.
 #[derive(Debug, Clone, Deserialize)]
@@ -67,60 +52,39 @@ pub struct Settings {
     pub listen: SocketAddr,
 }
 
+impl Layered for CoordinatorConfig {
+    const DAEMON: &'static str = "coordinator";
+    const FIELDS: &'static [&'static str] = FIELDS;
+}
+
 impl CoordinatorConfig {
     /// Loads `file` (if any), then `PARAVOL_*` entries of `env`.
-    pub fn load(
-        file: Option<&Path>,
-        env: &HashMap<String, String>,
-    ) -> Result<Settings, ConfigError> {
-        let mut builder = config::Config::builder();
-        if let Some(path) = file {
-            builder = builder.add_source(config::File::from(path).format(config::FileFormat::Toml));
-        }
-        // Only this daemon's own variables: PARAVOL_LOG, PARAVOL_TOKEN (for
-        // the CLI) and the other daemon's settings share the prefix.
-        let own: config::Map<String, String> = env
-            .iter()
-            .filter(|(k, _)| {
-                k.strip_prefix("PARAVOL_")
-                    .is_some_and(|f| FIELDS.contains(&f.to_ascii_lowercase().as_str()))
-            })
-            .map(|(k, v)| (k.clone(), v.clone()))
-            .collect();
-        let env_source = config::Environment::with_prefix("PARAVOL")
-            .try_parsing(true)
-            .source(Some(own));
-        let raw: CoordinatorConfig = builder
-            .add_source(env_source)
-            .build()
-            .and_then(|c| c.try_deserialize())
-            .map_err(|e| ConfigError::Load(e.to_string()))?;
-        raw.check()
+    pub fn load(file: Option<&Path>, env: &dyn Source) -> Result<Settings, ConfigError> {
+        paravol_daemon::config::load::<CoordinatorConfig>(file, env)?.check()
     }
 
     /// Checks every field.
     pub fn check(self) -> Result<Settings, ConfigError> {
-        let listen = self
-            .listen
-            .parse::<SocketAddr>()
-            .map_err(|e| ConfigError::Field {
-                field: "listen",
-                reason: format!(
+        let listen = self.listen.parse::<SocketAddr>().map_err(|e| {
+            ConfigError::field::<CoordinatorConfig>(
+                "listen",
+                format!(
                     "`{}` is not an address like 127.0.0.1:7700 ({e})",
                     self.listen
                 ),
-            })?;
+            )
+        })?;
         if !(100..=600_000).contains(&self.lease_ms) {
-            return Err(ConfigError::Field {
-                field: "lease_ms",
-                reason: format!("{} must be between 100 and 600000", self.lease_ms),
-            });
+            return Err(ConfigError::field::<CoordinatorConfig>(
+                "lease_ms",
+                format!("{} must be between 100 and 600000", self.lease_ms),
+            ));
         }
         if self.token.as_ref().is_some_and(|t| t.len() < 8) {
-            return Err(ConfigError::Field {
-                field: "token",
-                reason: "a token must have at least 8 characters".into(),
-            });
+            return Err(ConfigError::field::<CoordinatorConfig>(
+                "token",
+                "a token must have at least 8 characters",
+            ));
         }
         Ok(Settings {
             listen,
@@ -131,6 +95,8 @@ impl CoordinatorConfig {
 
 #[cfg(test)]
 mod tests {
+    use std::collections::HashMap;
+
     use super::*;
 
     #[test]

@@ -1,149 +1,37 @@
-//! The gRPC adapter: decodes requests, calls the manager, encodes replies,
-//! and runs the manager's file tasks off the runtime threads.
+//! The gRPC adapter: decodes requests, calls the service, encodes replies
+//! (through [`convert`]), and hands the service's file tasks to
+//! [`crate::files`].
 //!
-//! Invariant: domain errors map to `tonic::Code` in exactly one function,
-//! [`status`].
+//! Invariants:
+//! - domain errors map to `tonic::Code` in exactly one function, [`status`];
+//! - no domain logic here: every handler is decode, call, encode.
+
+pub mod convert;
 
 use std::pin::Pin;
-use std::sync::{Arc, Mutex};
-use std::time::Instant;
 
 use paravol_proto::pb;
 use paravol_proto::pb::coordinator_server::Coordinator;
-use sha2::{Digest, Sha256};
 use tokio::sync::mpsc;
-use tokio_stream::Stream;
 use tokio_stream::wrappers::UnboundedReceiverStream;
+use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status};
 
-use crate::manager::{FrameTask, GifTask, Manager, ManagerError};
+use crate::files::write_frame;
+use crate::service::{ServiceError, Shared};
 
 /// Maps a domain error to a gRPC status (the one place that does).
-pub fn status(e: ManagerError) -> Status {
+pub fn status(e: ServiceError) -> Status {
     match e {
-        ManagerError::BadSpec(m) => Status::invalid_argument(m),
-        ManagerError::Unauthorized => {
-            Status::unauthenticated("the submission token is missing or wrong")
-        }
-        ManagerError::NoSuchJob(_) | ManagerError::NoSuchFile { .. } => {
+        ServiceError::BadSpec(m) => Status::invalid_argument(m),
+        ServiceError::Unauthorized => Status::unauthenticated(e.to_string()),
+        ServiceError::NoSuchJob(_) | ServiceError::NoSuchFile { .. } => {
             Status::not_found(e.to_string())
         }
-        ManagerError::NotRegistered(_) => Status::failed_precondition(e.to_string()),
-        ManagerError::Store(_) => Status::internal(e.to_string()),
+        ServiceError::NotRegistered(_) => Status::failed_precondition(e.to_string()),
+        ServiceError::Ending(_) => Status::unavailable(e.to_string()),
+        ServiceError::Store(_) | ServiceError::OutDir { .. } => Status::internal(e.to_string()),
     }
-}
-
-/// Shared state of the service.
-#[derive(Debug, Clone)]
-pub struct Shared {
-    /// The manager.
-    pub manager: Arc<Mutex<Manager>>,
-    /// Time origin.
-    pub epoch: Instant,
-}
-
-impl Shared {
-    /// Milliseconds since start.
-    pub fn now_ms(&self) -> u64 {
-        self.epoch.elapsed().as_millis() as u64
-    }
-
-    /// Locks the manager.
-    pub fn lock(&self) -> std::sync::MutexGuard<'_, Manager> {
-        self.manager.lock().unwrap_or_else(|e| e.into_inner())
-    }
-}
-
-/// Writes a frame's PNG atomically, then records it.
-pub fn write_frame(shared: Shared, task: FrameTask) {
-    tokio::task::spawn_blocking(move || {
-        let result = (|| -> Result<String, String> {
-            let png = task.image.to_png().map_err(|e| e.to_string())?;
-            let tmp = task.path.with_extension("png.tmp");
-            std::fs::write(&tmp, &png).map_err(|e| format!("{}: {e}", tmp.display()))?;
-            std::fs::rename(&tmp, &task.path)
-                .map_err(|e| format!("{}: {e}", task.path.display()))?;
-            Ok(paravol_common::volume::hex(&Sha256::digest(&png)))
-        })();
-        let now = shared.now_ms();
-        match result {
-            Ok(sha) => {
-                let gif = shared.lock().frame_written(task.job, task.frame, &sha, now);
-                if let Some(g) = gif {
-                    write_gif(shared.clone(), g);
-                }
-            }
-            Err(e) => shared.lock().frame_failed(task.job, task.frame, &e, now),
-        }
-    });
-}
-
-/// Writes the animation from the frame files, then finishes the job.
-fn write_gif(shared: Shared, task: GifTask) {
-    tokio::task::spawn_blocking(move || {
-        let result = (|| -> Result<(), String> {
-            let tmp = task.path.with_extension("gif.tmp");
-            let file =
-                std::fs::File::create(&tmp).map_err(|e| format!("{}: {e}", tmp.display()))?;
-            let mut writer: Option<
-                paravol_common::image::GifWriter<std::io::BufWriter<std::fs::File>>,
-            > = None;
-            let mut out = Some(std::io::BufWriter::new(file));
-            for path in &task.frames {
-                let image = read_png(path)?;
-                if writer.is_none() {
-                    let w = paravol_common::image::GifWriter::new(
-                        out.take().ok_or("the animation writer was lost")?,
-                        image.width,
-                        image.height,
-                        4,
-                    )
-                    .map_err(|e| e.to_string())?;
-                    writer = Some(w);
-                }
-                if let Some(w) = writer.as_mut() {
-                    w.add(&image).map_err(|e| e.to_string())?;
-                }
-            }
-            drop(writer);
-            std::fs::rename(&tmp, &task.path)
-                .map_err(|e| format!("{}: {e}", task.path.display()))?;
-            Ok(())
-        })();
-        let now = shared.now_ms();
-        shared.lock().job_finished(task.job, result, now);
-    });
-}
-
-/// Reads an 8-bit RGB or RGBA PNG back into an image.
-fn read_png(path: &std::path::Path) -> Result<paravol_common::image::Image, String> {
-    let file = std::fs::File::open(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let mut decoder = png::Decoder::new(std::io::BufReader::new(file));
-    decoder.set_transformations(png::Transformations::EXPAND);
-    let mut reader = decoder
-        .read_info()
-        .map_err(|e| format!("{}: {e}", path.display()))?;
-    let mut buf = vec![0u8; reader.output_buffer_size().ok_or("PNG too large")?];
-    let info = reader
-        .next_frame(&mut buf)
-        .map_err(|e| format!("{}: {e}", path.display()))?;
-    let channels = info.color_type.samples();
-    let pixels = buf[..info.buffer_size()]
-        .chunks_exact(channels)
-        .map(|p| {
-            [
-                f32::from(p[0]) / 255.0,
-                f32::from(p[1]) / 255.0,
-                f32::from(p[2]) / 255.0,
-                1.0,
-            ]
-        })
-        .collect();
-    Ok(paravol_common::image::Image {
-        width: info.width,
-        height: info.height,
-        pixels,
-    })
 }
 
 type Boxed<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
@@ -155,7 +43,9 @@ impl Coordinator for Shared {
         request: Request<pb::RegisterRequest>,
     ) -> Result<Response<pb::RegisterReply>, Status> {
         let now = self.now_ms();
-        Ok(Response::new(self.lock().register(request.get_ref(), now)))
+        let hello = convert::hello(request.get_ref());
+        let reply = self.lock().register(&hello, now);
+        Ok(Response::new(convert::registered(reply)))
     }
 
     async fn heartbeat(
@@ -163,9 +53,19 @@ impl Coordinator for Shared {
         request: Request<pb::HeartbeatRequest>,
     ) -> Result<Response<pb::HeartbeatReply>, Status> {
         let now = self.now_ms();
-        Ok(Response::new(
-            self.lock().heartbeat(request.into_inner(), now),
-        ))
+        let r = request.into_inner();
+        let counters = r.counters.map(paravol_proto::counters_from_wire);
+        let ok = self
+            .lock()
+            .heartbeat(r.worker_id, r.incarnation, counters, now);
+        Ok(Response::new(pb::HeartbeatReply {
+            ok,
+            reason: if ok {
+                String::new()
+            } else {
+                "unknown or stale registration".into()
+            },
+        }))
     }
 
     async fn leave(
@@ -190,7 +90,9 @@ impl Coordinator for Shared {
         self.lock()
             .open_assignments(r.worker_id, r.incarnation, tx, now)
             .map_err(status)?;
-        Ok(Response::new(Box::pin(UnboundedReceiverStream::new(rx))))
+        let stream = UnboundedReceiverStream::new(rx)
+            .map(|item| item.map(convert::assignment).map_err(|e| status(e.into())));
+        Ok(Response::new(Box::pin(stream)))
     }
 
     async fn submit_tiles(
@@ -201,7 +103,7 @@ impl Coordinator for Shared {
         let (mut accepted, mut refused) = (0u64, 0u64);
         while let Some(tile) = stream.message().await? {
             let (job, frame) = (tile.job_id, tile.frame);
-            let result = self.lock().tile(tile);
+            let result = self.lock().tile(convert::tile(tile));
             match result {
                 Ok(Some(task)) => {
                     accepted += 1;
@@ -229,7 +131,9 @@ impl Coordinator for Shared {
             tokio::task::spawn_blocking(move || shared.lock().submit(&r.spec_toml, &r.token, now))
                 .await
                 .map_err(|e| Status::internal(e.to_string()))?;
-        reply.map(Response::new).map_err(status)
+        reply
+            .map(|s| Response::new(convert::submitted(s)))
+            .map_err(status)
     }
 
     type WatchJobStream = Boxed<pb::JobEvent>;
@@ -242,14 +146,17 @@ impl Coordinator for Shared {
         self.lock()
             .watch(request.get_ref().job_id, tx)
             .map_err(status)?;
-        Ok(Response::new(Box::pin(UnboundedReceiverStream::new(rx))))
+        let stream = UnboundedReceiverStream::new(rx)
+            .map(|item| item.map(convert::event).map_err(|e| status(e.into())));
+        Ok(Response::new(Box::pin(stream)))
     }
 
     async fn list_jobs(
         &self,
         _request: Request<pb::ListJobsRequest>,
     ) -> Result<Response<pb::ListJobsReply>, Status> {
-        self.lock().list().map(Response::new).map_err(status)
+        let list = self.lock().list().map_err(status)?;
+        Ok(Response::new(convert::jobs(list)))
     }
 
     async fn cancel_job(
@@ -260,7 +167,7 @@ impl Coordinator for Shared {
         let now = self.now_ms();
         self.lock()
             .cancel(r.job_id, &r.token, now)
-            .map(Response::new)
+            .map(|c| Response::new(convert::cancelled(c)))
             .map_err(status)
     }
 
@@ -269,7 +176,8 @@ impl Coordinator for Shared {
         _request: Request<pb::ListWorkersRequest>,
     ) -> Result<Response<pb::ListWorkersReply>, Status> {
         let now = self.now_ms();
-        Ok(Response::new(self.lock().list_workers(now)))
+        let list = self.lock().list_workers(now);
+        Ok(Response::new(convert::workers(list)))
     }
 
     async fn fetch_file(

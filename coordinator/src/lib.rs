@@ -3,17 +3,23 @@
 //! (PNG frames and the animated GIF), and the gRPC API for workers and the
 //! CLI.
 //!
+//! Rooms: `service` (domain logic: queue, epochs, assembly, watch) over
+//! `job_store` (SQLite) and `registry` (leases); `grpc` (the thin adapter,
+//! with `grpc::convert` the one place wire types meet domain types);
+//! `files` (PNG and GIF writing); `config`.
+//!
 //! Invariants:
-//! - `manager` holds the domain logic with no RPC types beyond generated
-//!   messages and takes time as an argument; `grpc` is a thin adapter;
+//! - `service`, `registry` and `job_store` see no `pb::` or `tonic` types
+//!   and take time as an argument; `grpc` is a thin adapter;
 //! - `run` takes its configuration as values and a shutdown future;
 //! - file writes run on blocking threads, never on the runtime's threads.
 
 pub mod config;
+pub mod files;
 pub mod grpc;
-pub mod jobs;
-pub mod manager;
+pub mod job_store;
 pub mod registry;
+pub mod service;
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -24,9 +30,8 @@ use anyhow::{Context, Result};
 use paravol_proto::pb::coordinator_server::CoordinatorServer;
 
 use crate::config::Settings;
-use crate::grpc::Shared;
-use crate::jobs::JobStore;
-use crate::manager::Manager;
+use crate::job_store::JobStore;
+use crate::service::{Service, Shared};
 
 /// Runs the coordinator until `shutdown` completes. `ready` is told the
 /// bound address once it listens.
@@ -41,7 +46,7 @@ pub async fn run(
     let db = cfg.state_dir.join("jobs.sqlite");
     let store =
         JobStore::open(&db).with_context(|| format!("opening the job store {}", db.display()))?;
-    let mut manager = Manager::new(
+    let mut service = Service::new(
         store,
         cfg.data_root.clone(),
         cfg.state_dir.clone(),
@@ -49,7 +54,7 @@ pub async fn run(
         cfg.token.clone(),
     );
     let start = Instant::now();
-    let resumed = manager.resume(0).context("resuming unfinished jobs")?;
+    let resumed = service.resume(0).context("resuming unfinished jobs")?;
     if resumed > 0 {
         tracing::info!(
             jobs = resumed,
@@ -57,7 +62,7 @@ pub async fn run(
         );
     }
     let shared = Shared {
-        manager: Arc::new(Mutex::new(manager)),
+        service: Arc::new(Mutex::new(service)),
         epoch: start,
     };
     // Leases: check often enough that a lost worker is found within the

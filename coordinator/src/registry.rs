@@ -1,5 +1,6 @@
 //! The worker registry: who is in the cluster, their leases, their
-//! counters. Pure bookkeeping; time comes in as an argument.
+//! counters. Pure bookkeeping on domain types (no wire types); time comes in
+//! as an argument.
 //!
 //! Invariants:
 //! - a worker is live while `now - last_heartbeat < lease`; `expire`
@@ -10,7 +11,7 @@
 
 use std::collections::BTreeMap;
 
-use paravol_proto::pb;
+use paravol_daemon::counters::WorkerCounters;
 
 /// One registered worker.
 #[derive(Debug, Clone)]
@@ -34,7 +35,22 @@ pub struct WorkerEntry {
     /// Registered at, ms.
     pub since_ms: u64,
     /// Latest counters.
-    pub counters: pb::WorkerCounters,
+    pub counters: WorkerCounters,
+}
+
+/// What a worker says about itself when it registers.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct WorkerHello {
+    /// Display name.
+    pub name: String,
+    /// Where peers reach its gRPC cell service.
+    pub grpc_addr: String,
+    /// Where peers reach its QUIC endpoint.
+    pub quic_addr: String,
+    /// Its QUIC certificate (DER), pinned by peers.
+    pub quic_cert: Vec<u8>,
+    /// Rendering threads.
+    pub threads: u32,
 }
 
 /// A worker whose lease lapsed.
@@ -72,7 +88,7 @@ impl Registry {
     }
 
     /// Registers a worker; returns its entry.
-    pub fn register(&mut self, req: &pb::RegisterRequest, now_ms: u64) -> WorkerEntry {
+    pub fn register(&mut self, req: &WorkerHello, now_ms: u64) -> WorkerEntry {
         let entry = WorkerEntry {
             id: self.next_id,
             incarnation: self.next_incarnation,
@@ -83,7 +99,7 @@ impl Registry {
             threads: req.threads,
             last_seen_ms: now_ms,
             since_ms: now_ms,
-            counters: pb::WorkerCounters::default(),
+            counters: WorkerCounters::default(),
         };
         self.next_id += 1;
         self.next_incarnation += 1;
@@ -97,7 +113,7 @@ impl Registry {
         &mut self,
         id: u32,
         incarnation: u64,
-        counters: Option<pb::WorkerCounters>,
+        counters: Option<WorkerCounters>,
         now_ms: u64,
     ) -> bool {
         match self.workers.get_mut(&id) {
@@ -161,8 +177,8 @@ impl Registry {
 mod tests {
     use super::*;
 
-    fn req(name: &str) -> pb::RegisterRequest {
-        pb::RegisterRequest {
+    fn req(name: &str) -> WorkerHello {
+        WorkerHello {
             name: name.into(),
             grpc_addr: "127.0.0.1:1".into(),
             ..Default::default()

@@ -1,5 +1,6 @@
 //! paravol's wire types (generated from `proto/paravol.proto`) and the one
-//! place that converts between them and `paravol-common` types.
+//! place that converts between them and the domain types of `paravol-common`
+//! and `paravol-daemon` (the workers' counters).
 //!
 //! Invariants:
 //! - cells travel as their native voxel blocks (apron included),
@@ -14,9 +15,11 @@
 use std::sync::Arc;
 
 use paravol_common::cell::{CellData, CellGrid, CellId};
+use paravol_common::job::Transport;
 use paravol_common::render::sample::PreparedCell;
 use paravol_common::schedule::{Msg, NodeId};
 use paravol_common::volume::{VoxelData, VoxelType};
+use paravol_daemon::counters::WorkerCounters;
 
 /// The generated messages and services.
 #[allow(
@@ -250,6 +253,69 @@ pub fn cell_message(cell: Arc<PreparedCell>, tracked: bool, is_return: bool) -> 
     }
 }
 
+/// The wire form of a transport (the one place it is converted).
+pub fn transport_to_wire(t: Transport) -> pb::Transport {
+    match t {
+        Transport::Grpc => pb::Transport::Grpc,
+        Transport::Quic => pb::Transport::Quic,
+    }
+}
+
+/// A transport from the wire; an unknown or unset value is malformed.
+pub fn transport_from_wire(raw: i32) -> Result<Transport, WireError> {
+    match pb::Transport::try_from(raw) {
+        Ok(pb::Transport::Grpc) => Ok(Transport::Grpc),
+        Ok(pb::Transport::Quic) => Ok(Transport::Quic),
+        Ok(pb::Transport::Unspecified) | Err(_) => Err(WireError::Malformed(format!(
+            "transport {raw} is neither gRPC nor QUIC"
+        ))),
+    }
+}
+
+/// Counters off the wire.
+pub fn counters_from_wire(c: pb::WorkerCounters) -> WorkerCounters {
+    WorkerCounters {
+        job: c.job_id,
+        epoch: c.epoch,
+        cells_requested: c.cells_requested,
+        cells_received: c.cells_received,
+        cells_sent: c.cells_sent,
+        cells_evicted: c.cells_evicted,
+        cells_loaded: c.cells_loaded,
+        bytes_sent: c.bytes_sent,
+        bytes_received: c.bytes_received,
+        blocked_ms: c.blocked_ms,
+        busy_ms: c.busy_ms,
+        cache_hits: c.cache_hits,
+        cache_misses: c.cache_misses,
+        postponed_rays: c.postponed_rays,
+        bytes_to: c.bytes_to.into_iter().collect(),
+        samples: c.samples,
+    }
+}
+
+/// Counters onto the wire.
+pub fn counters_to_wire(c: WorkerCounters) -> pb::WorkerCounters {
+    pb::WorkerCounters {
+        job_id: c.job,
+        epoch: c.epoch,
+        cells_requested: c.cells_requested,
+        cells_received: c.cells_received,
+        cells_sent: c.cells_sent,
+        cells_evicted: c.cells_evicted,
+        cells_loaded: c.cells_loaded,
+        bytes_sent: c.bytes_sent,
+        bytes_received: c.bytes_received,
+        blocked_ms: c.blocked_ms,
+        busy_ms: c.busy_ms,
+        cache_hits: c.cache_hits,
+        cache_misses: c.cache_misses,
+        postponed_rays: c.postponed_rays,
+        bytes_to: c.bytes_to.into_iter().collect(),
+        samples: c.samples,
+    }
+}
+
 /// Compresses a tile's pixels (f32 RGBA bits, little-endian).
 pub fn encode_pixels(pixels: &[[f32; 4]]) -> Vec<u8> {
     let raw: Vec<u8> = pixels
@@ -327,6 +393,38 @@ mod tests {
             msg: None,
         };
         assert!(decode_peer(pm, 10).is_err());
+    }
+
+    #[test]
+    fn transports_round_trip_and_unknown_ones_are_refused() {
+        for t in [Transport::Grpc, Transport::Quic] {
+            assert_eq!(transport_from_wire(transport_to_wire(t) as i32).unwrap(), t);
+        }
+        assert!(transport_from_wire(0).is_err());
+        assert!(transport_from_wire(99).is_err());
+    }
+
+    #[test]
+    fn counters_survive_the_round_trip() {
+        let c = WorkerCounters {
+            job: 3,
+            epoch: 2,
+            cells_requested: 1,
+            cells_received: 2,
+            cells_sent: 3,
+            cells_evicted: 4,
+            cells_loaded: 5,
+            bytes_sent: 6,
+            bytes_received: 7,
+            blocked_ms: 8,
+            busy_ms: 9,
+            cache_hits: 10,
+            cache_misses: 11,
+            postponed_rays: 12,
+            bytes_to: [(1, 13), (4, 14)].into(),
+            samples: 15,
+        };
+        assert_eq!(counters_from_wire(counters_to_wire(c.clone())), c);
     }
 
     #[test]

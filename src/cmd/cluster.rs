@@ -12,6 +12,8 @@ use paravol_proto::pb;
 use paravol_proto::pb::coordinator_client::CoordinatorClient;
 use tonic::transport::Channel;
 
+use paravol_daemon::signal::terminated;
+
 use crate::output;
 
 /// Arguments of `paravol worker`.
@@ -136,29 +138,6 @@ fn runtime() -> Result<tokio::runtime::Runtime> {
         .context("starting the async runtime")
 }
 
-/// Completes on SIGINT or SIGTERM.
-async fn terminated() {
-    #[cfg(unix)]
-    {
-        let mut term =
-            match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-                Ok(s) => s,
-                Err(_) => {
-                    let _ = tokio::signal::ctrl_c().await;
-                    return;
-                }
-            };
-        tokio::select! {
-            _ = tokio::signal::ctrl_c() => {}
-            _ = term.recv() => {}
-        }
-    }
-    #[cfg(not(unix))]
-    {
-        let _ = tokio::signal::ctrl_c().await;
-    }
-}
-
 /// Runs `paravol worker`.
 pub fn worker(args: WorkerArgs) -> Result<()> {
     let mut env = environment();
@@ -241,10 +220,32 @@ pub fn rpc_error(s: tonic::Status) -> anyhow::Error {
     }
 }
 
+/// A job state's display name.
+pub fn state_name(state: pb::JobState) -> &'static str {
+    match state {
+        pb::JobState::Unspecified => "unknown",
+        pb::JobState::Queued => "queued",
+        pb::JobState::Running => "running",
+        pb::JobState::Finished => "finished",
+        pb::JobState::Failed => "failed",
+        pb::JobState::Cancelled => "cancelled",
+    }
+}
+
+/// Whether a job in `state` will change no more.
+pub fn is_terminal(state: pb::JobState) -> bool {
+    matches!(
+        state,
+        pb::JobState::Finished | pb::JobState::Failed | pb::JobState::Cancelled
+    )
+}
+
 /// What following a job found.
 #[derive(Debug, Default, Clone)]
 pub struct JobOutcome {
     /// Final state.
+    pub job_state: pb::JobState,
+    /// Its display name (for callers that print it).
     pub state: String,
     /// Frames written.
     pub frames: u32,
@@ -310,19 +311,20 @@ pub async fn follow(
             std::fs::write(dir.join(&name), data)
                 .with_context(|| format!("writing {}", dir.join(&name).display()))?;
         }
-        outcome.state = event.state.clone();
+        outcome.job_state = event.job_state();
+        outcome.state = state_name(outcome.job_state).into();
         outcome.frames = event.frames_done;
         outcome.message = event.message.clone();
         if event.stats.is_some() {
             outcome.stats = event.stats.clone();
         }
-        if matches!(event.state.as_str(), "finished" | "failed" | "cancelled") {
+        if is_terminal(outcome.job_state) {
             break;
         }
     }
     bar.finish_and_clear();
     outcome.seconds = started.elapsed().as_secs_f64();
-    if outcome.state == "finished"
+    if outcome.job_state == pb::JobState::Finished
         && let Some(dir) = out
     {
         // Frames written before we started watching (a resumed job).
@@ -391,8 +393,8 @@ pub fn submit(args: SubmitArgs) -> Result<()> {
 }
 
 fn report(job: u64, o: &JobOutcome, out: Option<&Path>) -> Result<()> {
-    match o.state.as_str() {
-        "finished" => {
+    match o.job_state {
+        pb::JobState::Finished => {
             let s = o.stats.clone().unwrap_or_default();
             output::line(&format!(
                 "job {job} finished: {} frames in {:.1} s ({:.1} ms/frame); {} cells fetched, {:.1} MiB on the wire, {} workers, {} lost",
@@ -409,14 +411,14 @@ fn report(job: u64, o: &JobOutcome, out: Option<&Path>) -> Result<()> {
             }
             Ok(())
         }
-        "cancelled" => {
+        pb::JobState::Cancelled => {
             output::line(&format!(
                 "job {job} was cancelled after {} frames",
                 o.frames
             ));
             Ok(())
         }
-        other => bail!("job {job} {other}: {}", o.message),
+        other => bail!("job {job} {}: {}", state_name(other), o.message),
     }
 }
 
@@ -439,7 +441,7 @@ pub fn jobs(args: ListArgs) -> Result<()> {
                 .jobs
                 .iter()
                 .map(|j| {
-                    serde_json::json!({"id": j.job_id, "name": j.name, "state": j.state,
+                    serde_json::json!({"id": j.job_id, "name": j.name, "state": state_name(j.state()),
                         "frames_done": j.frames_done, "frames_total": j.frames_total, "out_dir": j.out_dir, "error": j.error})
                 })
                 .collect();
@@ -451,7 +453,7 @@ pub fn jobs(args: ListArgs) -> Result<()> {
             output::line(&format!(
                 "{:>5}  {:<10} {:>4}/{:<4}  {}{}",
                 j.job_id,
-                j.state,
+                state_name(j.state()),
                 j.frames_done,
                 j.frames_total,
                 j.name,
@@ -522,7 +524,11 @@ pub fn cancel(args: CancelArgs) -> Result<()> {
         if reply.cancelled {
             output::line(&format!("job {} cancelled", args.job));
         } else {
-            output::line(&format!("job {} was already {}", args.job, reply.state));
+            output::line(&format!(
+                "job {} was already {}",
+                args.job,
+                state_name(reply.state())
+            ));
         }
         Ok(())
     })

@@ -6,7 +6,6 @@
 //! given, so tests pass their own map and nothing mutates the process
 //! environment.
 
-use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -27,22 +26,8 @@ const FIELDS: &[&str] = &[
     "drain_ms",
 ];
 
-/// Errors loading the configuration.
-#[derive(Debug, thiserror::Error)]
-#[non_exhaustive]
-pub enum ConfigError {
-    /// The file or environment could not be read or parsed.
-    #[error("worker configuration: {0}")]
-    Load(String),
-    /// A value is out of range.
-    #[error("worker configuration: {field}: {reason}")]
-    Field {
-        /// The field.
-        field: &'static str,
-        /// Why.
-        reason: String,
-    },
-}
+pub use paravol_daemon::config::ConfigError;
+use paravol_daemon::config::{Layered, Source};
 
 /// The worker's settings with their defaults.
 #[derive(Debug, Clone, Deserialize)]
@@ -112,65 +97,47 @@ pub struct Settings {
     pub drain: Duration,
 }
 
+impl Layered for WorkerConfig {
+    const DAEMON: &'static str = "worker";
+    const FIELDS: &'static [&'static str] = FIELDS;
+}
+
 impl WorkerConfig {
     /// Loads `file` (if any), then `env` entries starting with `PARAVOL_`
     /// (e.g. `PARAVOL_COORDINATOR`, `PARAVOL_DATA_ROOT`).
-    pub fn load(
-        file: Option<&Path>,
-        env: &HashMap<String, String>,
-    ) -> Result<Settings, ConfigError> {
-        let mut builder = config::Config::builder();
-        if let Some(path) = file {
-            builder = builder.add_source(config::File::from(path).format(config::FileFormat::Toml));
-        }
-        // Only this daemon's own variables: PARAVOL_LOG, PARAVOL_TOKEN (for
-        // the CLI) and the other daemon's settings share the prefix.
-        let own: config::Map<String, String> = env
-            .iter()
-            .filter(|(k, _)| {
-                k.strip_prefix("PARAVOL_")
-                    .is_some_and(|f| FIELDS.contains(&f.to_ascii_lowercase().as_str()))
-            })
-            .map(|(k, v)| (k.clone(), v.clone()))
-            .collect();
-        let env_source = config::Environment::with_prefix("PARAVOL")
-            .try_parsing(true)
-            .source(Some(own));
-        let raw: WorkerConfig = builder
-            .add_source(env_source)
-            .build()
-            .and_then(|c| c.try_deserialize())
-            .map_err(|e| ConfigError::Load(e.to_string()))?;
-        raw.check()
+    pub fn load(file: Option<&Path>, env: &dyn Source) -> Result<Settings, ConfigError> {
+        paravol_daemon::config::load::<WorkerConfig>(file, env)?.check()
     }
 
     /// Checks every field.
     pub fn check(self) -> Result<Settings, ConfigError> {
         let addr = |field: &'static str, s: &str| {
-            s.parse::<SocketAddr>().map_err(|e| ConfigError::Field {
-                field,
-                reason: format!("`{s}` is not an address like 127.0.0.1:7701 ({e})"),
+            s.parse::<SocketAddr>().map_err(|e| {
+                ConfigError::field::<WorkerConfig>(
+                    field,
+                    format!("`{s}` is not an address like 127.0.0.1:7701 ({e})"),
+                )
             })
         };
         let grpc = addr("listen_grpc", &self.listen_grpc)?;
         let quic = addr("listen_quic", &self.listen_quic)?;
         if !(self.coordinator.starts_with("http://") || self.coordinator.starts_with("https://")) {
-            return Err(ConfigError::Field {
-                field: "coordinator",
-                reason: format!("`{}` must start with http:// or https://", self.coordinator),
-            });
+            return Err(ConfigError::field::<WorkerConfig>(
+                "coordinator",
+                format!("`{}` must start with http:// or https://", self.coordinator),
+            ));
         }
         if !(50..=60_000).contains(&self.heartbeat_ms) {
-            return Err(ConfigError::Field {
-                field: "heartbeat_ms",
-                reason: format!("{} must be between 50 and 60000", self.heartbeat_ms),
-            });
+            return Err(ConfigError::field::<WorkerConfig>(
+                "heartbeat_ms",
+                format!("{} must be between 50 and 60000", self.heartbeat_ms),
+            ));
         }
         if self.threads > 4096 {
-            return Err(ConfigError::Field {
-                field: "threads",
-                reason: format!("{} is absurd", self.threads),
-            });
+            return Err(ConfigError::field::<WorkerConfig>(
+                "threads",
+                format!("{} is absurd", self.threads),
+            ));
         }
         Ok(Settings {
             grpc,
@@ -184,6 +151,8 @@ impl WorkerConfig {
 
 #[cfg(test)]
 mod tests {
+    use std::collections::HashMap;
+
     use super::*;
 
     #[test]

@@ -4,6 +4,11 @@
 //! gRPC and QUIC, and renders the tiles it is given by running the
 //! `schedule::Node` state machine (see `runner`).
 //!
+//! Rooms: `epoch` (what an epoch is: id, driver events, byte counters),
+//! `runner` (the node driver, domain types only), `net`/`quic` (cell
+//! traffic), `grpc` (the one adapter between the coordinator's messages
+//! and domain types), `config`.
+//!
 //! Invariants:
 //! - rendering and cell preparation run on rayon or the node thread, never
 //!   on the async runtime's threads;
@@ -14,6 +19,8 @@
 //!   multi-thread runtime (job set-up runs in `block_in_place`).
 
 pub mod config;
+pub mod epoch;
+pub mod grpc;
 pub mod net;
 pub mod quic;
 pub mod runner;
@@ -26,15 +33,18 @@ use std::time::Duration;
 use anyhow::{Context, Result, bail};
 use paravol_common::job::{JobSpec, Transport};
 use paravol_common::schedule::{JobPlan, NodeId};
+use paravol_daemon::backoff::{Backoff, connect_forever};
+use paravol_daemon::counters::WorkerCounters;
 use paravol_proto::pb;
 use paravol_proto::pb::coordinator_client::CoordinatorClient;
-use tokio::sync::mpsc;
+use tokio::sync::{Notify, mpsc};
 use tokio_stream::StreamExt;
 use tonic::transport::Channel;
 
 use crate::config::Settings;
-use crate::net::{PeerAddr, Route, Router, TransportKind};
-use crate::runner::{EpochId, Outputs, Runner, TileOut};
+use crate::grpc::{EpochStart, Order};
+use crate::net::{Route, Router};
+use crate::runner::{Outputs, Runner, TileOut};
 
 /// Where a running worker can be reached (for tests and the demo).
 #[derive(Debug, Clone)]
@@ -148,33 +158,24 @@ struct Registration {
 impl Worker {
     async fn connect(&self) -> CoordinatorClient<Channel> {
         let url = self.settings.config.coordinator.clone();
-        let mut delay = Duration::from_millis(100);
-        loop {
-            match CoordinatorClient::connect(url.clone()).await {
-                Ok(c) => {
-                    return c
-                        .max_decoding_message_size(paravol_proto::MAX_MESSAGE_BYTES)
-                        .max_encoding_message_size(paravol_proto::MAX_MESSAGE_BYTES);
-                }
-                Err(e) => {
-                    tracing::warn!(coordinator = %url, error = %e, "cannot reach the coordinator; retrying");
-                    tokio::time::sleep(delay).await;
-                    delay = (delay * 2).min(Duration::from_secs(2));
-                }
-            }
-        }
+        let policy = Backoff::new(Duration::from_millis(100), Duration::from_secs(2));
+        connect_forever("the coordinator", policy, || {
+            CoordinatorClient::connect(url.clone())
+        })
+        .await
+        .max_decoding_message_size(paravol_proto::MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(paravol_proto::MAX_MESSAGE_BYTES)
     }
 
     async fn register(&self, client: &mut CoordinatorClient<Channel>) -> Result<Registration> {
         let reply = client
-            .register(pb::RegisterRequest {
+            .register(grpc::register_request(&grpc::Hello {
                 name: self.settings.config.name.clone(),
                 grpc_addr: self.advertise_grpc.clone(),
                 quic_addr: self.advertise_quic.clone(),
                 quic_cert: self.identity.cert_der.clone(),
                 threads: rayon::current_num_threads() as u32,
-                version: env!("CARGO_PKG_VERSION").into(),
-            })
+            }))
             .await
             .context("registering with the coordinator")?
             .into_inner();
@@ -245,23 +246,17 @@ impl Worker {
 
     async fn session(&self, client: CoordinatorClient<Channel>, reg: Registration) -> Result<()> {
         let (tiles_tx, tiles_rx) = mpsc::unbounded_channel::<TileOut>();
-        let current: Arc<std::sync::Mutex<Option<Runner>>> = Arc::new(std::sync::Mutex::new(None));
-        // Heartbeats: the lease, and live counters for the dashboard.
+        let current = Arc::new(Current::default());
+        // Heartbeats: the lease, and the counters (the only way they
+        // travel), at once when the runner asks for a report.
         let mut hb = {
             let mut client = client.clone();
             let current = Arc::clone(&current);
             let every = self.settings.heartbeat;
             tokio::spawn(async move {
                 loop {
-                    let counters = counters(&current);
-                    match client
-                        .heartbeat(pb::HeartbeatRequest {
-                            worker_id: reg.id,
-                            incarnation: reg.incarnation,
-                            counters: Some(counters),
-                        })
-                        .await
-                    {
+                    let request = grpc::heartbeat(reg.id, reg.incarnation, current.counters());
+                    match client.heartbeat(request).await {
                         Ok(r) if r.get_ref().ok => {}
                         Ok(r) => {
                             return format!(
@@ -271,7 +266,10 @@ impl Worker {
                         }
                         Err(e) => tracing::warn!(error = %e, "heartbeat failed"),
                     }
-                    tokio::time::sleep(every).await;
+                    tokio::select! {
+                        () = tokio::time::sleep(every) => {}
+                        () = current.report.notified() => {}
+                    }
                 }
             })
         };
@@ -279,23 +277,8 @@ impl Worker {
         let uplink = {
             let mut client = client.clone();
             tokio::spawn(async move {
-                let stream = tokio_stream::wrappers::UnboundedReceiverStream::new(tiles_rx).map(
-                    move |t: TileOut| pb::TileResult {
-                        job_id: t.epoch.job,
-                        epoch: t.epoch.epoch,
-                        worker_id: reg.id,
-                        incarnation: reg.incarnation,
-                        frame: t.frame,
-                        tile: t.tile,
-                        stripes: t.stripes,
-                        pixels_zstd: if t.pixels.is_empty() {
-                            Vec::new()
-                        } else {
-                            paravol_proto::encode_pixels(&t.pixels)
-                        },
-                        counters: t.counters,
-                    },
-                );
+                let stream = tokio_stream::wrappers::UnboundedReceiverStream::new(tiles_rx)
+                    .map(move |t: TileOut| grpc::tile(t, reg.id, reg.incarnation));
                 client.submit_tiles(stream).await.map(|r| r.into_inner())
             })
         };
@@ -311,7 +294,10 @@ impl Worker {
         let result = loop {
             tokio::select! {
                 msg = assignments.message() => match msg {
-                    Ok(Some(a)) => self.assignment(a, reg, &current, &tiles_tx),
+                    Ok(Some(a)) => match grpc::order(a) {
+                        Ok(order) => self.follow(order, reg, &current, &tiles_tx),
+                        Err(e) => tracing::warn!(error = %e, "ignoring a malformed assignment"),
+                    },
                     Ok(None) => break Ok(()),
                     Err(e) => break Err(anyhow::anyhow!("assignment stream: {e}")),
                 },
@@ -326,66 +312,62 @@ impl Worker {
         result
     }
 
-    fn stop_current(&self, current: &std::sync::Mutex<Option<Runner>>) {
-        let old = current.lock().unwrap_or_else(|e| e.into_inner()).take();
+    fn stop_current(&self, current: &Current) {
+        let old = current.lock().take();
         self.router.set(None);
         if let Some(r) = old {
-            r.stop();
+            let last = r.stop();
+            *current.last.lock().unwrap_or_else(|e| e.into_inner()) = Some(last);
+            current.report.notify_one();
         }
     }
 
-    fn assignment(
+    fn follow(
         &self,
-        a: pb::Assignment,
+        order: Order,
         reg: Registration,
-        current: &Arc<std::sync::Mutex<Option<Runner>>>,
+        current: &Current,
         tiles: &mpsc::UnboundedSender<TileOut>,
     ) {
-        match a.kind {
-            Some(pb::assignment::Kind::Start(start)) => {
+        match order {
+            Order::Start(start) => {
                 self.stop_current(current);
                 // Resolving the job, opening its dataset and planning it
                 // are blocking work: keep them off the runtime's other tasks.
-                match tokio::task::block_in_place(|| self.start(start, reg, tiles)) {
-                    Ok(runner) => *current.lock().unwrap_or_else(|e| e.into_inner()) = Some(runner),
+                let report = Arc::clone(&current.report);
+                match tokio::task::block_in_place(|| self.start(start, reg, tiles, report)) {
+                    Ok(runner) => *current.lock() = Some(runner),
                     Err(e) => tracing::error!(error = %e, "cannot start the job"),
                 }
             }
-            Some(pb::assignment::Kind::Abort(abort)) => {
-                let running = current
-                    .lock()
-                    .unwrap_or_else(|e| e.into_inner())
-                    .as_ref()
-                    .map(|r| r.epoch);
-                if running.is_some_and(|e| e.job == abort.job_id && e.epoch <= abort.epoch) {
+            Order::Abort(abort) => {
+                let running = current.lock().as_ref().map(|r| r.epoch);
+                if running.is_some_and(|e| e.job == abort.job && e.epoch <= abort.epoch) {
                     tracing::info!(
-                        job = abort.job_id,
+                        job = abort.job,
                         epoch = abort.epoch,
                         "epoch ended by the coordinator"
                     );
                     self.stop_current(current);
                 }
             }
-            None => {}
         }
     }
 
     fn start(
         &self,
-        start: pb::StartJob,
+        start: EpochStart,
         reg: Registration,
         tiles: &mpsc::UnboundedSender<TileOut>,
+        report: Arc<Notify>,
     ) -> Result<Runner> {
-        let epoch = EpochId {
-            job: start.job_id,
-            epoch: start.epoch,
-        };
+        let epoch = start.epoch;
         let spec = JobSpec::from_toml(&start.spec_toml).context("the job spec")?;
         let resolved = spec
             .resolve(&self.settings.config.data_root)
             .context("resolving the job")?;
         let source = resolved.open_source().context("opening the dataset")?;
-        let nodes: Vec<NodeId> = start.peers.iter().map(|p| NodeId(p.worker_id)).collect();
+        let nodes: Vec<NodeId> = start.peers.iter().map(|p| p.id).collect();
         let me = NodeId(reg.id);
         if !nodes.contains(&me) {
             bail!("this worker ({me}) is not among the epoch's nodes");
@@ -416,20 +398,15 @@ impl Worker {
         )
         .context("planning the job")?;
         let plan = Arc::new(plan);
-        let peers: Vec<PeerAddr> = start
-            .peers
-            .iter()
-            .map(|p| PeerAddr {
-                id: NodeId(p.worker_id),
-                grpc: p.grpc_addr.clone(),
-                quic: resolve(&p.quic_addr),
-                cert: p.quic_cert.clone(),
-            })
-            .collect();
-        let kind = match resolved.transport {
-            Transport::Grpc => TransportKind::Grpc,
-            Transport::Quic => TransportKind::Quic,
-        };
+        // The coordinator's word on the transport; the spec says the same.
+        let kind = start.transport;
+        if kind != resolved.transport {
+            tracing::warn!(
+                assigned = kind.name(),
+                spec = resolved.transport.name(),
+                "the assignment's transport differs from the job spec's; using the assignment's"
+            );
+        }
         let (sends_tx, sends_rx) = mpsc::unbounded_channel();
         let runner = Runner::start(
             epoch,
@@ -440,6 +417,7 @@ impl Worker {
             Outputs {
                 sends: sends_tx,
                 tiles: tiles.clone(),
+                report,
             },
         );
         self.router.set(Some(Route {
@@ -455,46 +433,47 @@ impl Worker {
             epoch,
             me,
             source.voxel_type(),
-            peers,
+            start.peers,
             sends_rx,
             Arc::clone(&runner.traffic),
-            (kind == TransportKind::Quic).then(|| self.endpoint.clone()),
+            (kind == Transport::Quic).then(|| self.endpoint.clone()),
         ));
         tracing::info!(
             job = epoch.job,
             epoch = epoch.epoch,
             frames = start.frames.len(),
             nodes = nodes.len(),
-            transport = ?kind,
+            transport = kind.name(),
             "job epoch assigned"
         );
         Ok(runner)
     }
 }
 
-/// A peer's QUIC address: `IP:port` or `host:port` (resolved once, at the
-/// start of the epoch). `None`, with a warning, when it does not resolve.
-fn resolve(addr: &str) -> Option<SocketAddr> {
-    use std::net::ToSocketAddrs;
-    if let Ok(a) = addr.parse() {
-        return Some(a);
-    }
-    match addr.to_socket_addrs() {
-        Ok(mut list) => list.next(),
-        Err(e) => {
-            tracing::warn!(addr, error = %e, "a peer's QUIC address does not resolve");
-            None
-        }
-    }
+/// The epoch running in a session, the final counters of the last one
+/// that stopped, and the nudge that brings a heartbeat forward.
+#[derive(Debug, Default)]
+struct Current {
+    runner: std::sync::Mutex<Option<Runner>>,
+    last: std::sync::Mutex<Option<WorkerCounters>>,
+    report: Arc<Notify>,
 }
 
-fn counters(current: &std::sync::Mutex<Option<Runner>>) -> pb::WorkerCounters {
-    let guard = current.lock().unwrap_or_else(|e| e.into_inner());
-    match guard.as_ref() {
-        Some(r) => {
-            let live = r.live.lock().unwrap_or_else(|e| e.into_inner());
-            runner::counters(r.epoch, &live, &r.traffic)
+impl Current {
+    fn lock(&self) -> std::sync::MutexGuard<'_, Option<Runner>> {
+        self.runner.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// The running epoch's counters, else the last stopped epoch's final
+    /// ones (so a report made as an epoch ends still arrives).
+    fn counters(&self) -> WorkerCounters {
+        if let Some(r) = self.lock().as_ref() {
+            return r.counters();
         }
-        None => pb::WorkerCounters::default(),
+        self.last
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
+            .unwrap_or_default()
     }
 }

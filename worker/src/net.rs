@@ -18,13 +18,15 @@
 use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
 
 use paravol_common::cell::CellGrid;
+use paravol_common::job::Transport;
 use paravol_common::render::sample::PreparedCell;
 use paravol_common::schedule::{Msg, NodeId};
 use paravol_common::tf::Lut;
 use paravol_common::volume::VoxelType;
+use paravol_daemon::backoff::{Backoff, connect_forever};
 use paravol_proto::pb::worker_client::WorkerClient;
 use paravol_proto::pb::worker_server::{Worker, WorkerServer};
 use paravol_proto::pb::{CellsReply, PeerMessage};
@@ -35,30 +37,7 @@ use prost::Message;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::UnboundedReceiverStream;
 
-use crate::runner::{EpochId, Inbound};
-
-/// Byte counters of the transport.
-#[derive(Debug, Default)]
-pub struct Traffic {
-    /// Bytes sent.
-    pub sent: AtomicU64,
-    /// Bytes received.
-    pub received: AtomicU64,
-    /// Bytes sent per peer id.
-    pub sent_to: std::sync::Mutex<HashMap<u32, u64>>,
-}
-
-impl Traffic {
-    fn add_sent(&self, to: u32, bytes: u64) {
-        self.sent.fetch_add(bytes, Ordering::Relaxed);
-        *self
-            .sent_to
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .entry(to)
-            .or_default() += bytes;
-    }
-}
+use crate::epoch::{EpochId, Inbound, Traffic};
 
 /// Where arriving messages of the current epoch go.
 #[derive(Debug, Clone)]
@@ -122,7 +101,7 @@ impl Router {
         for (pm, bytes) in early {
             let k = (pm.job_id, pm.epoch);
             if k == key(route.epoch) {
-                route.traffic.received.fetch_add(bytes, Ordering::Relaxed);
+                route.traffic.add_received(bytes);
                 dispatch(&route, pm);
             } else if k > key(route.epoch) {
                 st.early_bytes += bytes;
@@ -140,10 +119,7 @@ impl Router {
         if let Some(route) = &st.route
             && k == key(route.epoch)
         {
-            route
-                .traffic
-                .received
-                .fetch_add(wire_bytes, Ordering::Relaxed);
+            route.traffic.add_received(wire_bytes);
             dispatch(route, pm);
             return;
         }
@@ -239,20 +215,27 @@ pub struct PeerAddr {
     pub cert: Vec<u8>,
 }
 
-/// Which transport an epoch uses.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum TransportKind {
-    /// gRPC over HTTP/2.
-    Grpc,
-    /// QUIC streams.
-    Quic,
+/// A peer's QUIC address: `IP:port` or `host:port` (resolved once, at the
+/// start of the epoch). `None`, with a warning, when it does not resolve.
+pub fn resolve(addr: &str) -> Option<SocketAddr> {
+    use std::net::ToSocketAddrs;
+    if let Ok(a) = addr.parse() {
+        return Some(a);
+    }
+    match addr.to_socket_addrs() {
+        Ok(mut list) => list.next(),
+        Err(e) => {
+            tracing::warn!(addr, error = %e, "a peer's QUIC address does not resolve");
+            None
+        }
+    }
 }
 
 /// Sends the epoch's messages: reads the driver's sends and writes them to
 /// per-peer connections until the channel closes.
 #[allow(clippy::too_many_arguments)]
 pub async fn send_loop(
-    kind: TransportKind,
+    kind: Transport,
     epoch: EpochId,
     me: NodeId,
     voxel_type: VoxelType,
@@ -271,10 +254,10 @@ pub async fn send_loop(
             let (tx, rx) = mpsc::unbounded_channel();
             match by_id.get(&to).cloned() {
                 Some(peer) => match kind {
-                    TransportKind::Grpc => {
+                    Transport::Grpc => {
                         tokio::spawn(grpc_lane(peer, rx));
                     }
-                    TransportKind::Quic => match quic.clone() {
+                    Transport::Quic => match quic.clone() {
                         Some(endpoint) => {
                             tokio::spawn(quic_lane(endpoint, peer, rx));
                         }
@@ -292,17 +275,11 @@ pub async fn send_loop(
 /// One ordered gRPC stream to a peer, reconnecting until it succeeds.
 async fn grpc_lane(peer: PeerAddr, rx: mpsc::UnboundedReceiver<(PeerMessage, bool)>) {
     let url = format!("http://{}", peer.grpc);
-    let mut delay = std::time::Duration::from_millis(50);
-    let client = loop {
-        match WorkerClient::connect(url.clone()).await {
-            Ok(c) => break c,
-            Err(e) => {
-                tracing::debug!(peer = %peer.id, error = %e, "connecting to a peer");
-                tokio::time::sleep(delay).await;
-                delay = (delay * 2).min(std::time::Duration::from_secs(1));
-            }
-        }
-    };
+    let policy = Backoff::new(Duration::from_millis(50), Duration::from_secs(1));
+    let client = connect_forever("a peer's cell service", policy, || {
+        WorkerClient::connect(url.clone())
+    })
+    .await;
     let mut client = client
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);

@@ -3,6 +3,9 @@
 //! carries out its actions. Rendering and cell preparation run on rayon,
 //! never on the async runtime.
 //!
+//! It works on domain types only (no wire types): the adapter (`grpc`)
+//! converts what it emits.
+//!
 //! Invariants:
 //! - the node sees events in the order they reached the driver, and
 //!   control messages from one peer arrive in the order sent (transport
@@ -17,35 +20,10 @@ use std::time::{Duration, Instant};
 use paravol_common::render::kernel::Traversal;
 use paravol_common::render::sample::PreparedCell;
 use paravol_common::schedule::{Action, Event, JobPlan, Msg, Node, NodeId, NodeStats, Poll};
-use paravol_common::source::{CellSource, SourceError};
-use paravol_proto::pb;
+use paravol_common::source::CellSource;
+use paravol_daemon::counters::WorkerCounters;
 
-use crate::net::Traffic;
-
-/// A job epoch: which job, which membership.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub struct EpochId {
-    /// Job id.
-    pub job: u64,
-    /// Epoch.
-    pub epoch: u64,
-}
-
-/// What reaches the driver.
-#[derive(Debug)]
-pub enum Inbound {
-    /// A message from a peer (cells already decoded and prepared).
-    Peer {
-        /// Sender.
-        from: NodeId,
-        /// The message.
-        msg: Msg,
-    },
-    /// A home cell finished loading.
-    Loaded(Result<Arc<PreparedCell>, SourceError>),
-    /// Stop the epoch.
-    Stop,
-}
+use crate::epoch::{EpochId, Inbound, Traffic};
 
 /// A finished tile, with its job frame number.
 #[derive(Debug, Clone)]
@@ -58,11 +36,8 @@ pub struct TileOut {
     pub tile: u32,
     /// Stripes (CellFlow) or square tiles.
     pub stripes: bool,
-    /// Pixels (empty for a counters report).
+    /// Pixels.
     pub pixels: Vec<[f32; 4]>,
-    /// The epoch's counters: set on the report sent when the node has
-    /// rendered its last tile and again when the epoch stops.
-    pub counters: Option<pb::WorkerCounters>,
 }
 
 /// Live counters of the epoch (read by heartbeats).
@@ -89,6 +64,10 @@ pub struct Outputs {
     pub sends: tokio::sync::mpsc::UnboundedSender<(NodeId, Msg)>,
     /// Finished tiles.
     pub tiles: tokio::sync::mpsc::UnboundedSender<TileOut>,
+    /// Woken when the counters should be reported now (the node rendered
+    /// its last tile, or the epoch stopped): counters travel only by
+    /// heartbeat, and this brings the next one forward.
+    pub report: Arc<tokio::sync::Notify>,
 }
 
 /// A running epoch.
@@ -120,7 +99,6 @@ impl Runner {
         let live = Arc::new(Mutex::new(Live::default()));
         let traffic = Arc::new(Traffic::default());
         let thread_live = Arc::clone(&live);
-        let thread_traffic = Arc::clone(&traffic);
         let loader = tx.clone();
         let join = std::thread::Builder::new()
             .name(format!("node-{}-{}", epoch.job, epoch.epoch))
@@ -135,7 +113,6 @@ impl Runner {
                     rx,
                     loader,
                     thread_live,
-                    thread_traffic,
                 )
             })
             .expect("invariant: the OS can start a thread");
@@ -148,12 +125,18 @@ impl Runner {
         }
     }
 
-    /// Stops the epoch and waits for its thread.
-    pub fn stop(mut self) {
+    /// The epoch's counters so far.
+    pub fn counters(&self) -> WorkerCounters {
+        counters(self.epoch, &lock(&self.live), &self.traffic)
+    }
+
+    /// Stops the epoch, waits for its thread and returns its final counters.
+    pub fn stop(mut self) -> WorkerCounters {
         let _ = self.inbound.send(Inbound::Stop);
         if let Some(j) = self.join.take() {
             let _ = j.join();
         }
+        self.counters()
     }
 }
 
@@ -178,18 +161,7 @@ fn drive(
     rx: mpsc::Receiver<Inbound>,
     loader: mpsc::Sender<Inbound>,
     live: Arc<Mutex<Live>>,
-    traffic: Arc<Traffic>,
 ) {
-    let report = |live: &Live| {
-        let _ = outputs.tiles.send(TileOut {
-            epoch,
-            frame: 0,
-            tile: 0,
-            stripes: false,
-            pixels: Vec::new(),
-            counters: Some(counters(epoch, live, &traffic)),
-        });
-    };
     let span = tracing::info_span!("node", job = epoch.job, epoch = epoch.epoch, worker = me.0);
     let _enter = span.enter();
     let traversal = Arc::new(Traversal::new(plan.grid, plan.empty.as_ref().clone()));
@@ -238,7 +210,6 @@ fn drive(
                         tile,
                         stripes,
                         pixels,
-                        counters: None,
                     });
                 }
             }
@@ -258,7 +229,8 @@ fn drive(
                 tiles = l.tiles,
                 "all tiles rendered; serving cells until the epoch ends"
             );
-            report(&l);
+            drop(l);
+            outputs.report.notify_one();
         }
         if last_report.elapsed() > Duration::from_millis(200) {
             lock(&live).stats = node.stats();
@@ -283,9 +255,8 @@ fn drive(
             delivered = true;
             match ev {
                 Inbound::Stop => {
-                    let mut l = lock(&live);
-                    l.stats = node.stats();
-                    report(&l);
+                    lock(&live).stats = node.stats();
+                    outputs.report.notify_one();
                     tracing::info!("epoch stopped");
                     return;
                 }
@@ -304,11 +275,11 @@ fn drive(
 }
 
 /// The counters of an epoch as the coordinator sees them.
-pub fn counters(epoch: EpochId, live: &Live, traffic: &Traffic) -> pb::WorkerCounters {
+pub fn counters(epoch: EpochId, live: &Live, traffic: &Traffic) -> WorkerCounters {
     use std::sync::atomic::Ordering;
     let s = &live.stats;
-    pb::WorkerCounters {
-        job_id: epoch.job,
+    WorkerCounters {
+        job: epoch.job,
         epoch: epoch.epoch,
         cells_requested: s.cells.requested_remote,
         cells_received: s.cells.received,
