@@ -395,3 +395,93 @@ fn only_non_empty_cells_are_loaded() {
     let non_empty = r.empty_mask().iter().filter(|e| !**e).count();
     assert!(non_empty * 2 < r.empty_mask().len(), "{non_empty}");
 }
+
+/// Labels 0, 1, 2: a ball of 1 holding a ball of 2.
+fn label_volume(n: u32) -> Arc<Volume> {
+    let centre = Vec3::splat(n as f32 * 0.5);
+    let data: Vec<u8> = (0..voxel_count(UVec3::splat(n)))
+        .map(|i| {
+            let (x, y, z) = (i as u32 % n, (i as u32 / n) % n, i as u32 / (n * n));
+            let d = (UVec3::new(x, y, z).as_vec3() + 0.5).distance(centre);
+            if d <= n as f32 * 0.2 {
+                2
+            } else if d <= n as f32 * 0.4 {
+                1
+            } else {
+                0
+            }
+        })
+        .collect();
+    Arc::new(Volume::new(UVec3::splat(n), Vec3::ONE, VoxelData::U8(data)).unwrap())
+}
+
+/// Issue 12: on a label map with steps at 1 and 2 the fast renderer agrees
+/// with the f64 reference on the same lattice (the table interpolated
+/// across the steps and gave about 22 dB).
+#[test]
+fn i12_label_map_matches_the_reference() {
+    let n = 32;
+    let vol = label_volume(n);
+    let tf = TransferFunction {
+        opacity: vec![[0.0, 0.0], [1.0, 0.0], [1.0, 0.05], [2.0, 0.05], [2.0, 0.3]],
+        color: vec![
+            [0.0, 0.0, 0.0, 0.0],
+            [1.0, 0.0, 0.0, 0.0],
+            [1.0, 1.0, 0.6, 0.2],
+            [2.0, 1.0, 0.6, 0.2],
+            [2.0, 0.2, 0.4, 1.0],
+        ],
+    };
+    // The reference samples trilinearly; so does the fast path here.
+    for shaded in [false, true] {
+        let s = RenderSettings {
+            early_termination: 1.0,
+            ..settings(Interp::Trilinear, shaded)
+        };
+        for cam in cameras(UVec3::splat(n), Projection::Orthographic, 2) {
+            let src: Arc<dyn CellSource> =
+                Arc::new(VolumeSource::new(vol.clone(), 16, "labels").unwrap());
+            let img = render_with(src.clone(), &tf, &s, 16, &cam, 48, 48);
+            let reference = render_reference(src.as_ref(), &tf, &s, &cam, 48, 48, 1.0).unwrap();
+            let e = compare(&img, &reference).unwrap();
+            assert!(
+                e.psnr_db > 50.0,
+                "shaded {shaded}: {:.1} dB, want above 50 dB",
+                e.psnr_db
+            );
+        }
+    }
+}
+
+/// Issue 12: a constant volume shows as the top of a scaled preset, the
+/// same whatever the constant (180 rendered black with `soft`, 77 did not).
+#[test]
+fn i12_constant_volumes_render_alike() {
+    let dims = UVec3::splat(16);
+    let cam = cameras(dims, Projection::Orthographic, 1)[0];
+    for name in ["soft", "bone", "density"] {
+        let mut centres = Vec::new();
+        for value in [180u8, 77, 0, 1, 255] {
+            let vol = constant_volume(dims, value);
+            let tf = preset(name, vol.value_range()).unwrap();
+            let src: Arc<dyn CellSource> = Arc::new(VolumeSource::new(vol, 8, "const").unwrap());
+            let img = render_with(
+                src,
+                &tf,
+                &settings(Interp::Trilinear, true),
+                8,
+                &cam,
+                16,
+                16,
+            );
+            let centre = img.pixels[(8 * 16 + 8) as usize];
+            assert!(centre[3] > 0.5, "{name} on constant {value}: {centre:?}");
+            centres.push(centre);
+        }
+        for c in &centres {
+            for (a, b) in c.iter().zip(&centres[0]) {
+                assert!((a - b).abs() < 1e-3, "{name}: {centres:?}");
+            }
+        }
+    }
+}
