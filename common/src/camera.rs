@@ -94,6 +94,48 @@ pub fn bounding_radius(dims: UVec3, spacing: Vec3) -> f32 {
     (dims.as_vec3() * spacing).length() * 0.5
 }
 
+/// Below this `|cos(elevation)|` an orbit's eye is on its axis (the pole):
+/// 1e-5, about 0.0006° from it, where the cross product with the axis is
+/// still accurate in f32.
+pub const POLE_COS: f32 = 1e-5;
+
+/// What the default view fits in the image (before `zoom`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Framing {
+    /// The volume's bounding sphere (radius half the box diagonal), as
+    /// ParaView's "reset camera": the whole volume shows at every angle.
+    /// The default.
+    #[default]
+    #[serde(rename = "sphere")]
+    BoundingSphere,
+    /// A sphere of half the largest extent: the volume's largest side fills
+    /// the image height (times the margin), so a cube seen face-on at zoom
+    /// 1.02 has one pixel per voxel. Corners and, for elongated volumes,
+    /// parts of the subject leave the image at some angles. The framing
+    /// before issue 12, kept for benchmarks.
+    #[serde(rename = "extent")]
+    HalfExtent,
+}
+
+impl Framing {
+    /// The radius fitted, world units.
+    pub fn fit_radius(self, dims: UVec3, spacing: Vec3) -> f32 {
+        match self {
+            Framing::BoundingSphere => bounding_radius(dims, spacing),
+            Framing::HalfExtent => (dims.as_vec3() * spacing).max_element() * 0.5,
+        }
+    }
+
+    /// Parses `sphere` or `extent`.
+    pub fn parse(name: &str) -> Option<Framing> {
+        match name {
+            "sphere" => Some(Framing::BoundingSphere),
+            "extent" => Some(Framing::HalfExtent),
+            _ => None,
+        }
+    }
+}
+
 /// Axis of an orbit.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -279,10 +321,21 @@ impl ViewPath {
                         Axis::X => Vec3::new(b, c * a, s * a),
                         Axis::Z => Vec3::new(c * a, s * a, b),
                     } * *distance;
-                    let up = match axis {
-                        Axis::Y => Vec3::Y,
-                        Axis::X => Vec3::X,
-                        Axis::Z => Vec3::Z,
+                    // The orbit's horizontal direction at this angle.
+                    let horizontal = match axis {
+                        Axis::Y => Vec3::new(s, 0.0, c),
+                        Axis::X => Vec3::new(0.0, c, s),
+                        Axis::Z => Vec3::new(c, s, 0.0),
+                    };
+                    // On the axis (elevation ±90°) the axis cannot be "up":
+                    // take the limit of the view's up as the elevation
+                    // approaches the pole at this angle, `-sign(elev) *
+                    // horizontal`, so pole frames still turn with the angle.
+                    // `a` is about -4e-8 there in f32, not 0.
+                    let up = if a.abs() < POLE_COS {
+                        -horizontal * b.signum()
+                    } else {
+                        axis.unit()
                     };
                     (eye, Vec3::ZERO, up)
                 })
@@ -310,11 +363,11 @@ impl ViewPath {
         }
     }
 
-    /// Cameras for every frame of the path around a volume, framing the
-    /// sphere inscribed in its bounding box (scientific volumes keep their
-    /// subject near the centre; `zoom` below 1 widens the view). The framing
-    /// depends only on dims and spacing, never on cells or the transfer
-    /// function, so every renderer derives the same cameras.
+    /// Cameras for every frame of the path around a volume, with the
+    /// default framing ([`Framing::BoundingSphere`]: the whole volume at
+    /// every angle; `zoom` above 1 narrows the view). The framing depends
+    /// only on dims and spacing, never on cells or the transfer function, so
+    /// every renderer derives the same cameras.
     pub fn cameras(
         &self,
         dims: UVec3,
@@ -322,8 +375,20 @@ impl ViewPath {
         projection: Projection,
         zoom: f32,
     ) -> Vec<Camera> {
-        let inscribed = (dims.as_vec3() * spacing).max_element() * 0.5;
-        self.cameras_fit(dims, spacing, projection, zoom, inscribed)
+        self.cameras_framed(dims, spacing, projection, zoom, Framing::default())
+    }
+
+    /// As [`ViewPath::cameras`] with an explicit framing.
+    pub fn cameras_framed(
+        &self,
+        dims: UVec3,
+        spacing: Vec3,
+        projection: Projection,
+        zoom: f32,
+        framing: Framing,
+    ) -> Vec<Camera> {
+        let fit = framing.fit_radius(dims, spacing);
+        self.cameras_fit(dims, spacing, projection, zoom, fit)
     }
 
     /// As [`ViewPath::cameras`], framing a sphere of `fit_radius` (world
@@ -693,5 +758,119 @@ mod tests {
         assert!(FrameGeometry::new(&cam, 10, 10, UVec3::splat(8), Vec3::ONE, 0.0).is_err());
         assert!(FrameGeometry::new(&cam, 10, 10, UVec3::splat(8), Vec3::ONE, f32::NAN).is_err());
         assert!(ViewPath::orbit(Axis::Y, 0.0, 1.0, 0).validate().is_err());
+    }
+
+    fn orbit_basis(axis: Axis, angle: f32, elevation_deg: f32) -> (Vec3, Vec3, Vec3) {
+        let path = ViewPath::Orbit {
+            axis,
+            start_deg: angle,
+            step_deg: 1.0,
+            frames: 1,
+            distance: 2.5,
+            elevation_deg,
+        };
+        let cam = path.cameras(UVec3::splat(16), Vec3::ONE, Projection::Orthographic, 1.0)[0];
+        cam.basis()
+    }
+
+    #[test]
+    fn i12_the_pole_is_the_limit_of_the_orbit() {
+        for axis in [Axis::X, Axis::Y, Axis::Z] {
+            for angle in [0.0f32, 30.0, 200.0, -75.0] {
+                for (near, pole) in [(89.9f32, 90.0f32), (-89.9, -90.0)] {
+                    let a = orbit_basis(axis, angle, near);
+                    let b = orbit_basis(axis, angle, pole);
+                    for (u, v) in [(a.0, b.0), (a.1, b.1), (a.2, b.2)] {
+                        assert!(
+                            u.distance(v) < 0.01,
+                            "{axis:?} {angle}° at {near}° vs {pole}°: {u} vs {v}"
+                        );
+                    }
+                }
+                // Frames at the pole turn with the orbit angle.
+                let a = orbit_basis(axis, angle, 90.0);
+                let b = orbit_basis(axis, angle + 10.0, 90.0);
+                let turned = a.1.angle_between(b.1).to_degrees();
+                assert!((turned - 10.0).abs() < 0.01, "{axis:?} {angle}°: {turned}");
+            }
+        }
+    }
+
+    /// The eight corners of the box, in image units (-1..1 fills the image
+    /// height), seen by `cam`.
+    fn corners_in_image(cam: &Camera, dims: UVec3) -> Vec<(f32, f32)> {
+        let (forward, right, up) = cam.basis();
+        let half = dims.as_vec3() * 0.5;
+        (0..8)
+            .map(|i| {
+                let sign = Vec3::new(
+                    if i & 1 == 0 { -1.0 } else { 1.0 },
+                    if i & 2 == 0 { -1.0 } else { 1.0 },
+                    if i & 4 == 0 { -1.0 } else { 1.0 },
+                );
+                let p = half * sign - cam.eye;
+                match cam.projection {
+                    Projection::Orthographic => {
+                        let h = cam.ortho_height * 0.5;
+                        (p.dot(right) / h, p.dot(up) / h)
+                    }
+                    Projection::Perspective => {
+                        let t = (cam.fov_y_deg.to_radians() * 0.5).tan();
+                        let z = p.dot(forward);
+                        (p.dot(right) / z / t, p.dot(up) / z / t)
+                    }
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn i12_the_default_framing_shows_the_whole_volume() {
+        // colin27's grid, whose face left the 90° frame with the old framing.
+        let dims = UVec3::new(181, 217, 181);
+        let inside = |cam: &Camera| {
+            corners_in_image(cam, dims)
+                .iter()
+                .all(|&(x, y)| x.abs() <= 1.0 && y.abs() <= 1.0)
+        };
+        for projection in [Projection::Orthographic, Projection::Perspective] {
+            for elevation_deg in [0.0, 20.0, 90.0] {
+                let path = ViewPath::Orbit {
+                    axis: Axis::Y,
+                    start_deg: 0.0,
+                    step_deg: 15.0,
+                    frames: 24,
+                    distance: 2.5,
+                    elevation_deg,
+                };
+                for cam in path.cameras(dims, Vec3::ONE, projection, 1.0) {
+                    assert!(inside(&cam), "{projection:?} {elevation_deg}°: {cam:?}");
+                }
+            }
+        }
+        // The old framing, still there on request, clips the box's corners
+        // at 45° in both projections.
+        for projection in [Projection::Orthographic, Projection::Perspective] {
+            let oblique = ViewPath::orbit(Axis::Y, 45.0, 1.0, 1).cameras_framed(
+                dims,
+                Vec3::ONE,
+                projection,
+                1.0,
+                Framing::HalfExtent,
+            )[0];
+            assert!(!inside(&oblique), "{projection:?}");
+        }
+        // At zoom 1.02 it has one pixel per voxel of the largest side.
+        let cube = ViewPath::orbit(Axis::Y, 0.0, 1.0, 1).cameras_framed(
+            UVec3::splat(256),
+            Vec3::ONE,
+            Projection::Orthographic,
+            1.02,
+            Framing::HalfExtent,
+        )[0];
+        assert_eq!(cube.ortho_height, 256.0);
+        assert_eq!(Framing::parse("sphere"), Some(Framing::default()));
+        assert_eq!(Framing::parse("extent"), Some(Framing::HalfExtent));
+        assert_eq!(Framing::parse("box"), None);
     }
 }

@@ -24,7 +24,9 @@
 use std::sync::Arc;
 
 use glam::{UVec3, Vec3};
-use paravol_common::camera::{Axis, Camera, FrameGeometry, Keyframe, Projection, ViewPath};
+use paravol_common::camera::{
+    Axis, Camera, FrameGeometry, Framing, Keyframe, Projection, ViewPath,
+};
 use paravol_common::cell::CellId;
 use paravol_common::image::Image;
 use paravol_common::render::front::FtbOrder;
@@ -187,8 +189,20 @@ fn orbit_both(dims: UVec3, frames: u32, zoom: f32) -> Vec<Camera> {
         distance: 2.3,
         elevation_deg: 27.0,
     };
-    let mut cams = path.cameras(dims, Vec3::ONE, Projection::Orthographic, zoom);
-    cams.extend(path.cameras(dims, Vec3::ONE, Projection::Perspective, zoom));
+    let mut cams = path.cameras_framed(
+        dims,
+        Vec3::ONE,
+        Projection::Orthographic,
+        zoom,
+        Framing::HalfExtent,
+    );
+    cams.extend(path.cameras_framed(
+        dims,
+        Vec3::ONE,
+        Projection::Perspective,
+        zoom,
+        Framing::HalfExtent,
+    ));
     cams
 }
 
@@ -833,7 +847,13 @@ fn extreme_zoom_in_and_out() {
             distance: 5000.0,
             elevation_deg: 10.0,
         };
-        let cams = far.cameras(dims, Vec3::ONE, Projection::Perspective, 1.0);
+        let cams = far.cameras_framed(
+            dims,
+            Vec3::ONE,
+            Projection::Perspective,
+            1.0,
+            Framing::HalfExtent,
+        );
         let frames = check_frames(
             "far eye",
             &volume,
@@ -912,8 +932,20 @@ fn very_thin_and_very_long_volumes() {
             distance: 2.3,
             elevation_deg: 27.0,
         };
-        let mut cams = path.cameras(dims, spacing, Projection::Orthographic, 1.0);
-        cams.extend(path.cameras(dims, spacing, Projection::Perspective, 1.0));
+        let mut cams = path.cameras_framed(
+            dims,
+            spacing,
+            Projection::Orthographic,
+            1.0,
+            Framing::HalfExtent,
+        );
+        cams.extend(path.cameras_framed(
+            dims,
+            spacing,
+            Projection::Perspective,
+            1.0,
+            Framing::HalfExtent,
+        ));
         for s in both_settings() {
             let frames = check_frames(
                 &format!("dims {dims} spacing {spacing}"),
@@ -980,7 +1012,13 @@ fn jumpy_path(src: &SceneSource, projection: Projection) -> Vec<Camera> {
             keyframe([1.5, 1.6, -1.2], o, 1, false),
         ],
     }
-    .cameras(src.grid().dims(), src.spacing(), projection, 1.0)
+    .cameras_framed(
+        src.grid().dims(),
+        src.spacing(),
+        projection,
+        1.0,
+        Framing::HalfExtent,
+    )
 }
 
 /// Bytes the nodes count per prepared cell (f32 block plus bookkeeping).
@@ -1241,11 +1279,12 @@ fn rayfront_across_octant_boundaries() {
         distance: 2.2,
         elevation_deg: 20.0,
     };
-    let cams = path.cameras(
+    let cams = path.cameras_framed(
         src.grid().dims(),
         src.spacing(),
         Projection::Orthographic,
         1.0,
+        Framing::HalfExtent,
     );
     let size = (32, 32);
     let want = truth(&src, &tf, &s, &cams, size);
@@ -1325,11 +1364,12 @@ fn rayfront_perspective_with_the_eye_inside() {
             keyframe([-0.1, -0.25, -0.2], [0.9, 0.2, -0.6], 1, false),
         ],
     }
-    .cameras(
+    .cameras_framed(
         src.grid().dims(),
         src.spacing(),
         Projection::Perspective,
         1.0,
+        Framing::HalfExtent,
     );
     let size = (28, 28);
     let want = truth(&src, &tf, &s, &cams, size);
@@ -1381,7 +1421,13 @@ fn rayfront_with_a_cache_of_one_cell() {
         elevation_deg: 25.0,
     };
     for projection in [Projection::Orthographic, Projection::Perspective] {
-        let cams = path.cameras(src.grid().dims(), src.spacing(), projection, 1.0);
+        let cams = path.cameras_framed(
+            src.grid().dims(),
+            src.spacing(),
+            projection,
+            1.0,
+            Framing::HalfExtent,
+        );
         let size = (24, 24);
         let want = truth(&src, &tf, &s, &cams, size);
         let per = cell_bytes(&src);

@@ -485,3 +485,45 @@ fn i12_constant_volumes_render_alike() {
         }
     }
 }
+
+/// Issue 12: a frame with the eye on the orbit axis is the limit of the
+/// frames approaching it, and pole frames still turn with the angle.
+#[test]
+fn i12_pole_frames_are_the_limit_and_turn() {
+    // A block in one corner of the x-z plane, so a turn about y shows.
+    let n = 32u32;
+    let data: Vec<u8> = (0..voxel_count(UVec3::splat(n)))
+        .map(|i| {
+            let (x, z) = (i as u32 % n, i as u32 / (n * n));
+            if x < 12 && z < 8 { 200 } else { 0 }
+        })
+        .collect();
+    let vol = Arc::new(Volume::new(UVec3::splat(n), Vec3::ONE, VoxelData::U8(data)).unwrap());
+    let src: Arc<dyn CellSource> = Arc::new(VolumeSource::new(vol, 16, "corner").unwrap());
+    let tf = TransferFunction::ramp(50.0, 200.0, 0.1, [1.0, 0.8, 0.6]);
+    let s = settings(Interp::Trilinear, true);
+    let frame = |angle: f32, elevation_deg: f32| {
+        let path = ViewPath::Orbit {
+            axis: Axis::Y,
+            start_deg: angle,
+            step_deg: 1.0,
+            frames: 1,
+            distance: 2.5,
+            elevation_deg,
+        };
+        let cam = path.cameras(UVec3::splat(32), Vec3::ONE, Projection::Perspective, 1.0)[0];
+        render_with(src.clone(), &tf, &s, 16, &cam, 48, 48)
+    };
+    for angle in [0.0, 40.0] {
+        let near = frame(angle, 89.9);
+        let pole = frame(angle, 90.0);
+        let e = compare(&pole, &near).unwrap();
+        assert!(e.psnr_db > 35.0, "{angle}°: {:.1} dB", e.psnr_db);
+    }
+    let e = compare(&frame(0.0, 90.0), &frame(40.0, 90.0)).unwrap();
+    assert!(
+        e.psnr_db < 30.0,
+        "pole frames do not turn: {:.1} dB",
+        e.psnr_db
+    );
+}
