@@ -48,8 +48,10 @@ echo "run: paravol bench render (its capsid256 a0.01 trilinear+shading case is t
 "$paravol" bench render --json --frames "$frames" --warmup "$warmup" >"$out/paravol_bench.json"
 echo "run: paravol's first frame"
 rm -rf "$out/paravol"
+# One pixel per voxel, as the bench and the peers: the old framing, asked for
+# explicitly now that the default fits the bounding sphere (issue 12).
 "$paravol" render --scene capsid --size 256 --image 256x256 --frames 1 --zoom 1.02 \
-    --elevation 20 --interp trilinear --shading on --tf "$here/seed_tf.toml" \
+    --framing extent --elevation 20 --interp trilinear --shading on --tf "$here/seed_tf.toml" \
     --out "$out/paravol" --no-gif >/dev/null
 
 echo "run: VolPack"
