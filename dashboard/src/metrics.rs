@@ -1,0 +1,390 @@
+//! Prometheus metrics (crate `prometheus-client`), served at `/metrics`.
+//!
+//! The coordinator and the workers each own one [`Metrics`] and call its
+//! methods where things happen; `/metrics` encodes the registry in the
+//! OpenMetrics text format, which Prometheus scrapes natively.
+//! Invariants: every name is `paravol_<what>[_<unit>]` and every counter ends
+//! in `_total` (the crate appends the unit and `_total` itself, so the names
+//! below are registered without them); label values come from a closed set
+//! (worker names, [`Failure`], [`Refusal`]) so cardinality stays bounded;
+//! counters only rise — [`Metrics::worker_report`] turns a worker's
+//! cumulative, per-epoch figures into increments and treats a figure that
+//! went down as a counter that restarted.
+
+use std::collections::HashMap;
+use std::sync::Mutex;
+use std::sync::atomic::AtomicU64;
+use std::time::Duration;
+
+use prometheus_client::encoding::EncodeLabelSet;
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
+use prometheus_client::registry::{Registry, Unit};
+
+/// The `Content-Type` of [`Metrics::encode`]'s output.
+pub const CONTENT_TYPE: &str = "application/openmetrics-text; version=1.0.0; charset=utf-8";
+
+/// What failed, for `paravol_failures_total{kind}`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[non_exhaustive]
+pub enum Failure {
+    /// A job ended failed.
+    Job,
+    /// A frame could not be written.
+    Frame,
+    /// A worker's lease lapsed.
+    WorkerLost,
+}
+
+impl Failure {
+    fn label(self) -> &'static str {
+        match self {
+            Failure::Job => "job",
+            Failure::Frame => "frame",
+            Failure::WorkerLost => "worker_lost",
+        }
+    }
+}
+
+/// Why a message was refused, for `paravol_messages_refused_total{reason}`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[non_exhaustive]
+pub enum Refusal {
+    /// Missing or wrong token.
+    Unauthorized,
+    /// From a stale incarnation or epoch.
+    Stale,
+    /// Fails a check (bad ids, bad sizes, bad encoding).
+    Invalid,
+    /// Over a size cap.
+    Oversized,
+}
+
+impl Refusal {
+    fn label(self) -> &'static str {
+        match self {
+            Refusal::Unauthorized => "unauthorized",
+            Refusal::Stale => "stale",
+            Refusal::Invalid => "invalid",
+            Refusal::Oversized => "oversized",
+        }
+    }
+}
+
+/// A worker's cumulative figures for its current job epoch, as it reports
+/// them in each heartbeat.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct WorkerTotals {
+    /// Cell-cache hits.
+    pub cache_hits: u64,
+    /// Cell-cache misses.
+    pub cache_misses: u64,
+    /// Cells evicted.
+    pub cache_evictions: u64,
+    /// Time spent waiting for cells, ms.
+    pub blocked_ms: u64,
+    /// Bytes sent to each peer, by the peer's label (its name).
+    pub bytes_to: Vec<(String, u64)>,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct PeerLabels {
+    from: String,
+    to: String,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct WorkerLabels {
+    worker: String,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct KindLabels {
+    kind: String,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct ReasonLabels {
+    reason: String,
+}
+
+type SecondsCounter = Counter<f64, AtomicU64>;
+
+/// The registry and its metrics. Cheap to call from any thread.
+#[derive(Debug)]
+pub struct Metrics {
+    registry: Registry,
+    frames_done: Counter,
+    tiles_done: Counter,
+    peer_cells_sent: Family<PeerLabels, Counter>,
+    peer_cells_received: Family<PeerLabels, Counter>,
+    peer_sent_bytes: Family<PeerLabels, Counter>,
+    peer_received_bytes: Family<PeerLabels, Counter>,
+    cache_hits: Family<WorkerLabels, Counter>,
+    cache_misses: Family<WorkerLabels, Counter>,
+    cache_evictions: Family<WorkerLabels, Counter>,
+    blocked_seconds: Family<WorkerLabels, SecondsCounter>,
+    frame_latency: Histogram,
+    lease_renewals: Counter,
+    epochs: Counter,
+    failures: Family<KindLabels, Counter>,
+    messages_refused: Family<ReasonLabels, Counter>,
+    last_reports: Mutex<HashMap<String, WorkerTotals>>,
+}
+
+impl Default for Metrics {
+    fn default() -> Metrics {
+        Metrics::new()
+    }
+}
+
+impl Metrics {
+    /// A registry with every paravol metric at zero.
+    pub fn new() -> Metrics {
+        let mut registry = Registry::with_prefix("paravol");
+        let frames_done = Counter::default();
+        let tiles_done = Counter::default();
+        let peer_cells_sent = Family::default();
+        let peer_cells_received = Family::default();
+        let peer_sent_bytes = Family::default();
+        let peer_received_bytes = Family::default();
+        let cache_hits = Family::default();
+        let cache_misses = Family::default();
+        let cache_evictions = Family::default();
+        let blocked_seconds = Family::default();
+        // 10 ms to about 80 s, doubling.
+        let frame_latency = Histogram::new(exponential_buckets(0.01, 2.0, 14));
+        let lease_renewals = Counter::default();
+        let epochs = Counter::default();
+        let failures = Family::default();
+        let messages_refused = Family::default();
+        let r = &mut registry;
+        r.register(
+            "frames_done",
+            "Frames assembled and written",
+            frames_done.clone(),
+        );
+        r.register("tiles_done", "Tiles rendered", tiles_done.clone());
+        r.register(
+            "peer_cells_sent",
+            "Cells sent, by sender and receiver",
+            peer_cells_sent.clone(),
+        );
+        r.register(
+            "peer_cells_received",
+            "Cells received, by sender and receiver",
+            peer_cells_received.clone(),
+        );
+        r.register_with_unit(
+            "peer_sent",
+            "Cell bytes sent, by sender and receiver",
+            Unit::Bytes,
+            peer_sent_bytes.clone(),
+        );
+        r.register_with_unit(
+            "peer_received",
+            "Cell bytes received, by sender and receiver",
+            Unit::Bytes,
+            peer_received_bytes.clone(),
+        );
+        r.register(
+            "cache_hits",
+            "Cell-cache hits, by worker",
+            cache_hits.clone(),
+        );
+        r.register(
+            "cache_misses",
+            "Cell-cache misses, by worker",
+            cache_misses.clone(),
+        );
+        r.register(
+            "cache_evictions",
+            "Cells evicted from the cache, by worker",
+            cache_evictions.clone(),
+        );
+        r.register_with_unit(
+            "blocked",
+            "Time rays waited for cells, by worker",
+            Unit::Seconds,
+            blocked_seconds.clone(),
+        );
+        r.register_with_unit(
+            "frame_latency",
+            "Time from a frame's first tile assignment to its PNG being written",
+            Unit::Seconds,
+            frame_latency.clone(),
+        );
+        r.register(
+            "lease_renewals",
+            "Worker lease renewals",
+            lease_renewals.clone(),
+        );
+        r.register(
+            "epochs",
+            "Job epochs started (tiles dealt anew)",
+            epochs.clone(),
+        );
+        r.register("failures", "Failures, by kind", failures.clone());
+        r.register(
+            "messages_refused",
+            "Refused or invalid messages, by reason",
+            messages_refused.clone(),
+        );
+        Metrics {
+            registry,
+            frames_done,
+            tiles_done,
+            peer_cells_sent,
+            peer_cells_received,
+            peer_sent_bytes,
+            peer_received_bytes,
+            cache_hits,
+            cache_misses,
+            cache_evictions,
+            blocked_seconds,
+            frame_latency,
+            lease_renewals,
+            epochs,
+            failures,
+            messages_refused,
+            last_reports: Mutex::new(HashMap::new()),
+        }
+    }
+
+    /// A frame was written, `latency` after its tiles were first dealt.
+    pub fn frame_done(&self, latency: Duration) {
+        self.frames_done.inc();
+        self.frame_latency.observe(latency.as_secs_f64());
+    }
+
+    /// A tile was rendered (or arrived at the coordinator).
+    pub fn tile_done(&self) {
+        self.tiles_done.inc();
+    }
+
+    /// `from` sent `n` cells to `to`.
+    pub fn peer_cells_sent(&self, from: &str, to: &str, n: u64) {
+        self.peer_cells_sent
+            .get_or_create(&peer(from, to))
+            .inc_by(n);
+    }
+
+    /// `to` received `n` cells from `from`.
+    pub fn peer_cells_received(&self, from: &str, to: &str, n: u64) {
+        self.peer_cells_received
+            .get_or_create(&peer(from, to))
+            .inc_by(n);
+    }
+
+    /// `from` sent `n` bytes of cells to `to`.
+    pub fn peer_bytes_sent(&self, from: &str, to: &str, n: u64) {
+        self.peer_sent_bytes
+            .get_or_create(&peer(from, to))
+            .inc_by(n);
+    }
+
+    /// `to` received `n` bytes of cells from `from`.
+    pub fn peer_bytes_received(&self, from: &str, to: &str, n: u64) {
+        self.peer_received_bytes
+            .get_or_create(&peer(from, to))
+            .inc_by(n);
+    }
+
+    /// Cache activity of `worker` since the last call.
+    pub fn cache(&self, worker: &str, hits: u64, misses: u64, evictions: u64) {
+        let w = worker_labels(worker);
+        self.cache_hits.get_or_create(&w).inc_by(hits);
+        self.cache_misses.get_or_create(&w).inc_by(misses);
+        self.cache_evictions.get_or_create(&w).inc_by(evictions);
+    }
+
+    /// `worker`'s rays waited `blocked` for cells since the last call.
+    pub fn blocked(&self, worker: &str, blocked: Duration) {
+        self.blocked_seconds
+            .get_or_create(&worker_labels(worker))
+            .inc_by(blocked.as_secs_f64());
+    }
+
+    /// A worker renewed its lease.
+    pub fn lease_renewal(&self) {
+        self.lease_renewals.inc();
+    }
+
+    /// A job epoch started.
+    pub fn epoch_started(&self) {
+        self.epochs.inc();
+    }
+
+    /// Something failed.
+    pub fn failure(&self, kind: Failure) {
+        self.failures
+            .get_or_create(&KindLabels {
+                kind: kind.label().into(),
+            })
+            .inc();
+    }
+
+    /// A message was refused.
+    pub fn message_refused(&self, reason: Refusal) {
+        self.messages_refused
+            .get_or_create(&ReasonLabels {
+                reason: reason.label().into(),
+            })
+            .inc();
+    }
+
+    /// A worker's heartbeat reported `totals` (cumulative for its epoch):
+    /// adds what rose since its previous report to the cache, blocked and
+    /// sent-bytes counters. The coordinator calls this; a worker exporting
+    /// its own metrics calls the individual methods instead.
+    pub fn worker_report(&self, worker: &str, totals: &WorkerTotals) {
+        let mut last = self.last_reports.lock().unwrap_or_else(|e| e.into_inner());
+        let before = last.get(worker).cloned().unwrap_or_default();
+        let rise = |now: u64, then: u64| if now >= then { now - then } else { now };
+        self.cache(
+            worker,
+            rise(totals.cache_hits, before.cache_hits),
+            rise(totals.cache_misses, before.cache_misses),
+            rise(totals.cache_evictions, before.cache_evictions),
+        );
+        self.blocked(
+            worker,
+            Duration::from_millis(rise(totals.blocked_ms, before.blocked_ms)),
+        );
+        for (to, bytes) in &totals.bytes_to {
+            let then = before
+                .bytes_to
+                .iter()
+                .find(|(peer, _)| peer == to)
+                .map_or(0, |(_, b)| *b);
+            self.peer_bytes_sent(worker, to, rise(*bytes, then));
+        }
+        last.insert(worker.to_string(), totals.clone());
+    }
+
+    /// The registry in the OpenMetrics text format (see [`CONTENT_TYPE`]).
+    pub fn encode(&self) -> String {
+        let mut out = String::new();
+        if prometheus_client::encoding::text::encode(&mut out, &self.registry).is_err() {
+            // Writing to a String cannot fail; an encoder error would be a
+            // bug in a metric, so report it in the exposition itself.
+            tracing::error!("encoding metrics failed");
+            out.push_str("# EOF\n");
+        }
+        out
+    }
+}
+
+fn peer(from: &str, to: &str) -> PeerLabels {
+    PeerLabels {
+        from: from.into(),
+        to: to.into(),
+    }
+}
+
+fn worker_labels(worker: &str) -> WorkerLabels {
+    WorkerLabels {
+        worker: worker.into(),
+    }
+}

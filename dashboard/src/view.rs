@@ -1,0 +1,285 @@
+//! What the page receives: a [`Snapshot`] plus the figures derived from it
+//! (progress, frames per second, ETA, cache hit rate, bytes per second).
+//!
+//! Deriving here rather than in JavaScript keeps the page small and the
+//! arithmetic unit-tested. Invariants: every derived figure is finite (a
+//! rate without a time span is None or 0, never NaN or infinity); the traffic
+//! rates come from two samples at least [`MIN_RATE_INTERVAL_MS`] apart, or,
+//! before a second sample exists, from the average since the counters began,
+//! so the first page load already shows where cells flow.
+
+use std::collections::HashMap;
+use std::sync::Mutex;
+
+use serde::Serialize;
+
+use crate::model::{JobId, JobState, JobView, PhaseView, Snapshot, WorkerId, WorkerView};
+
+/// The shortest span two traffic samples must cover to give a rate.
+pub const MIN_RATE_INTERVAL_MS: u64 = 250;
+
+/// How many recent frames the strip shows.
+pub const STRIP_FRAMES: usize = 8;
+
+/// The page's whole state, as sent by `/api/snapshot` and `/api/events`.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct PageView {
+    /// When the snapshot was taken.
+    pub at_unix_ms: u64,
+    /// Jobs, newest first.
+    pub jobs: Vec<JobRow>,
+    /// Live workers.
+    pub workers: Vec<WorkerRow>,
+    /// The traffic heatmap.
+    pub traffic: TrafficView,
+    /// Per-phase algorithms.
+    pub phases: Vec<PhaseView>,
+    /// The job whose frames the page shows, and its latest frames.
+    pub frames: Option<FrameStrip>,
+}
+
+/// A job with its derived figures.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct JobRow {
+    /// The job as the backend reported it.
+    #[serde(flatten)]
+    pub job: JobView,
+    /// Frames done over frames in all, in [0, 1].
+    pub progress: f64,
+    /// Frames per second since it started, once a frame is done.
+    pub frames_per_s: Option<f64>,
+    /// Seconds left at that pace, while it runs.
+    pub eta_s: Option<f64>,
+    /// Whether the Cancel button applies.
+    pub cancellable: bool,
+}
+
+/// A worker with its derived figures.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct WorkerRow {
+    /// The worker as the backend reported it.
+    #[serde(flatten)]
+    pub worker: WorkerView,
+    /// Hits over lookups, once there was a lookup.
+    pub cache_hit_rate: Option<f64>,
+}
+
+/// The traffic matrix as rates.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct TrafficView {
+    /// When the counters were read.
+    pub at_unix_ms: u64,
+    /// Row and column order.
+    pub workers: Vec<WorkerId>,
+    /// One entry per (sender, receiver) pair, row-major.
+    pub cells: Vec<TrafficCell>,
+    /// The largest rate, for the colour scale (0 when nothing flows).
+    pub max_bytes_per_s: f64,
+}
+
+/// One (sender, receiver) pair.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct TrafficCell {
+    /// Sender.
+    pub from: WorkerId,
+    /// Receiver.
+    pub to: WorkerId,
+    /// Bytes sent so far.
+    pub bytes: u64,
+    /// Bytes per second, recently.
+    pub bytes_per_s: f64,
+}
+
+/// The frames the page shows.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct FrameStrip {
+    /// Whose frames.
+    pub job: JobId,
+    /// Frame numbers, newest first.
+    pub frames: Vec<u32>,
+}
+
+/// Turns successive traffic matrices into rates; shared by every client so
+/// that one more open page does not shorten the sampling span.
+#[derive(Debug, Default)]
+pub struct RateTracker {
+    last: Mutex<Option<Sample>>,
+}
+
+#[derive(Debug)]
+struct Sample {
+    at_ms: u64,
+    bytes: HashMap<(WorkerId, WorkerId), u64>,
+    rates: HashMap<(WorkerId, WorkerId), f64>,
+}
+
+impl RateTracker {
+    /// The rate of every pair in `traffic`, updating the stored sample when
+    /// enough time has passed since it.
+    pub fn rates(
+        &self,
+        traffic: &crate::model::TrafficMatrix,
+    ) -> HashMap<(WorkerId, WorkerId), f64> {
+        let now = matrix_entries(traffic);
+        let average = |bytes: u64| {
+            let span_ms = traffic.at_unix_ms.saturating_sub(traffic.since_unix_ms);
+            per_second(bytes, span_ms)
+        };
+        let mut last = self.last.lock().unwrap_or_else(|e| e.into_inner());
+        let fresh = match last.as_ref() {
+            Some(prev) if traffic.at_unix_ms < prev.at_ms + MIN_RATE_INTERVAL_MS => {
+                // Too soon for a new rate: keep the last ones.
+                return now
+                    .iter()
+                    .map(|(&k, &b)| (k, prev.rates.get(&k).copied().unwrap_or_else(|| average(b))))
+                    .collect();
+            }
+            Some(prev) => {
+                let span_ms = traffic.at_unix_ms - prev.at_ms;
+                now.iter()
+                    .map(|(&k, &b)| {
+                        let before = prev.bytes.get(&k).copied().unwrap_or(0);
+                        // A counter that went down was reset (a new epoch):
+                        // everything it holds came within the span.
+                        let delta = if b >= before { b - before } else { b };
+                        (k, per_second(delta, span_ms))
+                    })
+                    .collect()
+            }
+            None => now.iter().map(|(&k, &b)| (k, average(b))).collect(),
+        };
+        *last = Some(Sample {
+            at_ms: traffic.at_unix_ms,
+            bytes: now,
+            rates: fresh,
+        });
+        last.as_ref()
+            .map(|s| s.rates.clone())
+            .expect("invariant: the sample was just stored")
+    }
+}
+
+/// Builds the page's view of `snapshot`. `frames` is the strip of the job
+/// [`focus_job`] picked, if any.
+pub fn page_view(snapshot: Snapshot, rates: &RateTracker, frames: Option<FrameStrip>) -> PageView {
+    let now = snapshot.at_unix_ms;
+    let jobs = snapshot.jobs.into_iter().map(|j| job_row(j, now)).collect();
+    let workers = snapshot
+        .workers
+        .into_iter()
+        .map(|w| {
+            let lookups = w.cache_hits.saturating_add(w.cache_misses);
+            WorkerRow {
+                cache_hit_rate: (lookups > 0).then(|| w.cache_hits as f64 / lookups as f64),
+                worker: WorkerView {
+                    blocked_share: finite_share(w.blocked_share),
+                    cells_per_s: finite_nonnegative(w.cells_per_s),
+                    ..w
+                },
+            }
+        })
+        .collect();
+    let rate_of = rates.rates(&snapshot.traffic);
+    let traffic = &snapshot.traffic;
+    let mut cells = Vec::new();
+    for (i, &from) in traffic.workers.iter().enumerate() {
+        for (j, &to) in traffic.workers.iter().enumerate() {
+            let bytes = cell_bytes(traffic, i, j);
+            let bytes_per_s = rate_of.get(&(from, to)).copied().unwrap_or(0.0);
+            cells.push(TrafficCell {
+                from,
+                to,
+                bytes,
+                bytes_per_s,
+            });
+        }
+    }
+    let max_bytes_per_s = cells.iter().map(|c| c.bytes_per_s).fold(0.0, f64::max);
+    PageView {
+        at_unix_ms: now,
+        jobs,
+        workers,
+        traffic: TrafficView {
+            at_unix_ms: traffic.at_unix_ms,
+            workers: traffic.workers.clone(),
+            cells,
+            max_bytes_per_s,
+        },
+        phases: snapshot.phases,
+        frames,
+    }
+}
+
+/// The job whose frames the page shows: the newest running job, else the
+/// newest job that has a frame done.
+pub fn focus_job(jobs: &[JobView]) -> Option<JobId> {
+    jobs.iter()
+        .find(|j| j.state == JobState::Running)
+        .or_else(|| jobs.iter().find(|j| j.frames_done > 0))
+        .map(|j| j.id)
+}
+
+fn job_row(job: JobView, now_ms: u64) -> JobRow {
+    let progress = if job.frames_total == 0 {
+        0.0
+    } else {
+        (job.frames_done as f64 / job.frames_total as f64).clamp(0.0, 1.0)
+    };
+    let end_ms = job.finished_unix_ms.unwrap_or(now_ms);
+    let frames_per_s = job
+        .started_unix_ms
+        .filter(|_| job.frames_done > 0)
+        .map(|start| end_ms.saturating_sub(start))
+        .filter(|&span_ms| span_ms > 0)
+        .map(|span_ms| per_second(u64::from(job.frames_done), span_ms));
+    let eta_s = frames_per_s
+        .filter(|&fps| job.state == JobState::Running && fps > 0.0)
+        .map(|fps| f64::from(job.frames_total.saturating_sub(job.frames_done)) / fps);
+    JobRow {
+        progress,
+        frames_per_s,
+        eta_s,
+        cancellable: job.state.is_active(),
+        job,
+    }
+}
+
+fn matrix_entries(traffic: &crate::model::TrafficMatrix) -> HashMap<(WorkerId, WorkerId), u64> {
+    let mut out = HashMap::new();
+    for (i, &from) in traffic.workers.iter().enumerate() {
+        for (j, &to) in traffic.workers.iter().enumerate() {
+            out.insert((from, to), cell_bytes(traffic, i, j));
+        }
+    }
+    out
+}
+
+/// A ragged or short matrix reads as zeros rather than panicking.
+fn cell_bytes(traffic: &crate::model::TrafficMatrix, row: usize, col: usize) -> u64 {
+    traffic
+        .bytes
+        .get(row)
+        .and_then(|r| r.get(col))
+        .copied()
+        .unwrap_or(0)
+}
+
+fn per_second(count: u64, span_ms: u64) -> f64 {
+    if span_ms == 0 {
+        0.0
+    } else {
+        count as f64 * 1000.0 / span_ms as f64
+    }
+}
+
+fn finite_share(x: f64) -> f64 {
+    if x.is_finite() {
+        x.clamp(0.0, 1.0)
+    } else {
+        0.0
+    }
+}
+
+fn finite_nonnegative(x: f64) -> f64 {
+    if x.is_finite() { x.max(0.0) } else { 0.0 }
+}
