@@ -8,8 +8,8 @@
 //! below are registered without them); label values come from a closed set
 //! (worker names, [`Failure`], [`Refusal`]) so cardinality stays bounded;
 //! counters only rise — [`Metrics::worker_report`] turns a worker's
-//! cumulative, per-epoch figures into increments and treats a figure that
-//! went down as a counter that restarted.
+//! cumulative, per-epoch figures into increments, counting anew when the
+//! (job, epoch) changes and treating a figure that went down as restarted.
 
 use std::collections::HashMap;
 use std::sync::Mutex;
@@ -76,6 +76,10 @@ impl Refusal {
 /// them in each heartbeat.
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct WorkerTotals {
+    /// The job the figures belong to.
+    pub job: u64,
+    /// Its epoch: the worker's figures restart from zero in each.
+    pub epoch: u64,
     /// Cell-cache hits.
     pub cache_hits: u64,
     /// Cell-cache misses.
@@ -340,7 +344,11 @@ impl Metrics {
     /// its own metrics calls the individual methods instead.
     pub fn worker_report(&self, worker: &str, totals: &WorkerTotals) {
         let mut last = self.last_reports.lock().unwrap_or_else(|e| e.into_inner());
-        let before = last.get(worker).cloned().unwrap_or_default();
+        let before = last
+            .get(worker)
+            .filter(|b| (b.job, b.epoch) == (totals.job, totals.epoch))
+            .cloned()
+            .unwrap_or_default();
         let rise = |now: u64, then: u64| if now >= then { now - then } else { now };
         self.cache(
             worker,

@@ -245,7 +245,7 @@ fn event_stream(start: EventState) -> impl Stream<Item = Result<Event, Infallibl
 
 /// Resolves when the backend signals a change; never, if it has no signal
 /// or the signal's sender is gone.
-async fn next_change(changes: &mut Option<watch::Receiver<()>>) {
+pub(crate) async fn next_change(changes: &mut Option<watch::Receiver<()>>) {
     if let Some(rx) = changes.as_mut() {
         if rx.changed().await.is_ok() {
             return;

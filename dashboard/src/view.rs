@@ -283,3 +283,103 @@ fn finite_share(x: f64) -> f64 {
 fn finite_nonnegative(x: f64) -> f64 {
     if x.is_finite() { x.max(0.0) } else { 0.0 }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::TrafficMatrix;
+
+    fn matrix(at_ms: u64, bytes: Vec<Vec<u64>>) -> TrafficMatrix {
+        TrafficMatrix {
+            since_unix_ms: 0,
+            at_unix_ms: at_ms,
+            workers: vec![1, 2],
+            bytes,
+        }
+    }
+
+    fn rate(r: &HashMap<(WorkerId, WorkerId), f64>, from: WorkerId, to: WorkerId) -> f64 {
+        r.get(&(from, to)).copied().unwrap_or(f64::NAN)
+    }
+
+    #[test]
+    fn rates_are_averages_then_deltas_and_survive_resets() {
+        let t = RateTracker::default();
+        // First sample: the average since the counters began.
+        let r = t.rates(&matrix(2000, vec![vec![0, 1000], vec![0, 0]]));
+        assert_eq!(rate(&r, 1, 2), 500.0);
+        // Too soon for a new rate: the last one stands.
+        let r = t.rates(&matrix(2100, vec![vec![0, 9000], vec![0, 0]]));
+        assert_eq!(rate(&r, 1, 2), 500.0);
+        // One second later: the delta over that second.
+        let r = t.rates(&matrix(3000, vec![vec![0, 4000], vec![0, 0]]));
+        assert_eq!(rate(&r, 1, 2), 3000.0);
+        // The counter restarted (a new epoch): what it holds is new.
+        let r = t.rates(&matrix(4000, vec![vec![0, 200], vec![0, 0]]));
+        assert_eq!(rate(&r, 1, 2), 200.0);
+        assert_eq!(rate(&r, 2, 1), 0.0);
+    }
+
+    #[test]
+    fn a_ragged_matrix_reads_as_zeros() {
+        let snapshot = Snapshot {
+            at_unix_ms: 1000,
+            traffic: matrix(1000, vec![vec![5]]),
+            ..Snapshot::default()
+        };
+        let view = page_view(snapshot, &RateTracker::default(), None);
+        let bytes: Vec<u64> = view.traffic.cells.iter().map(|c| c.bytes).collect();
+        assert_eq!(bytes, vec![5, 0, 0, 0]);
+    }
+
+    #[test]
+    fn derived_job_figures_are_finite() {
+        let job = |state, done, total, started, finished| JobView {
+            id: 1,
+            name: "j".into(),
+            state,
+            frames_done: done,
+            frames_total: total,
+            started_unix_ms: started,
+            finished_unix_ms: finished,
+            failure: None,
+        };
+        let queued = job_row(job(JobState::Queued, 0, 0, None, None), 5000);
+        assert_eq!(
+            (queued.progress, queued.frames_per_s, queued.eta_s),
+            (0.0, None, None)
+        );
+        assert!(queued.cancellable);
+        // Started this very millisecond: no span, so no rate.
+        let instant = job_row(job(JobState::Running, 1, 4, Some(5000), None), 5000);
+        assert_eq!((instant.frames_per_s, instant.eta_s), (None, None));
+        let done = job_row(job(JobState::Finished, 4, 4, Some(1000), Some(3000)), 9000);
+        assert_eq!(
+            (done.progress, done.frames_per_s, done.eta_s),
+            (1.0, Some(2.0), None)
+        );
+        assert!(!done.cancellable);
+    }
+
+    #[test]
+    fn focus_prefers_the_running_job() {
+        let job = |id, state, done| JobView {
+            id,
+            name: String::new(),
+            state,
+            frames_done: done,
+            frames_total: 4,
+            started_unix_ms: None,
+            finished_unix_ms: None,
+            failure: None,
+        };
+        let jobs = [
+            job(3, JobState::Queued, 0),
+            job(2, JobState::Finished, 4),
+            job(1, JobState::Running, 1),
+        ];
+        assert_eq!(focus_job(&jobs), Some(1));
+        assert_eq!(focus_job(&jobs[..2]), Some(2));
+        assert_eq!(focus_job(&jobs[..1]), None);
+    }
+}
