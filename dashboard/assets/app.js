@@ -12,11 +12,23 @@ function el(tag, attrs, text) {
   return e;
 }
 
-function fmtBytesPerS(x) {
-  const units = ["B/s", "kB/s", "MB/s", "GB/s"];
+const RATE_UNITS = ["B/s", "kB/s", "MB/s", "GB/s"];
+
+// The power of 1000 that suits x (0 for B/s, 1 for kB/s, ...).
+function rateScale(x) {
   let i = 0;
-  while (x >= 1000 && i < units.length - 1) { x /= 1000; i++; }
-  return (x >= 100 || i === 0 ? x.toFixed(0) : x.toFixed(1)) + " " + units[i];
+  while (x >= 1000 && i < RATE_UNITS.length - 1) { x /= 1000; i++; }
+  return i;
+}
+
+function fmtIn(x, scale) {
+  const v = x / Math.pow(1000, scale);
+  return v >= 100 || scale === 0 ? v.toFixed(0) : v.toFixed(1);
+}
+
+function fmtBytesPerS(x) {
+  const scale = rateScale(x);
+  return fmtIn(x, scale) + " " + RATE_UNITS[scale];
 }
 
 function fmtDuration(s) {
@@ -97,6 +109,7 @@ function renderTraffic(traffic, workers) {
   for (const id of traffic.workers) head.append(el("th", { scope: "col" }, label(id)));
   table.append(head);
   const max = traffic.max_bytes_per_s;
+  const scale = rateScale(max);
   const byPair = new Map(traffic.cells.map((c) => [c.from + ":" + c.to, c]));
   for (const from of traffic.workers) {
     const tr = el("tr");
@@ -109,12 +122,13 @@ function renderTraffic(traffic, workers) {
       const t = max > 0 ? c.bytes_per_s / max : 0;
       td.style.background = heat(t);
       td.style.color = t > 0.45 ? "#fff" : "#1d232a";
-      if (c.bytes_per_s > 0) td.textContent = fmtBytesPerS(c.bytes_per_s).split(" ")[0];
+      // Every cell is written in the legend's unit, so cells compare at a glance.
+      if (c.bytes_per_s > 0) td.textContent = fmtIn(c.bytes_per_s, scale);
       tr.append(td);
     }
     table.append(tr);
   }
-  $("#traffic-max").textContent = fmtBytesPerS(max);
+  $("#traffic-max").textContent = fmtBytesPerS(max) + " (cells in " + RATE_UNITS[scale] + ")";
 }
 
 function renderPhases(phases) {
