@@ -135,9 +135,11 @@ function renderPhases(phases) {
   const list = $("#phases");
   list.replaceChildren();
   for (const p of phases) {
-    const li = el("li", { id: "phase-" + p.job + "-" + p.phase });
+    const which = p.first_phase === p.last_phase ? "phase " + p.first_phase
+      : "phases " + p.first_phase + "–" + p.last_phase;
+    const li = el("li", { id: "phase-" + p.job + "-" + p.first_phase });
     li.append(el("strong", { class: "algorithm" }, p.algorithm),
-      document.createTextNode(" (job " + p.job + ", phase " + p.phase + "): "),
+      document.createTextNode(" (job " + p.job + ", " + which + ", " + p.frames + " frames): "),
       el("span", { class: "reason" }, p.reason));
     list.append(li);
   }

@@ -97,6 +97,7 @@ impl Backend for Simulated {
         let views: Vec<JobView> = jobs.iter().rev().map(|j| Simulated::view(j, now)).collect();
         drop(jobs);
         let busy = views.iter().any(|j| j.state == JobState::Running);
+        let frames_done: u64 = views.iter().map(|j| u64::from(j.frames_done)).sum();
         let t = now.saturating_sub(self.start_ms) as f64 / 1000.0;
         let workers = (1..=3u32)
             .map(|id| WorkerView {
@@ -112,7 +113,7 @@ impl Backend for Simulated {
                 cache_misses: (t * 100.0) as u64,
                 cache_evictions: (t * 20.0) as u64,
                 blocked_share: 0.1 * f64::from(id),
-                cells_per_s: if busy { 400.0 * f64::from(id) } else { 0.0 },
+                cells_done: frames_done * 200 * u64::from(id),
             })
             .collect();
         // Worker i sends to worker j at (i + 2j) kB/s; nobody sends to itself.
@@ -137,13 +138,17 @@ impl Backend for Simulated {
                     [
                         PhaseView {
                             job: j.id,
-                            phase: 0,
+                            first_phase: 0,
+                            last_phase: 2,
+                            frames: FRAMES * 3 / 5,
                             algorithm: "rayfront".into(),
                             reason: "the volume is 3x the cache: cells travel to the rays".into(),
                         },
                         PhaseView {
                             job: j.id,
-                            phase: 1,
+                            first_phase: 3,
+                            last_phase: 4,
+                            frames: FRAMES * 2 / 5,
                             algorithm: "cellflow".into(),
                             reason: "the remaining stripes fit each node's cache".into(),
                         },

@@ -90,8 +90,9 @@ pub struct WorkerView {
     pub cache_evictions: u64,
     /// Share of its working time spent waiting for cells, in [0, 1].
     pub blocked_share: f64,
-    /// Cells processed per second, recently.
-    pub cells_per_s: f64,
+    /// Cells processed (ray segments marched through a cell), cumulative;
+    /// the page shows the rate.
+    pub cells_done: u64,
 }
 
 /// The worker × worker byte counters: `bytes[i][j]` is what `workers[i]`
@@ -108,13 +109,18 @@ pub struct TrafficMatrix {
     pub bytes: Vec<Vec<u64>>,
 }
 
-/// The algorithm of one phase of a job and why the planner picked it.
+/// The algorithm of a run of consecutive phases of a job (that share it and
+/// its reason) and why the planner picked it.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize)]
 pub struct PhaseView {
     /// The job.
     pub job: JobId,
-    /// Phase number within the job, from 0.
-    pub phase: u32,
+    /// First phase of the run, from 0.
+    pub first_phase: u32,
+    /// Last phase of the run (equal to `first_phase` for a single phase).
+    pub last_phase: u32,
+    /// Frames the run renders.
+    pub frames: u32,
     /// The algorithm (`rayfront`, `activeray`, `cellflow`).
     pub algorithm: String,
     /// Why it was chosen, in a sentence.

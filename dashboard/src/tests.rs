@@ -62,7 +62,7 @@ impl Backend for FakeBackend {
                 cache_misses: 1,
                 cache_evictions: 0,
                 blocked_share: 0.25,
-                cells_per_s: 10.0,
+                cells_done: 500,
             }],
             traffic: TrafficMatrix {
                 since_unix_ms: 1_000_000,
@@ -72,7 +72,9 @@ impl Backend for FakeBackend {
             },
             phases: vec![PhaseView {
                 job: 7,
-                phase: 0,
+                first_phase: 0,
+                last_phase: 1,
+                frames: 8,
                 algorithm: "rayfront".into(),
                 reason: "the volume does not fit one cache".into(),
             }],
@@ -207,10 +209,15 @@ async fn reads_need_the_read_token() {
     }
     let (status, _, _) = send(&h.app, get("/api/snapshot", Some(READ_TOKEN))).await;
     assert_eq!(status, StatusCode::OK);
-    // Health and the static assets stay open.
+    // Health and the static assets stay open; the assets load nothing from
+    // elsewhere (the machines have no internet).
     for uri in ["/healthz", "/app.js", "/style.css"] {
-        let (status, _, _) = send(&h.app, get(uri, None)).await;
+        let (status, _, body) = send(&h.app, get(uri, None)).await;
         assert_eq!(status, StatusCode::OK, "{uri}");
+        assert!(
+            !body.contains("http://") && !body.contains("https://") && !body.contains("@import"),
+            "{uri}"
+        );
     }
 }
 
@@ -334,8 +341,10 @@ async fn snapshot_json_has_the_shape_the_page_reads() {
           "phases": [
             {
               "algorithm": "rayfront",
+              "first_phase": 0,
+              "frames": 8,
               "job": 7,
-              "phase": 0,
+              "last_phase": 1,
               "reason": "the volume does not fit one cache"
             }
           ],
@@ -380,7 +389,8 @@ async fn snapshot_json_has_the_shape_the_page_reads() {
               "cache_hit_rate": 0.75,
               "cache_hits": 3,
               "cache_misses": 1,
-              "cells_per_s": 10.0,
+              "cells_done": 500,
+              "cells_per_s": 0.0,
               "id": 1,
               "name": "w1",
               "state": "busy",

@@ -4,9 +4,10 @@
 //! Deriving here rather than in JavaScript keeps the page small and the
 //! arithmetic unit-tested. Invariants: every derived figure is finite (a
 //! rate without a time span is None or 0, never NaN or infinity); the traffic
-//! rates come from two samples at least [`MIN_RATE_INTERVAL_MS`] apart, or,
-//! before a second sample exists, from the average since the counters began,
-//! so the first page load already shows where cells flow.
+//! and cell rates come from two samples at least [`MIN_RATE_INTERVAL_MS`]
+//! apart, or, before a second sample exists, from the average since the
+//! traffic counters began (so the first page load already shows where cells
+//! flow) and 0 for cells (whose counters carry no start time).
 
 use std::collections::HashMap;
 use std::sync::Mutex;
@@ -62,6 +63,8 @@ pub struct WorkerRow {
     pub worker: WorkerView,
     /// Hits over lookups, once there was a lookup.
     pub cache_hit_rate: Option<f64>,
+    /// Cells processed per second, recently (0 until a second sample).
+    pub cells_per_s: f64,
 }
 
 /// The traffic matrix as rates.
@@ -99,63 +102,93 @@ pub struct FrameStrip {
     pub frames: Vec<u32>,
 }
 
-/// Turns successive traffic matrices into rates; shared by every client so
-/// that one more open page does not shorten the sampling span.
+/// Turns successive cumulative counters (the traffic matrix, each worker's
+/// cells) into rates; shared by every client so that one more open page does
+/// not shorten the sampling span.
 #[derive(Debug, Default)]
 pub struct RateTracker {
-    last: Mutex<Option<Sample>>,
+    traffic: Sampler<(WorkerId, WorkerId)>,
+    cells: Sampler<WorkerId>,
 }
 
 #[derive(Debug)]
-struct Sample {
-    at_ms: u64,
-    bytes: HashMap<(WorkerId, WorkerId), u64>,
-    rates: HashMap<(WorkerId, WorkerId), f64>,
+struct Sampler<K> {
+    last: Mutex<Option<Sample<K>>>,
 }
 
-impl RateTracker {
-    /// The rate of every pair in `traffic`, updating the stored sample when
-    /// enough time has passed since it.
-    pub fn rates(
-        &self,
-        traffic: &crate::model::TrafficMatrix,
-    ) -> HashMap<(WorkerId, WorkerId), f64> {
-        let now = matrix_entries(traffic);
-        let average = |bytes: u64| {
-            let span_ms = traffic.at_unix_ms.saturating_sub(traffic.since_unix_ms);
-            per_second(bytes, span_ms)
+impl<K> Default for Sampler<K> {
+    fn default() -> Sampler<K> {
+        Sampler {
+            last: Mutex::new(None),
+        }
+    }
+}
+
+#[derive(Debug)]
+struct Sample<K> {
+    at_ms: u64,
+    counts: HashMap<K, u64>,
+    rates: HashMap<K, f64>,
+}
+
+impl<K: std::hash::Hash + Eq + Copy> Sampler<K> {
+    /// The rate of every counter in `now` (read at `at_ms`), updating the
+    /// stored sample when enough time has passed since it. Before a second
+    /// sample the rate is the average since `since_ms`, or 0 without one.
+    fn rates(&self, at_ms: u64, since_ms: Option<u64>, now: HashMap<K, u64>) -> HashMap<K, f64> {
+        let average = |count: u64| {
+            since_ms.map_or(0.0, |since| per_second(count, at_ms.saturating_sub(since)))
         };
         let mut last = self.last.lock().unwrap_or_else(|e| e.into_inner());
-        let fresh = match last.as_ref() {
-            Some(prev) if traffic.at_unix_ms < prev.at_ms + MIN_RATE_INTERVAL_MS => {
+        let fresh: HashMap<K, f64> = match last.as_ref() {
+            Some(prev) if at_ms < prev.at_ms + MIN_RATE_INTERVAL_MS => {
                 // Too soon for a new rate: keep the last ones.
                 return now
                     .iter()
-                    .map(|(&k, &b)| (k, prev.rates.get(&k).copied().unwrap_or_else(|| average(b))))
+                    .map(|(&k, &c)| (k, prev.rates.get(&k).copied().unwrap_or_else(|| average(c))))
                     .collect();
             }
             Some(prev) => {
-                let span_ms = traffic.at_unix_ms - prev.at_ms;
+                let span_ms = at_ms - prev.at_ms;
                 now.iter()
-                    .map(|(&k, &b)| {
-                        let before = prev.bytes.get(&k).copied().unwrap_or(0);
+                    .map(|(&k, &c)| {
+                        let before = prev.counts.get(&k).copied().unwrap_or(0);
                         // A counter that went down was reset (a new epoch):
                         // everything it holds came within the span.
-                        let delta = if b >= before { b - before } else { b };
+                        let delta = if c >= before { c - before } else { c };
                         (k, per_second(delta, span_ms))
                     })
                     .collect()
             }
-            None => now.iter().map(|(&k, &b)| (k, average(b))).collect(),
+            None => now.iter().map(|(&k, &c)| (k, average(c))).collect(),
         };
+        let rates = fresh.clone();
         *last = Some(Sample {
-            at_ms: traffic.at_unix_ms,
-            bytes: now,
+            at_ms,
+            counts: now,
             rates: fresh,
         });
-        last.as_ref()
-            .map(|s| s.rates.clone())
-            .expect("invariant: the sample was just stored")
+        rates
+    }
+}
+
+impl RateTracker {
+    /// Bytes per second of every (sender, receiver) pair in `traffic`.
+    pub fn traffic_rates(
+        &self,
+        traffic: &crate::model::TrafficMatrix,
+    ) -> HashMap<(WorkerId, WorkerId), f64> {
+        self.traffic.rates(
+            traffic.at_unix_ms,
+            Some(traffic.since_unix_ms),
+            matrix_entries(traffic),
+        )
+    }
+
+    /// Cells per second of every worker, from their cumulative `cells_done`.
+    pub fn cell_rates(&self, at_ms: u64, workers: &[WorkerView]) -> HashMap<WorkerId, f64> {
+        let counts = workers.iter().map(|w| (w.id, w.cells_done)).collect();
+        self.cells.rates(at_ms, None, counts)
     }
 }
 
@@ -164,6 +197,7 @@ impl RateTracker {
 pub fn page_view(snapshot: Snapshot, rates: &RateTracker, frames: Option<FrameStrip>) -> PageView {
     let now = snapshot.at_unix_ms;
     let jobs = snapshot.jobs.into_iter().map(|j| job_row(j, now)).collect();
+    let cell_rates = rates.cell_rates(now, &snapshot.workers);
     let workers = snapshot
         .workers
         .into_iter()
@@ -171,15 +205,15 @@ pub fn page_view(snapshot: Snapshot, rates: &RateTracker, frames: Option<FrameSt
             let lookups = w.cache_hits.saturating_add(w.cache_misses);
             WorkerRow {
                 cache_hit_rate: (lookups > 0).then(|| w.cache_hits as f64 / lookups as f64),
+                cells_per_s: cell_rates.get(&w.id).copied().unwrap_or(0.0),
                 worker: WorkerView {
                     blocked_share: finite_share(w.blocked_share),
-                    cells_per_s: finite_nonnegative(w.cells_per_s),
                     ..w
                 },
             }
         })
         .collect();
-    let rate_of = rates.rates(&snapshot.traffic);
+    let rate_of = rates.traffic_rates(&snapshot.traffic);
     let traffic = &snapshot.traffic;
     let mut cells = Vec::new();
     for (i, &from) in traffic.workers.iter().enumerate() {
@@ -280,10 +314,6 @@ fn finite_share(x: f64) -> f64 {
     }
 }
 
-fn finite_nonnegative(x: f64) -> f64 {
-    if x.is_finite() { x.max(0.0) } else { 0.0 }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -306,18 +336,36 @@ mod tests {
     fn rates_are_averages_then_deltas_and_survive_resets() {
         let t = RateTracker::default();
         // First sample: the average since the counters began.
-        let r = t.rates(&matrix(2000, vec![vec![0, 1000], vec![0, 0]]));
+        let r = t.traffic_rates(&matrix(2000, vec![vec![0, 1000], vec![0, 0]]));
         assert_eq!(rate(&r, 1, 2), 500.0);
         // Too soon for a new rate: the last one stands.
-        let r = t.rates(&matrix(2100, vec![vec![0, 9000], vec![0, 0]]));
+        let r = t.traffic_rates(&matrix(2100, vec![vec![0, 9000], vec![0, 0]]));
         assert_eq!(rate(&r, 1, 2), 500.0);
         // One second later: the delta over that second.
-        let r = t.rates(&matrix(3000, vec![vec![0, 4000], vec![0, 0]]));
+        let r = t.traffic_rates(&matrix(3000, vec![vec![0, 4000], vec![0, 0]]));
         assert_eq!(rate(&r, 1, 2), 3000.0);
         // The counter restarted (a new epoch): what it holds is new.
-        let r = t.rates(&matrix(4000, vec![vec![0, 200], vec![0, 0]]));
+        let r = t.traffic_rates(&matrix(4000, vec![vec![0, 200], vec![0, 0]]));
         assert_eq!(rate(&r, 1, 2), 200.0);
         assert_eq!(rate(&r, 2, 1), 0.0);
+    }
+
+    #[test]
+    fn cell_rates_start_at_zero_then_follow_the_counter() {
+        let worker = |cells_done| WorkerView {
+            id: 4,
+            name: "w".into(),
+            state: crate::model::WorkerState::Busy,
+            threads: 1,
+            cache_hits: 0,
+            cache_misses: 0,
+            cache_evictions: 0,
+            blocked_share: 0.0,
+            cells_done,
+        };
+        let t = RateTracker::default();
+        assert_eq!(t.cell_rates(1000, &[worker(50)]).get(&4), Some(&0.0));
+        assert_eq!(t.cell_rates(1500, &[worker(250)]).get(&4), Some(&400.0));
     }
 
     #[test]
