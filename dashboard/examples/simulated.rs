@@ -3,7 +3,7 @@
 //! page and `tests/browser/dashboard.sh` can be tried without a coordinator.
 //!
 //! `cargo run -p paravol-dashboard --example simulated -- [--listen ADDR] [--token T]`
-//! prints `dashboard on http://ADDR/` and serves until killed. With a token,
+//! prints `dashboard on http://ADDR/` and serves until Ctrl-C. With a token,
 //! reads and actions need it. Invariant: every figure is a pure function of
 //! the time since start (and of the cancellations), so two loads agree.
 
@@ -312,5 +312,8 @@ async fn main() -> std::io::Result<()> {
         "dashboard on http://{}/",
         listener.local_addr()?
     )?;
-    axum::serve(listener, paravol_dashboard::router(backend, metrics)).await
+    paravol_dashboard::serve(listener, backend, metrics, async {
+        let _ = tokio::signal::ctrl_c().await;
+    })
+    .await
 }

@@ -3,8 +3,8 @@
 //!
 //! A daemon implements [`Backend`] over its own state (in this crate's plain
 //! types, no protobuf), keeps one [`Metrics`] that it updates where things
-//! happen, and serves [`router`] on its `--listen-http` address with
-//! `axum::serve`. The page (`assets/`) is embedded in the binary: no CDN, no
+//! happen, and runs [`serve`] on its `--listen-http` listener with its
+//! shutdown future. The page (`assets/`) is embedded in the binary: no CDN, no
 //! external fonts, because the machines have no internet.
 //!
 //! Invariants: this crate depends on no other paravol crate, so worker and
@@ -29,7 +29,7 @@ pub use model::{
     ActionError, Backend, JobId, JobState, JobView, PhaseView, Snapshot, TrafficMatrix, WorkerId,
     WorkerState, WorkerView,
 };
-pub use server::{EVENT_INTERVAL, MAX_BODY_BYTES, router};
+pub use server::{EVENT_INTERVAL, MAX_BODY_BYTES, SHUTDOWN_GRACE, router, serve};
 pub use view::{
     FrameStrip, JobRow, PageView, RateTracker, TrafficCell, TrafficView, WorkerRow, focus_job,
     page_view,

@@ -374,11 +374,11 @@ impl Metrics {
     /// The registry in the OpenMetrics text format (see [`CONTENT_TYPE`]).
     pub fn encode(&self) -> String {
         let mut out = String::new();
-        if prometheus_client::encoding::text::encode(&mut out, &self.registry).is_err() {
-            // Writing to a String cannot fail; an encoder error would be a
-            // bug in a metric, so report it in the exposition itself.
-            tracing::error!("encoding metrics failed");
-            out.push_str("# EOF\n");
+        // Writing to a String cannot fail, and every metric here encodes;
+        // an error would be a bug in the crate, so log it and serve what
+        // was written.
+        if let Err(e) = prometheus_client::encoding::text::encode(&mut out, &self.registry) {
+            tracing::error!(error = %e, "encoding metrics failed");
         }
         out
     }

@@ -50,19 +50,67 @@ const LOGIN_MESSAGE_PLACEHOLDER: &str = "<!--MESSAGE-->";
 const CSP: &str = "default-src 'self'; img-src 'self' data:; style-src 'self'; \
                    script-src 'self'; connect-src 'self'; frame-ancestors 'none'";
 
+/// How long [`serve`] lets requests finish after its shutdown signal.
+pub const SHUTDOWN_GRACE: Duration = Duration::from_secs(5);
+
 #[derive(Clone)]
 struct AppState {
     backend: Arc<dyn Backend>,
     metrics: Arc<Metrics>,
     rates: Arc<RateTracker>,
+    /// Ends the event streams when the server shuts down (None: never).
+    closing: Option<watch::Receiver<bool>>,
 }
 
-/// The dashboard's routes, ready for `axum::serve`.
+/// The dashboard's routes, for a caller that runs its own `axum::serve`
+/// (its event streams never end on their own: prefer [`serve`]).
 pub fn router(backend: Arc<dyn Backend>, metrics: Arc<Metrics>) -> Router {
+    build(backend, metrics, None)
+}
+
+/// Serves the dashboard on `listener` until `shutdown` resolves; then the
+/// event streams end, other requests get [`SHUTDOWN_GRACE`] to finish, and
+/// the rest are dropped.
+pub async fn serve(
+    listener: tokio::net::TcpListener,
+    backend: Arc<dyn Backend>,
+    metrics: Arc<Metrics>,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
+    let (closing_tx, closing_rx) = watch::channel(false);
+    let (fired_tx, fired_rx) = tokio::sync::oneshot::channel::<()>();
+    let app = build(backend, metrics, Some(closing_rx));
+    let signal = async move {
+        shutdown.await;
+        closing_tx.send_replace(true);
+        let _ = fired_tx.send(());
+    };
+    let server = axum::serve(listener, app).with_graceful_shutdown(signal);
+    let grace = async move {
+        if fired_rx.await.is_err() {
+            std::future::pending::<()>().await;
+        }
+        tokio::time::sleep(SHUTDOWN_GRACE).await;
+    };
+    tokio::select! {
+        result = server => result,
+        () = grace => {
+            tracing::warn!("dashboard requests still open after the grace period; dropping them");
+            Ok(())
+        }
+    }
+}
+
+fn build(
+    backend: Arc<dyn Backend>,
+    metrics: Arc<Metrics>,
+    closing: Option<watch::Receiver<bool>>,
+) -> Router {
     let state = AppState {
         backend,
         metrics,
         rates: Arc::new(RateTracker::default()),
+        closing,
     };
     Router::new()
         .route("/", get(index))
@@ -202,6 +250,7 @@ async fn snapshot(State(state): State<AppState>, headers: HeaderMap) -> Response
 struct EventState {
     app: AppState,
     changes: Option<watch::Receiver<()>>,
+    closing: Option<watch::Receiver<bool>>,
     last_sent: Option<Instant>,
 }
 
@@ -210,9 +259,11 @@ async fn events(State(state): State<AppState>, headers: HeaderMap) -> Response {
         return r;
     }
     let changes = state.backend.changes();
+    let closing = state.closing.clone();
     let start = EventState {
         app: state,
         changes,
+        closing,
         last_sent: None,
     };
     Sse::new(event_stream(start))
@@ -221,14 +272,21 @@ async fn events(State(state): State<AppState>, headers: HeaderMap) -> Response {
 }
 
 /// One snapshot at once, then one per [`EVENT_INTERVAL`] or per change,
-/// whichever comes first, never closer than [`MIN_EVENT_GAP`].
+/// whichever comes first, never closer than [`MIN_EVENT_GAP`]; ends when the
+/// server closes.
 fn event_stream(start: EventState) -> impl Stream<Item = Result<Event, Infallible>> {
     futures::stream::unfold(start, |mut s| async move {
         if let Some(last) = s.last_sent {
-            tokio::time::sleep_until(last + MIN_EVENT_GAP).await;
+            let wait = async {
+                tokio::time::sleep_until(last + MIN_EVENT_GAP).await;
+                tokio::select! {
+                    () = tokio::time::sleep_until(last + EVENT_INTERVAL) => {}
+                    () = next_change(&mut s.changes) => {}
+                }
+            };
             tokio::select! {
-                () = tokio::time::sleep_until(last + EVENT_INTERVAL) => {}
-                () = next_change(&mut s.changes) => {}
+                () = wait => {}
+                () = closed(&mut s.closing) => return None,
             }
         }
         s.last_sent = Some(Instant::now());
@@ -253,6 +311,18 @@ pub(crate) async fn next_change(changes: &mut Option<watch::Receiver<()>>) {
         *changes = None;
     }
     std::future::pending::<()>().await;
+}
+
+/// Resolves when the server starts closing (or its signal is gone); never
+/// without a signal.
+async fn closed(closing: &mut Option<watch::Receiver<bool>>) {
+    match closing.as_mut() {
+        Some(rx) => {
+            // Err: the sender is gone, which also means the server is closing.
+            let _ = rx.wait_for(|closing| *closing).await;
+        }
+        None => std::future::pending::<()>().await,
+    }
 }
 
 async fn frame(

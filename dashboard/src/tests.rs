@@ -645,3 +645,44 @@ async fn frames_are_served_as_png_and_others_are_not_found() {
         assert_eq!(status, StatusCode::NOT_FOUND, "{uri}");
     }
 }
+
+#[tokio::test]
+async fn serve_ends_open_event_streams_on_shutdown() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .expect("bind");
+    let addr = listener.local_addr().expect("addr");
+    let backend = Arc::new(FakeBackend::new(None));
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(crate::serve(
+        listener,
+        backend,
+        Arc::new(Metrics::new()),
+        async move {
+            let _ = stop_rx.await;
+        },
+    ));
+    let mut client = tokio::net::TcpStream::connect(addr).await.expect("connect");
+    client
+        .write_all(b"GET /api/events HTTP/1.1\r\nHost: test\r\n\r\n")
+        .await
+        .expect("write");
+    let mut seen = Vec::new();
+    let mut buf = [0u8; 4096];
+    while !String::from_utf8_lossy(&seen).contains("event: snapshot") {
+        let n = tokio::time::timeout(Duration::from_secs(10), client.read(&mut buf))
+            .await
+            .expect("an event within 10 s")
+            .expect("read");
+        assert!(n > 0, "closed before the first event");
+        seen.extend_from_slice(&buf[..n]);
+    }
+    let _ = stop_tx.send(());
+    // Well inside the grace period: the stream ends, so the server does.
+    let result = tokio::time::timeout(crate::SHUTDOWN_GRACE / 2, server)
+        .await
+        .expect("serve returns once its streams end")
+        .expect("no panic");
+    assert!(result.is_ok(), "{result:?}");
+}
