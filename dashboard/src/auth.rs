@@ -7,7 +7,7 @@
 //! is never logged, echoed in a response, or put in a URL.
 
 use axum::http::HeaderMap;
-use axum::http::header::{AUTHORIZATION, COOKIE};
+use axum::http::header::{AUTHORIZATION, COOKIE, HOST, ORIGIN};
 use subtle::ConstantTimeEq;
 
 /// The cookie the login form sets.
@@ -33,6 +33,23 @@ pub fn set_cookie(token: &str) -> String {
         "{COOKIE_NAME}={}; Path=/; HttpOnly; SameSite=Strict",
         hex_encode(token.as_bytes())
     )
+}
+
+/// Whether a state-changing request may come from where its `Origin` says:
+/// no `Origin` (a script, curl) or one whose host is the request's `Host`.
+/// With the SameSite=Strict cookie this keeps other sites' pages from
+/// posting to the dashboard.
+pub fn same_origin(headers: &HeaderMap) -> bool {
+    let Some(origin) = headers.get(ORIGIN) else {
+        return true;
+    };
+    let host = headers.get(HOST).and_then(|h| h.to_str().ok());
+    let origin_host = origin
+        .to_str()
+        .ok()
+        .and_then(|o| o.split_once("://"))
+        .map(|(_, authority)| authority);
+    matches!((origin_host, host), (Some(o), Some(h)) if o.eq_ignore_ascii_case(h))
 }
 
 fn bearer(headers: &HeaderMap) -> Option<String> {
@@ -87,6 +104,18 @@ mod tests {
         assert!(!tokens_match("s3cret-token", "s3cret-tokeN"));
         assert!(!tokens_match("s3cret-token", "s3cret"));
         assert!(!tokens_match("s3cret-token", ""));
+    }
+
+    #[test]
+    fn only_same_origin_posts_pass() {
+        let mut h = headers(HOST, "127.0.0.1:8080");
+        assert!(same_origin(&h), "no Origin: a script");
+        h.insert(ORIGIN, HeaderValue::from_static("http://127.0.0.1:8080"));
+        assert!(same_origin(&h));
+        h.insert(ORIGIN, HeaderValue::from_static("http://evil.example"));
+        assert!(!same_origin(&h));
+        h.insert(ORIGIN, HeaderValue::from_static("null"));
+        assert!(!same_origin(&h));
     }
 
     #[test]

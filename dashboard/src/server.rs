@@ -5,7 +5,7 @@
 //! every other GET needs a token the backend's `authorize_read` accepts
 //! (bearer header or login cookie); the two POST actions pass the request's
 //! token to the backend, which checks it exactly as the gRPC `submit` and
-//! `cancel` do. Invariants: the backend is only called on blocking threads;
+//! `cancel` do, and refuse a browser request from another origin. Invariants: the backend is only called on blocking threads;
 //! no response contains a token; request bodies are capped at
 //! [`MAX_BODY_BYTES`]; the event stream polls the backend only while a client
 //! is connected.
@@ -26,7 +26,7 @@ use serde::Deserialize;
 use tokio::sync::watch;
 use tokio::time::Instant;
 
-use crate::auth::{request_token, set_cookie};
+use crate::auth::{request_token, same_origin, set_cookie};
 use crate::metrics::{self, Metrics};
 use crate::model::{ActionError, Backend, JobId};
 use crate::view::{FrameStrip, PageView, RateTracker, STRIP_FRAMES, focus_job, page_view};
@@ -217,7 +217,14 @@ struct LoginForm {
     token: String,
 }
 
-async fn login(State(state): State<AppState>, axum::Form(form): axum::Form<LoginForm>) -> Response {
+async fn login(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    axum::Form(form): axum::Form<LoginForm>,
+) -> Response {
+    if !same_origin(&headers) {
+        return cross_origin();
+    }
     let backend = state.backend.clone();
     let token = form.token.clone();
     let ok = match blocking(move || backend.authorize_read(Some(&token))).await {
@@ -369,6 +376,9 @@ async fn cancel(
     headers: HeaderMap,
     Path(id): Path<String>,
 ) -> Response {
+    if !same_origin(&headers) {
+        return cross_origin();
+    }
     let Ok(job) = id.parse::<JobId>() else {
         return json_error(StatusCode::NOT_FOUND, "a job id is a number", Some("id"));
     };
@@ -384,6 +394,9 @@ async fn cancel(
 }
 
 async fn submit(State(state): State<AppState>, headers: HeaderMap, body: String) -> Response {
+    if !same_origin(&headers) {
+        return cross_origin();
+    }
     let token = request_token(&headers).unwrap_or_default();
     let backend = state.backend.clone();
     match blocking(move || backend.submit(&body, &token)).await {
@@ -410,6 +423,14 @@ async fn metrics_text(State(state): State<AppState>, headers: HeaderMap) -> Resp
 
 async fn healthz() -> Response {
     ([(CONTENT_TYPE, "text/plain; charset=utf-8")], "ok\n").into_response()
+}
+
+fn cross_origin() -> Response {
+    json_error(
+        StatusCode::FORBIDDEN,
+        "actions must come from the dashboard's own page",
+        None,
+    )
 }
 
 /// The one mapping from [`ActionError`] to an HTTP status.

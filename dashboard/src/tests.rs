@@ -624,6 +624,18 @@ async fn actions_check_the_token_and_name_the_field() {
         JobState::Cancelled
     );
 
+    // Another site's page cannot post, even with the right token.
+    let mut cross = post("/api/jobs/7/cancel", Some(ACTION_TOKEN), "");
+    cross
+        .headers_mut()
+        .insert(header::HOST, "127.0.0.1:8080".parse().expect("header"));
+    cross.headers_mut().insert(
+        header::ORIGIN,
+        "http://evil.example".parse().expect("header"),
+    );
+    let (status, _, _) = send(&h.app, cross).await;
+    assert_eq!(status, StatusCode::FORBIDDEN);
+
     let huge = "x".repeat(crate::MAX_BODY_BYTES + 1);
     let (status, _, _) = send(&h.app, post("/api/jobs", Some(ACTION_TOKEN), &huge)).await;
     assert_eq!(status, StatusCode::PAYLOAD_TOO_LARGE);

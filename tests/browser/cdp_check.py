@@ -21,6 +21,7 @@ TOKEN = os.environ.get("PARAVOL_TOKEN", "")
 OUT = os.environ["PARAVOL_OUT"]
 PROFILE = os.environ["PARAVOL_PROFILE"]
 CANCEL = os.environ.get("PARAVOL_CANCEL", "1") == "1"
+LOGIN = os.environ.get("PARAVOL_LOGIN", "0") == "1"
 TIMEOUT_S = float(os.environ.get("PARAVOL_TIMEOUT_S", "30"))
 
 
@@ -170,6 +171,14 @@ def wait_for(page, what, predicate):
     fail(f"{what} (within {TIMEOUT_S:.0f} s; last seen: {json.dumps(state)})")
 
 
+def loaded(page):
+    deadline = time.time() + TIMEOUT_S
+    while page.eval("document.readyState") != "complete":
+        if time.time() > deadline:
+            fail("the page did not finish loading")
+        time.sleep(0.1)
+
+
 def save(name, data):
     path = os.path.join(OUT, name)
     with open(path, "wb") as f:
@@ -180,15 +189,21 @@ def save(name, data):
 def main():
     page = Page(WebSocket(devtools_page()))
     page.call("Network.enable")
-    if TOKEN:
+    if TOKEN and not LOGIN:
         page.call("Network.setExtraHTTPHeaders", headers={"Authorization": "Bearer " + TOKEN})
     page.call("Page.enable")
     page.call("Page.navigate", url=URL)
-    deadline = time.time() + TIMEOUT_S
-    while page.eval("document.readyState") != "complete":
-        if time.time() > deadline:
-            fail("the page did not finish loading")
-        time.sleep(0.1)
+    loaded(page)
+    if LOGIN:
+        # Sign in through the form, as a person would; the cookie it sets
+        # must then carry the page, its event stream and its actions.
+        if not page.eval("!!document.getElementById('login-form')"):
+            fail("LOGIN=1 but the dashboard showed no login form")
+        page.eval("document.querySelector('#login-form input[name=token]').value = "
+                  + json.dumps(TOKEN) + ", document.getElementById('login-form').submit(), true")
+        time.sleep(0.5)
+        loaded(page)
+        print("ok: signed in through the login form")
     if page.eval("!!document.getElementById('login-form')"):
         fail("the dashboard asked for a token (pass TOKEN or PARAVOL_TOKEN)")
 

@@ -11,6 +11,8 @@
 #   Environment:
 #     OUT=DIR          where the screenshot and DOM go (default target/browser)
 #     NO_CANCEL=1      do not click Cancel (the job is left running)
+#     LOGIN=1          sign in through the login form (cookie) instead of
+#                      sending the token as an Authorization header
 #     TIMEOUT_S=N      how long each check may wait (default 30)
 #
 # What it checks, all from the page as a user sees it:
@@ -33,7 +35,7 @@
 set -euo pipefail
 
 if [[ $# -lt 1 || $# -gt 2 || "$1" == -* ]]; then
-    sed -n '2,21p' "$0" >&2
+    sed -n '2,23p' "$0" >&2
     exit 2
 fi
 url="$1"
@@ -95,7 +97,7 @@ chromium_pid=$!
 
 PARAVOL_URL="$url" PARAVOL_TOKEN="$token" PARAVOL_OUT="$out" \
     PARAVOL_PROFILE="$profile" PARAVOL_CANCEL="$([[ -n "${NO_CANCEL:-}" ]] && echo 0 || echo 1)" \
-    PARAVOL_TIMEOUT_S="${TIMEOUT_S:-30}" \
+    PARAVOL_TIMEOUT_S="${TIMEOUT_S:-30}" PARAVOL_LOGIN="${LOGIN:-0}" \
     python3 "$(dirname "$0")/cdp_check.py" || {
     status=$?
     echo "chromium's log ends:" >&2
