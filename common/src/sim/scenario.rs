@@ -191,6 +191,7 @@ impl Scenario {
                 scene: Some(self.scene.clone()),
                 size: Some(self.size),
                 store: None,
+                file: None,
             },
             transfer_function: Some(TfSpec {
                 preset: None,

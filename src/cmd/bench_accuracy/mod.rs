@@ -153,6 +153,7 @@ impl Scene {
                 scene: Some((*scene).to_string()),
                 size: Some(*size),
                 store: None,
+                file: None,
             },
             transfer_function: Some(TfSpec {
                 preset: None,
