@@ -211,7 +211,6 @@ fn domain_rooms_see_no_wire_types() {
 /// them empty this list (an entry that is no longer over fails the test).
 const LONG_FILES_ALLOWED: &[&str] = &[
     "common/src/job.rs",
-    "common/src/store/mod.rs",
     "src/cmd/bench_accuracy.rs",
     "src/cmd/sim.rs",
 ];
