@@ -124,7 +124,7 @@ fn bad_input_gets_a_clear_error() {
     let out = paravol(&["render", "--scene", "nope", "--out", dir.to_str().unwrap()]);
     let (_, stderr) = text(&out);
     assert!(!out.status.success());
-    assert!(stderr.contains("unknown scene `nope`"), "{stderr}");
+    assert!(stderr.contains("unknown scene \"nope\""), "{stderr}");
 
     let out = paravol(&[
         "render",
@@ -232,14 +232,17 @@ fn out_of_core_render_matches_in_core() {
             "{name}"
         );
     }
-    // A budget below one cell is refused with a clear message.
+    // A budget below one cell is refused with a clear message, naming the
+    // job key the flag sets.
     let mut args = vec!["render", "--out-of-core", "--memory", "100"];
     args.extend_from_slice(&common);
     args.extend_from_slice(&["--out", b.to_str().unwrap()]);
     let o = paravol(&args);
     assert!(!o.status.success());
     assert!(
-        text(&o).1.contains("smaller than one prepared cell"),
+        text(&o)
+            .1
+            .contains("execution.cache_per_worker: 100 B cannot hold one cell"),
         "{}",
         text(&o).1
     );
@@ -257,7 +260,7 @@ fn the_readme_job_example_is_a_valid_job() {
     let spec = paravol_common::job::JobSpec::from_toml(&block[open..close])
         .unwrap_or_else(|e| panic!("the README's job example: {e}"));
     let resolved = spec
-        .resolve(&std::env::temp_dir())
+        .resolve(std::env::temp_dir().as_path())
         .unwrap_or_else(|e| panic!("the README's job example: {e}"));
     assert_eq!(resolved.cameras.len(), 120);
 }

@@ -22,4 +22,5 @@ pub mod source;
 pub mod store;
 pub mod tf;
 pub mod tile;
+pub mod units;
 pub mod volume;

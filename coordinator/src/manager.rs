@@ -203,19 +203,20 @@ impl Manager {
         let mut n = 0;
         for row in rows {
             let id = row.id.0;
-            let resolved =
-                match JobSpec::from_toml(&row.spec_toml).and_then(|s| s.resolve(&self.data_root)) {
-                    Ok(r) => r,
-                    Err(e) => {
-                        let _ = self.store.set_state(
-                            row.id,
-                            JobState::Failed,
-                            Some(&e.to_string()),
-                            now_ms,
-                        );
-                        continue;
-                    }
-                };
+            let resolved = match JobSpec::from_toml(&row.spec_toml)
+                .and_then(|s| s.resolve(&paravol_daemon::DataRoot::new(&self.data_root)))
+            {
+                Ok(r) => r,
+                Err(e) => {
+                    let _ = self.store.set_state(
+                        row.id,
+                        JobState::Failed,
+                        Some(&e.to_string()),
+                        now_ms,
+                    );
+                    continue;
+                }
+            };
             let done = self
                 .store
                 .frames_done(row.id)
@@ -569,7 +570,7 @@ impl Manager {
         let spec =
             JobSpec::from_toml(spec_toml).map_err(|e| ManagerError::BadSpec(e.to_string()))?;
         let resolved = spec
-            .resolve(&self.data_root)
+            .resolve(&paravol_daemon::DataRoot::new(&self.data_root))
             .map_err(|e| ManagerError::BadSpec(e.to_string()))?;
         // Open the dataset now so a missing or corrupt store fails here.
         resolved

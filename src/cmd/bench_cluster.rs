@@ -170,7 +170,8 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
     let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
     // The single-process render of the same frames.
     let text = spec(args.size, args.frames, "rayfront", "grpc")?;
-    let resolved = JobSpec::from_toml(&text)?.resolve(&std::env::temp_dir())?;
+    let resolved =
+        JobSpec::from_toml(&text)?.resolve(&paravol_daemon::DataRoot::new(std::env::temp_dir()))?;
     let source = resolved.open_source()?;
     let renderer = FrameRenderer::new(
         Arc::clone(&source),

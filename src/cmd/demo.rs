@@ -319,7 +319,8 @@ async fn demo(args: &DemoArgs, cluster: &LocalCluster) -> Result<()> {
     }
     // Error against the reference, and the check that the cluster's frames
     // are the single-process render's.
-    let resolved = JobSpec::from_toml(&text)?.resolve(&cluster.dir)?;
+    let resolved =
+        JobSpec::from_toml(&text)?.resolve(&paravol_daemon::DataRoot::new(&cluster.dir))?;
     let source = resolved.open_source()?;
     let cluster_frame = read_png(&args.out.join("frame_0000.png"))?;
     let renderer = FrameRenderer::new(

@@ -1,5 +1,6 @@
 //! Opening what to render: a built-in scene, a volume file or a store, and
-//! choosing its transfer function.
+//! choosing its transfer function (for `convert` and the benches; `render`
+//! goes through a job spec). Its defaults are the job spec's.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -8,6 +9,7 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use paravol_common::cell::DEFAULT_CELL_SIZE;
 use paravol_common::format;
+use paravol_common::job::{ByteSize, DEFAULT_SCENE, DEFAULT_SCENE_SIZE};
 use paravol_common::scene::{SceneSource, make_scene};
 use paravol_common::source::{CellSource, VolumeSource};
 use paravol_common::store::StoreSource;
@@ -23,7 +25,7 @@ pub struct InputArgs {
     #[arg(long, short)]
     pub input: Option<PathBuf>,
     /// Scene size in voxels along each axis.
-    #[arg(long, default_value_t = 256)]
+    #[arg(long, default_value_t = DEFAULT_SCENE_SIZE)]
     pub size: u32,
     /// Cell edge in voxels (a store keeps the cell size it was written with).
     #[arg(long)]
@@ -51,7 +53,7 @@ impl InputArgs {
         if let Some(path) = &self.input {
             return open_file(path, self.cell);
         }
-        let name = self.scene.as_deref().unwrap_or("capsid");
+        let name = self.scene.as_deref().unwrap_or(DEFAULT_SCENE);
         let scene = make_scene(name, self.size)
             .with_context(|| format!("--scene {name} --size {}", self.size))?;
         let default_tf = scene.preset();
@@ -100,17 +102,8 @@ fn open_file(path: &Path, cell: Option<u32>) -> Result<Opened> {
     Ok(Opened { source, default_tf })
 }
 
-/// Resolves `--tf`: a preset name or a TOML file; none gives the default.
-pub fn transfer_function(arg: Option<&str>, opened: &Opened) -> Result<TransferFunction> {
-    let Some(arg) = arg else {
-        return Ok(opened.default_tf.clone());
-    };
-    let path = Path::new(arg);
-    if arg.ends_with(".toml") || path.is_file() {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("reading transfer function {arg}"))?;
-        return TransferFunction::from_toml(&text)
-            .with_context(|| format!("transfer function {arg}"));
-    }
-    preset(arg, opened.source.value_range()).with_context(|| format!("--tf {arg}"))
+/// A byte-size flag (`--cache 64MB`) in bytes, through the one parser,
+/// [`ByteSize::parse`].
+pub fn byte_count(text: &str) -> Result<u64, String> {
+    ByteSize::parse(text).map(|b| b.0)
 }

@@ -3,6 +3,7 @@
 mod bench;
 mod bench_accuracy;
 mod bench_cluster;
+mod check;
 mod cluster;
 mod convert;
 mod demo;
@@ -28,6 +29,8 @@ pub struct Cli {
 enum Command {
     /// Render a scene or a volume file to PNG frames and an animated GIF, in one process.
     Render(render::RenderArgs),
+    /// Validate a job file without a coordinator and print the resolved job.
+    Check(check::CheckArgs),
     /// Print a volume file's dims, voxel type, spacing, value range and checksum.
     Info(info::InfoArgs),
     /// Convert a volume file (or a scene) into the bricked store (.pvs).
@@ -60,6 +63,7 @@ enum Command {
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Render(args) => render::run(args),
+        Command::Check(args) => check::run(&args),
         Command::Info(args) => info::run(args),
         Command::Convert(args) => convert::run(args),
         Command::Bench(cmd) => bench::run(cmd),

@@ -1,21 +1,38 @@
 //! `paravol render`: one process, no cluster. Frames go to
 //! `OUT/frame_0000.png` … and `OUT/animation.gif`.
+//!
+//! The flags build a [`JobSpec`] (flags left out keep the spec's defaults,
+//! so the two can never disagree), which is resolved once into a
+//! [`ResolvedJob`] and rendered; `--print-job` prints that spec as job TOML
+//! instead, and `--job FILE` renders a job file.
+//!
+//! Invariants:
+//! - nothing here builds a camera, sampling settings or a cache budget from
+//!   a flag directly: every input goes through the spec and its resolution,
+//!   so `paravol render FLAGS` and the job `--print-job` prints render the
+//!   same pixels, here and on a cluster;
+//! - output-only flags (`--out`, `--no-gif`) never enter the spec.
 
-use std::path::{Path, PathBuf};
-use std::sync::mpsc;
+use std::path::{Component, Path, PathBuf};
+use std::sync::{Arc, mpsc};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
-use paravol_common::camera::{Axis, Camera, Projection, ViewPath};
+use paravol_common::camera::{Axis, Projection, ViewPath};
 use paravol_common::image::{GifWriter, Image};
-use paravol_common::render::kernel::Shading;
+use paravol_common::job::{
+    ByteSize, DEFAULT_SCENE, DatasetSpec, JobSpec, MAX_IMAGE_SIDE, ResolvedJob, TfSpec,
+};
 use paravol_common::render::sample::Interp;
-use paravol_common::render::{FrameRenderer, FrameStats, RenderSettings};
-use paravol_common::tile::DEFAULT_TILE_SIZE;
+use paravol_common::render::{FrameRenderer, FrameStats};
+use paravol_common::schedule::SchedulerKind;
+use paravol_common::source::CellSource;
+use paravol_common::tf::TransferFunction;
+use paravol_daemon::DataRoot;
 
-use super::input::{InputArgs, Opened, transfer_function};
+use super::input::InputArgs;
 use crate::output;
 
 /// Projection on the command line.
@@ -56,53 +73,55 @@ pub enum AxisArg {
     Z,
 }
 
-/// The camera path and image.
+/// The camera path and image. A flag left out keeps the job spec's default.
 #[derive(Debug, Clone, Args)]
 pub struct ViewArgs {
-    /// Image size WxH (default: the volume's largest dim, at most 512, square).
+    /// Image size WxH [default: 256x256, the job's default].
     #[arg(long, value_parser = parse_image)]
     pub image: Option<(u32, u32)>,
-    /// Number of frames of the orbit.
-    #[arg(long, default_value_t = 120)]
-    pub frames: u32,
-    /// Degrees between frames of the orbit.
-    #[arg(long, default_value_t = 1.0)]
-    pub orbit_step: f32,
-    /// Angle of the first frame, degrees.
-    #[arg(long, default_value_t = 0.0)]
-    pub orbit_start: f32,
-    /// Orbit axis.
-    #[arg(long, value_enum, default_value_t = AxisArg::Y)]
-    pub axis: AxisArg,
-    /// Eye elevation above the orbit plane, degrees.
-    #[arg(long, default_value_t = 20.0)]
-    pub elevation: f32,
+    /// Number of frames of the orbit [default: 120].
+    #[arg(long)]
+    pub frames: Option<u32>,
+    /// Degrees between frames of the orbit [default: 1].
+    #[arg(long)]
+    pub orbit_step: Option<f32>,
+    /// Angle of the first frame, degrees [default: 0].
+    #[arg(long)]
+    pub orbit_start: Option<f32>,
+    /// Orbit axis [default: y].
+    #[arg(long, value_enum)]
+    pub axis: Option<AxisArg>,
+    /// Eye elevation above the orbit plane, degrees [default: 0; before
+    /// issue 9 it was 20: use --elevation 20 for the old view].
+    #[arg(long, allow_negative_numbers = true)]
+    pub elevation: Option<f32>,
     /// A view path in TOML (orbit or keyframes) instead of the orbit flags.
     #[arg(long)]
     pub path: Option<PathBuf>,
-    /// Projection.
-    #[arg(long, value_enum, default_value_t = ProjectionArg::Ortho)]
-    pub projection: ProjectionArg,
-    /// Zoom factor (2 shows half the width).
-    #[arg(long, default_value_t = 1.0)]
-    pub zoom: f32,
+    /// Projection [default: ortho].
+    #[arg(long, value_enum)]
+    pub projection: Option<ProjectionArg>,
+    /// Zoom factor (2 shows half the width) [default: 1].
+    #[arg(long)]
+    pub zoom: Option<f32>,
 }
 
-/// Sampling settings: everything that changes pixels besides volume and camera.
+/// Sampling settings: everything that changes pixels besides volume and
+/// camera. A flag left out keeps the job spec's default.
 #[derive(Debug, Clone, Args)]
 pub struct SamplingArgs {
-    /// Interpolation.
-    #[arg(long, value_enum, default_value_t = InterpArg::Trilinear)]
-    pub interp: InterpArg,
-    /// Step between samples, in voxels.
-    #[arg(long, default_value_t = 1.0)]
-    pub step: f32,
-    /// Phong shading with three lights.
-    #[arg(long, value_enum, default_value_t = Switch::On)]
-    pub shading: Switch,
-    /// Early ray termination threshold (1.0 turns it off).
-    #[arg(long, default_value_t = 0.99)]
-    pub early_termination: f32,
+    /// Interpolation [default: trilinear].
+    #[arg(long, value_enum)]
+    pub interp: Option<InterpArg>,
+    /// Step between samples, in voxels [default: 1].
+    #[arg(long)]
+    pub step: Option<f32>,
+    /// Phong shading with three lights [default: on].
+    #[arg(long, value_enum)]
+    pub shading: Option<Switch>,
+    /// Early ray termination threshold (1.0 turns it off) [default: 0.99].
+    #[arg(long)]
+    pub early_termination: Option<f32>,
     /// Transfer function: a preset (simple, capsid, density, head, bone, soft) or a TOML file.
     #[arg(long)]
     pub tf: Option<String>,
@@ -117,31 +136,71 @@ pub struct RenderArgs {
     pub view: ViewArgs,
     #[command(flatten)]
     pub sampling: SamplingArgs,
-    /// Tile edge in pixels.
-    #[arg(long, default_value_t = DEFAULT_TILE_SIZE)]
-    pub tile: u32,
-    /// Cell cache budget (e.g. 256MiB, 2GiB).
-    #[arg(long, default_value = "256MiB", value_parser = parse_bytes)]
-    pub memory: u64,
+    /// Tile edge in pixels [default: 16].
+    #[arg(long)]
+    pub tile: Option<u32>,
+    /// Cell cache budget, e.g. 64MB, 256MiB, 2GiB (all units powers of 1024)
+    /// [default: 256MiB].
+    #[arg(long)]
+    pub memory: Option<ByteSize>,
+    /// Out-of-core RayFront (seed ch. 6): cells read one at a time in
+    /// front-to-back order, each once per phase, within --memory.
+    #[arg(long)]
+    pub out_of_core: bool,
+    /// Frames rendered together in one phase (out-of-core) [default: 10].
+    #[arg(long)]
+    pub frames_per_phase: Option<u32>,
+    /// Cells loaded ahead of the active one (out-of-core) [default: 4].
+    #[arg(long)]
+    pub prefetch: Option<u32>,
+    /// Render this job file instead of building a job from the flags
+    /// (--out, --no-gif, --data-root and --print-job still apply).
+    #[arg(long, conflicts_with_all = JOB_FLAGS)]
+    pub job: Option<PathBuf>,
+    /// Print the equivalent job TOML and exit (submit it with `paravol
+    /// submit`, check it with `paravol check`).
+    #[arg(long)]
+    pub print_job: bool,
+    /// Directory relative dataset paths resolve against [default: the
+    /// current directory, or an --input file's own directory].
+    #[arg(long)]
+    pub data_root: Option<PathBuf>,
     /// Output directory.
     #[arg(long, default_value = "out/render")]
     pub out: PathBuf,
     /// Skip the animated GIF.
     #[arg(long)]
     pub no_gif: bool,
-    /// Out-of-core RayFront (seed ch. 6): cells read one at a time in
-    /// front-to-back order, each once per phase, within --memory.
-    #[arg(long)]
-    pub out_of_core: bool,
-    /// Frames rendered together in one phase (out-of-core).
-    #[arg(long, default_value_t = 10)]
-    pub frames_per_phase: u32,
-    /// Cells loaded ahead of the active one (out-of-core).
-    #[arg(long, default_value_t = 4)]
-    pub prefetch: u32,
 }
 
-/// Parses `WxH`.
+/// The flags that change the job, so conflict with `--job`.
+const JOB_FLAGS: [&str; 23] = [
+    "scene",
+    "input",
+    "size",
+    "cell",
+    "image",
+    "frames",
+    "orbit_step",
+    "orbit_start",
+    "axis",
+    "elevation",
+    "path",
+    "projection",
+    "zoom",
+    "interp",
+    "step",
+    "shading",
+    "early_termination",
+    "tf",
+    "tile",
+    "memory",
+    "out_of_core",
+    "frames_per_phase",
+    "prefetch",
+];
+
+/// Parses `WxH`, each side between 1 and [`MAX_IMAGE_SIDE`].
 pub fn parse_image(s: &str) -> Result<(u32, u32), String> {
     let (w, h) = s
         .split_once(['x', 'X'])
@@ -152,174 +211,271 @@ pub fn parse_image(s: &str) -> Result<(u32, u32), String> {
             .map_err(|_| format!("`{v}` in `{s}` is not a number"))
     };
     let (w, h) = (parse(w)?, parse(h)?);
-    if w == 0 || h == 0 || w > 16384 || h > 16384 {
+    if w == 0 || h == 0 || w > MAX_IMAGE_SIDE || h > MAX_IMAGE_SIDE {
         return Err(format!(
-            "image {w}x{h}: each side must be between 1 and 16384"
+            "image {w}x{h}: each side must be between 1 and {MAX_IMAGE_SIDE}"
         ));
     }
     Ok((w, h))
 }
 
-/// Parses a byte size with an optional KiB/MiB/GiB (or K/M/G) suffix.
-pub fn parse_bytes(s: &str) -> Result<u64, String> {
-    let t = s.trim();
-    let split = t
-        .find(|c: char| !(c.is_ascii_digit() || c == '.'))
-        .unwrap_or(t.len());
-    let (num, unit) = t.split_at(split);
-    let n: f64 = num
-        .parse()
-        .map_err(|_| format!("`{s}` is not a size like 64MiB"))?;
-    let mult: f64 = match unit.trim().to_ascii_lowercase().as_str() {
-        "" | "b" => 1.0,
-        "k" | "kb" | "kib" => 1024.0,
-        "m" | "mb" | "mib" => 1024.0 * 1024.0,
-        "g" | "gb" | "gib" => 1024.0 * 1024.0 * 1024.0,
-        other => {
-            return Err(format!(
-                "unknown size unit `{other}` in `{s}` (use KiB, MiB or GiB)"
-            ));
-        }
-    };
-    let bytes = n * mult;
-    if !(bytes.is_finite() && (1.0..1e15).contains(&bytes)) {
-        return Err(format!("size `{s}` is out of range"));
-    }
-    Ok(bytes as u64)
+/// A job spec and the data root its relative dataset paths resolve against.
+#[derive(Debug, Clone)]
+pub struct JobInput {
+    /// The spec.
+    pub spec: JobSpec,
+    /// The data root.
+    pub root: PathBuf,
 }
 
-impl SamplingArgs {
-    /// The render settings these flags give.
-    pub fn settings(&self) -> RenderSettings {
-        RenderSettings {
-            interp: match self.interp {
-                InterpArg::Nearest => Interp::Nearest,
-                InterpArg::Trilinear => Interp::Trilinear,
-            },
-            step_voxels: self.step,
-            shading: (self.shading == Switch::On).then(Shading::default),
-            early_termination: self.early_termination,
-            background: [0.0, 0.0, 0.0],
+impl RenderArgs {
+    /// The job these arguments describe: the `--job` file, or the flags.
+    pub fn job_input(&self) -> Result<JobInput> {
+        if let Some(file) = &self.job {
+            let text = std::fs::read_to_string(file)
+                .with_context(|| format!("reading job {}", file.display()))?;
+            let spec =
+                JobSpec::from_toml(&text).with_context(|| format!("job {}", file.display()))?;
+            let root = self.data_root.clone().unwrap_or_else(|| PathBuf::from("."));
+            return Ok(JobInput { spec, root });
         }
+        self.spec_from_flags()
     }
-}
 
-impl ViewArgs {
-    /// The view path.
-    pub fn path(&self) -> Result<ViewPath> {
-        let path = match &self.path {
+    /// The flags as a job spec: each flag given replaces the spec's
+    /// default; each one left out keeps it.
+    pub fn spec_from_flags(&self) -> Result<JobInput> {
+        let (dataset, root) = self.dataset()?;
+        let mut spec = JobSpec::with_dataset(dataset);
+        let view = &self.view;
+        if let Some((width, height)) = view.image {
+            spec.image.width = width;
+            spec.image.height = height;
+        }
+        if let Some(projection) = view.projection {
+            spec.camera.projection = match projection {
+                ProjectionArg::Ortho => Projection::Orthographic,
+                ProjectionArg::Perspective => Projection::Perspective,
+            };
+        }
+        if let Some(zoom) = view.zoom {
+            spec.camera.zoom = zoom;
+        }
+        match &view.path {
             Some(file) => {
                 let text = std::fs::read_to_string(file)
                     .with_context(|| format!("reading view path {}", file.display()))?;
-                toml::from_str::<ViewPath>(&text)
-                    .with_context(|| format!("view path {}", file.display()))?
+                spec.path = toml::from_str::<ViewPath>(&text)
+                    .with_context(|| format!("view path {}", file.display()))?;
             }
-            None => ViewPath::Orbit {
-                axis: match self.axis {
-                    AxisArg::X => Axis::X,
-                    AxisArg::Y => Axis::Y,
-                    AxisArg::Z => Axis::Z,
-                },
-                start_deg: self.orbit_start,
-                step_deg: self.orbit_step,
-                frames: self.frames,
-                distance: paravol_common::camera::DEFAULT_ORBIT_DISTANCE,
-                elevation_deg: self.elevation,
-            },
+            None => {
+                if let ViewPath::Orbit {
+                    axis,
+                    start_deg,
+                    step_deg,
+                    frames,
+                    elevation_deg,
+                    ..
+                } = &mut spec.path
+                {
+                    if let Some(a) = view.axis {
+                        *axis = match a {
+                            AxisArg::X => Axis::X,
+                            AxisArg::Y => Axis::Y,
+                            AxisArg::Z => Axis::Z,
+                        };
+                    }
+                    set(start_deg, view.orbit_start);
+                    set(step_deg, view.orbit_step);
+                    set(frames, view.frames);
+                    set(elevation_deg, view.elevation);
+                }
+            }
+        }
+        let sampling = &self.sampling;
+        if let Some(interp) = sampling.interp {
+            spec.sampling.interp = match interp {
+                InterpArg::Nearest => Interp::Nearest,
+                InterpArg::Trilinear => Interp::Trilinear,
+            };
+        }
+        set(&mut spec.sampling.step, sampling.step);
+        if let Some(shading) = sampling.shading {
+            spec.sampling.shading = shading == Switch::On;
+        }
+        set(
+            &mut spec.sampling.early_termination,
+            sampling.early_termination,
+        );
+        if let Some(tf) = &sampling.tf {
+            spec.transfer_function = Some(tf_spec(tf)?);
+        }
+        let ex = &mut spec.execution;
+        set(&mut ex.tile_size, self.tile);
+        set(&mut ex.cache_per_worker, self.memory);
+        set(&mut ex.frames_per_phase, self.frames_per_phase);
+        set(&mut ex.prefetch_window, self.prefetch);
+        ex.cell_size = self.input.cell;
+        if self.out_of_core {
+            ex.out_of_core = true;
+            ex.algorithm = SchedulerKind::RayFront;
+        }
+        Ok(JobInput { spec, root })
+    }
+
+    /// `[dataset]` and the data root: a scene, or the `--input` file named
+    /// relative to the root.
+    fn dataset(&self) -> Result<(DatasetSpec, PathBuf)> {
+        let input = &self.input;
+        let Some(file) = &input.input else {
+            let dataset = DatasetSpec {
+                scene: Some(input.scene.clone().unwrap_or_else(|| DEFAULT_SCENE.into())),
+                size: Some(input.size),
+                ..DatasetSpec::default()
+            };
+            let root = self.data_root.clone().unwrap_or_else(|| PathBuf::from("."));
+            return Ok((dataset, root));
         };
-        path.validate().context("view path")?;
-        Ok(path)
-    }
-
-    /// Image size for a volume.
-    pub fn image_size(&self, opened: &Opened) -> (u32, u32) {
-        self.image.unwrap_or_else(|| {
-            let side = opened.source.grid().dims().max_element().clamp(16, 512);
-            (side, side)
-        })
-    }
-
-    /// The projection.
-    pub fn projection(&self) -> Projection {
-        match self.projection {
-            ProjectionArg::Ortho => Projection::Orthographic,
-            ProjectionArg::Perspective => Projection::Perspective,
-        }
-    }
-
-    /// Cameras for every frame.
-    pub fn cameras(&self, opened: &Opened) -> Result<Vec<Camera>> {
-        if !(self.zoom.is_finite() && self.zoom > 0.0 && self.zoom < 1e4) {
-            bail!("--zoom {} must be a positive number", self.zoom);
-        }
-        let grid = opened.source.grid();
-        Ok(self.path()?.cameras(
-            grid.dims(),
-            opened.source.spacing(),
-            self.projection(),
-            self.zoom,
-        ))
+        let (root, rel) = relative_to_root(file, self.data_root.as_deref())?;
+        let rel = rel.to_string_lossy().into_owned();
+        let is_store = file.extension().is_some_and(|e| e == "pvs");
+        let dataset = if is_store {
+            DatasetSpec {
+                store: Some(rel),
+                ..DatasetSpec::default()
+            }
+        } else {
+            DatasetSpec {
+                file: Some(rel),
+                ..DatasetSpec::default()
+            }
+        };
+        Ok((dataset, root))
     }
 }
 
-/// Median and spread of a set of timings.
-#[derive(Debug, Clone, Copy, serde::Serialize)]
-pub struct Spread {
-    /// Median.
-    pub median: f64,
-    /// 10th percentile.
-    pub p10: f64,
-    /// 90th percentile.
-    pub p90: f64,
-    /// Smallest.
-    pub min: f64,
-    /// Largest.
-    pub max: f64,
-    /// Samples.
-    pub n: usize,
+/// Replaces `slot` with `flag` when the flag was given.
+fn set<T>(slot: &mut T, flag: Option<T>) {
+    if let Some(value) = flag {
+        *slot = value;
+    }
 }
 
-impl Spread {
-    /// Summarises `values` (not empty).
-    pub fn of(values: &[f64]) -> Spread {
-        let mut v = values.to_vec();
-        v.sort_by(f64::total_cmp);
-        let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
-        Spread {
-            median: at(0.5),
-            p10: at(0.1),
-            p90: at(0.9),
-            min: v[0],
-            max: v[v.len() - 1],
-            n: v.len(),
-        }
+/// `--tf`: a preset name, or a TOML file that becomes an inline
+/// `[transfer_function]`.
+fn tf_spec(arg: &str) -> Result<TfSpec> {
+    let path = Path::new(arg);
+    if arg.ends_with(".toml") || path.is_file() {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading transfer function {arg}"))?;
+        let tf = TransferFunction::from_toml(&text)
+            .with_context(|| format!("transfer function {arg}"))?;
+        return Ok(TfSpec {
+            opacity: Some(tf.opacity),
+            color: Some(tf.color),
+            ..TfSpec::default()
+        });
     }
+    Ok(TfSpec {
+        preset: Some(arg.to_string()),
+        ..TfSpec::default()
+    })
+}
+
+/// An `--input` file as a data root and a name relative to it:
+/// - with `--data-root`, the file must lie inside the root;
+/// - otherwise a plain relative name (no `..`) keeps the current directory
+///   as the root, and any other name (absolute, or with `..`) makes the
+///   file's own directory the root.
+pub fn relative_to_root(file: &Path, data_root: Option<&Path>) -> Result<(PathBuf, PathBuf)> {
+    if let Some(root) = data_root {
+        let canonical_root = root
+            .canonicalize()
+            .with_context(|| format!("--data-root {}", root.display()))?;
+        let canonical = file
+            .canonicalize()
+            .with_context(|| format!("--input {}", file.display()))?;
+        let rel = canonical.strip_prefix(&canonical_root).with_context(|| {
+            format!(
+                "--input {} is outside --data-root {}",
+                file.display(),
+                root.display()
+            )
+        })?;
+        return Ok((root.to_path_buf(), rel.to_path_buf()));
+    }
+    let plain = file
+        .components()
+        .all(|c| matches!(c, Component::Normal(_) | Component::CurDir));
+    if plain {
+        return Ok((PathBuf::from("."), file.to_path_buf()));
+    }
+    let name = file
+        .file_name()
+        .with_context(|| format!("--input {} names no file", file.display()))?;
+    let parent = match file.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    Ok((parent, PathBuf::from(name)))
+}
+
+/// The job TOML `--print-job` prints: a comment naming the data root when
+/// the dataset is a file, then the spec.
+pub fn job_text(input: &JobInput) -> String {
+    let ds = &input.spec.dataset;
+    let mut text = String::new();
+    if ds.store.is_some() || ds.file.is_some() {
+        let root = input
+            .root
+            .canonicalize()
+            .unwrap_or_else(|_| input.root.clone());
+        text.push_str(&format!(
+            "# data root: {} (the dataset path is relative to it: `paravol check --data-root {0}`, the daemons' --data-root)\n",
+            root.display()
+        ));
+    }
+    text.push_str(&input.spec.to_toml());
+    text
 }
 
 /// Runs `paravol render`.
 pub fn run(args: RenderArgs) -> Result<()> {
-    let opened = args.input.open()?;
-    let tf = transfer_function(args.sampling.tf.as_deref(), &opened)?;
-    let settings = args.sampling.settings();
-    let (width, height) = args.view.image_size(&opened);
+    let input = args.job_input()?;
+    if args.print_job {
+        // The job text is the command's output: it goes to stdout whole.
+        output::line(job_text(&input).trim_end());
+        return Ok(());
+    }
+    let (job, source) = input
+        .spec
+        .resolve_with_source(&DataRoot::new(&input.root))
+        .context("the render's job")?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
-    if args.out_of_core {
-        return run_out_of_core(&args, &opened, &tf, &settings, (width, height));
+    if job.out_of_core {
+        return run_out_of_core(&args, &job, source);
     }
+    run_in_core(&args, &job, source)
+}
+
+/// The in-core render: one [`FrameRenderer`] with the job's cache budget.
+fn run_in_core(args: &RenderArgs, job: &ResolvedJob, source: Arc<dyn CellSource>) -> Result<()> {
+    let (width, height) = (job.width, job.height);
+    let cache_bytes = usize::try_from(job.params.cache_bytes).unwrap_or(usize::MAX);
     let renderer = FrameRenderer::new(
-        opened.source.clone(),
-        &tf,
-        settings,
-        args.tile,
-        args.memory as usize,
+        Arc::clone(&source),
+        &job.tf,
+        job.settings.clone(),
+        job.tile_size,
+        cache_bytes,
     )
     .context("setting up the renderer")?;
-    let cameras = args.view.cameras(&opened)?;
+    let cameras = &job.cameras;
     let n_cells = renderer.empty_mask().len();
     let n_empty = renderer.empty_mask().iter().filter(|e| **e).count();
     tracing::info!(
-        source = %opened.source.describe(),
+        source = %source.describe(),
         frames = cameras.len(),
         image = %format!("{width}x{height}"),
         cells = n_cells,
@@ -327,11 +483,7 @@ pub fn run(args: RenderArgs) -> Result<()> {
         "rendering"
     );
 
-    let bar = ProgressBar::new(cameras.len() as u64);
-    bar.set_style(
-        ProgressStyle::with_template("{bar:40} {pos}/{len} frames  {per_sec}  ETA {eta}")
-            .expect("invariant: a valid progress template"),
-    );
+    let bar = progress_bar(cameras.len());
     // PNG and GIF encoding run on their own thread, overlapping rendering.
     let (tx, rx) = mpsc::sync_channel::<(usize, Image)>(4);
     let out_dir = args.out.clone();
@@ -368,7 +520,7 @@ pub fn run(args: RenderArgs) -> Result<()> {
         "rendered {} frames {width}x{height} of {} in {wall:.1} s: {:.1} ms/frame median (p10 {:.1}, p90 {:.1}); \
          {:.2} M samples/frame, {:.0}% of cells empty and skipped, {} cells loaded (peak cache {:.0} MiB)",
         cameras.len(),
-        opened.source.describe(),
+        source.describe(),
         spread.median,
         spread.p10,
         spread.p90,
@@ -381,45 +533,86 @@ pub fn run(args: RenderArgs) -> Result<()> {
     Ok(())
 }
 
-/// `paravol render --out-of-core`: the one-node RayFront of ch. 6.
+fn progress_bar(frames: usize) -> ProgressBar {
+    let bar = ProgressBar::new(frames as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} frames  {per_sec}  ETA {eta}")
+            .expect("invariant: a valid progress template"),
+    );
+    bar
+}
+
+/// Median and spread of a set of timings.
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct Spread {
+    /// Median.
+    pub median: f64,
+    /// 10th percentile.
+    pub p10: f64,
+    /// 90th percentile.
+    pub p90: f64,
+    /// Smallest.
+    pub min: f64,
+    /// Largest.
+    pub max: f64,
+    /// Samples.
+    pub n: usize,
+}
+
+impl Spread {
+    /// Summarises `values` (not empty).
+    pub fn of(values: &[f64]) -> Spread {
+        let mut v = values.to_vec();
+        v.sort_by(f64::total_cmp);
+        let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
+        Spread {
+            median: at(0.5),
+            p10: at(0.1),
+            p90: at(0.9),
+            min: v[0],
+            max: v[v.len() - 1],
+            n: v.len(),
+        }
+    }
+}
+
+/// The out-of-core render (`execution.out_of_core`, `--out-of-core`): the
+/// one-node RayFront of ch. 6, whatever the job's algorithm.
 fn run_out_of_core(
     args: &RenderArgs,
-    opened: &Opened,
-    tf: &paravol_common::tf::TransferFunction,
-    settings: &RenderSettings,
-    (width, height): (u32, u32),
+    job: &ResolvedJob,
+    source: Arc<dyn CellSource>,
 ) -> Result<()> {
     use paravol_common::schedule::local::run_local;
-    use paravol_common::schedule::{AlgoParams, JobPlan, NodeId, SchedulerKind};
-    let cameras = args.view.cameras(opened)?;
-    let source = opened.source.clone();
-    let ranges = source.clone();
+    use paravol_common::schedule::{AlgoParams, JobPlan, NodeId};
+    let (width, height) = (job.width, job.height);
+    let cameras = &job.cameras;
+    let ranges = Arc::clone(&source);
     let params = AlgoParams {
         kind: SchedulerKind::RayFront,
-        frames_per_phase: args.frames_per_phase.max(1),
-        prefetch_window: args.prefetch,
-        cache_bytes: args.memory,
-        ..AlgoParams::default()
+        ..job.params.clone()
     };
+    let memory = params.cache_bytes;
+    let frames_per_phase = params.frames_per_phase;
     let plan = JobPlan::new(
         source.grid(),
         source.spacing(),
         &|id| ranges.cell_range(id),
-        tf,
-        settings,
-        &cameras,
+        &job.tf,
+        &job.settings,
+        cameras,
         width,
         height,
-        args.tile,
+        job.tile_size,
         &[NodeId(0)],
         params,
     )
     .context("planning the out-of-core render")?;
     let per_cell = paravol_common::schedule::auto::prepared_cell_bytes(&plan);
-    if args.memory < per_cell {
+    if memory < per_cell {
         bail!(
             "--memory {} is smaller than one prepared cell ({} bytes for cell size {}); give at least {} bytes",
-            args.memory,
+            memory,
             per_cell,
             source.grid().cell_size(),
             per_cell
@@ -432,21 +625,15 @@ fn run_out_of_core(
         frames = cameras.len(),
         phases = n_phases,
         non_empty_cells = non_empty,
-        memory_mib = args.memory as f64 / 1048576.0,
+        memory_mib = memory as f64 / 1048576.0,
         "out-of-core rendering"
     );
-    let plan = std::sync::Arc::new(plan);
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("creating {}", args.out.display()))?;
+    let plan = Arc::new(plan);
     let (tx, rx) = mpsc::sync_channel::<(usize, Image)>(4);
     let out_dir = args.out.clone();
     let gif = !args.no_gif;
     let writer = std::thread::spawn(move || write_frames(&out_dir, rx, gif, width, height));
-    let bar = ProgressBar::new(cameras.len() as u64);
-    bar.set_style(
-        ProgressStyle::with_template("{bar:40} {pos}/{len} frames  {per_sec}  ETA {eta}")
-            .expect("invariant: a valid progress template"),
-    );
+    let bar = progress_bar(cameras.len());
     let n_tiles = plan.tiles.tiles.len();
     let bg = paravol_common::schedule::background(&plan);
     let mut pending: std::collections::BTreeMap<u32, (Image, usize)> =
@@ -454,7 +641,7 @@ fn run_out_of_core(
     let mut next_frame = 0u32;
     let started = Instant::now();
     let mut send_error = false;
-    let stats = run_local(plan.clone(), source.clone(), |tile| {
+    let stats = run_local(plan.clone(), Arc::clone(&source), |tile| {
         let entry = pending
             .entry(tile.frame)
             .or_insert_with(|| (Image::new(width, height, bg), 0));
@@ -480,10 +667,9 @@ fn run_out_of_core(
     }
     let wall = started.elapsed().as_secs_f64();
     let loads = stats.cells.loaded;
-    let ray_state_mib =
-        (f64::from(width) * f64::from(height) * f64::from(args.frames_per_phase.max(1)))
-            * std::mem::size_of::<paravol_common::render::front::FrontRay>() as f64
-            / 1048576.0;
+    let ray_state_mib = (f64::from(width) * f64::from(height) * f64::from(frames_per_phase))
+        * std::mem::size_of::<paravol_common::render::front::FrontRay>() as f64
+        / 1048576.0;
     output::line(&format!(
         "rendered {} frames {width}x{height} of {} out of core in {wall:.1} s ({:.1} ms/frame): {} phases, {} cells read ({:.2} per non-empty cell per phase), peak {:.1} MiB of cells within --memory {:.1} MiB, {:.0} MiB of ray state for {} frames per phase; {:.2} M samples/frame",
         cameras.len(),
@@ -493,9 +679,9 @@ fn run_out_of_core(
         loads,
         loads as f64 / (non_empty.max(1) * n_phases.max(1)) as f64,
         stats.cells.peak_bytes as f64 / 1048576.0,
-        args.memory as f64 / 1048576.0,
+        memory as f64 / 1048576.0,
         ray_state_mib,
-        args.frames_per_phase,
+        frames_per_phase,
         stats.work.march.samples as f64 / cameras.len().max(1) as f64 / 1e6,
     ));
     output::line(&format!("frames in {}{}", args.out.display(), written));
@@ -540,17 +726,64 @@ fn write_frames(
 
 #[cfg(test)]
 mod tests {
+    use clap::Parser;
+    use paravol_common::job::DEFAULT_SCENE_SIZE;
+
     use super::*;
 
+    #[derive(Debug, Parser)]
+    struct Cli {
+        #[command(flatten)]
+        render: RenderArgs,
+    }
+
+    fn spec(flags: &[&str]) -> JobSpec {
+        let mut argv = vec!["render"];
+        argv.extend_from_slice(flags);
+        Cli::parse_from(argv).render.spec_from_flags().unwrap().spec
+    }
+
     #[test]
-    fn parses_sizes_and_images() {
-        assert_eq!(parse_bytes("64MiB").unwrap(), 64 << 20);
-        assert_eq!(parse_bytes("2G").unwrap(), 2 << 30);
-        assert_eq!(parse_bytes("4096").unwrap(), 4096);
-        assert!(parse_bytes("12 parsecs").is_err());
-        assert!(parse_bytes("-5M").is_err());
+    fn parses_images() {
         assert_eq!(parse_image("256x128").unwrap(), (256, 128));
         assert!(parse_image("0x5").is_err());
         assert!(parse_image("big").is_err());
+        assert!(parse_image("16385x2").is_err());
+    }
+
+    #[test]
+    fn bare_flags_are_the_default_job() {
+        // No flag: the spec's defaults, the demo's scene, orbit and tables.
+        let bare = spec(&[]);
+        let demo = JobSpec::demo_spec();
+        assert_eq!(bare, JobSpec { name: None, ..demo });
+        assert_eq!(bare.dataset.size, Some(DEFAULT_SCENE_SIZE));
+        // The one memory parser: 64MB is 64 MiB, as it always was here.
+        let m = spec(&["--memory", "64MB", "--tile", "8", "--prefetch", "2"]);
+        assert_eq!(m.execution.cache_per_worker, ByteSize(64 << 20));
+        assert_eq!((m.execution.tile_size, m.execution.prefetch_window), (8, 2));
+    }
+
+    #[test]
+    fn input_files_are_named_relative_to_a_root() {
+        let abs = Path::new("/data/volumes/head.nii.gz");
+        assert_eq!(
+            relative_to_root(abs, None).unwrap(),
+            (PathBuf::from("/data/volumes"), PathBuf::from("head.nii.gz"))
+        );
+        assert_eq!(
+            relative_to_root(Path::new("volumes/head.nii"), None).unwrap(),
+            (PathBuf::from("."), PathBuf::from("volumes/head.nii"))
+        );
+        assert_eq!(
+            relative_to_root(Path::new("../head.nii"), None).unwrap(),
+            (PathBuf::from(".."), PathBuf::from("head.nii"))
+        );
+        let s = spec(&["--input", "/data/x.pvs", "--cell", "8"]);
+        assert_eq!(s.dataset.store.as_deref(), Some("x.pvs"));
+        assert_eq!(s.execution.cell_size, Some(8));
+        let f = spec(&["--input", "/data/x.nrrd"]);
+        assert_eq!(f.dataset.file.as_deref(), Some("x.nrrd"));
+        assert_eq!(f.dataset.size, None);
     }
 }

@@ -66,7 +66,7 @@ pub struct RunArgs {
     #[arg(long, default_value_t = 10)]
     pub frames_per_phase: u32,
     /// Cache per node (e.g. 4MiB).
-    #[arg(long, default_value = "64MiB", value_parser = super::render::parse_bytes)]
+    #[arg(long, default_value = "64MiB", value_parser = super::input::byte_count)]
     pub cache: u64,
     /// RayFront prefetch window.
     #[arg(long, default_value_t = 4)]

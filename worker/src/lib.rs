@@ -382,7 +382,9 @@ impl Worker {
         };
         let spec = JobSpec::from_toml(&start.spec_toml).context("the job spec")?;
         let resolved = spec
-            .resolve(&self.settings.config.data_root)
+            .resolve(&paravol_daemon::DataRoot::new(
+                &self.settings.config.data_root,
+            ))
             .context("resolving the job")?;
         let source = resolved.open_source().context("opening the dataset")?;
         let nodes: Vec<NodeId> = start.peers.iter().map(|p| NodeId(p.worker_id)).collect();
