@@ -264,3 +264,159 @@ fn the_readme_job_example_is_a_valid_job() {
         .unwrap_or_else(|e| panic!("the README's job example: {e}"));
     assert_eq!(resolved.cameras.len(), 120);
 }
+
+/// `paravol check` validates a job without a coordinator: a good job prints
+/// the resolved job (text or JSON), a bad one names the file and the field
+/// and exits non-zero.
+#[test]
+fn check_validates_job_files() {
+    let dir = temp_dir("check");
+    let good = dir.join("good.toml");
+    std::fs::write(
+        &good,
+        "[dataset]\nscene = \"simple\"\nsize = 32\n[image]\nwidth = 48\nheight = 40\n[path]\nkind = \"orbit\"\naxis = \"y\"\nstep_deg = 1.0\nframes = 3\n[execution]\ncell_size = 8\ncache_per_worker = \"64MB\"\n",
+    )
+    .unwrap();
+    let out = paravol(&["check", good.to_str().unwrap()]);
+    let (stdout, stderr) = text(&out);
+    assert!(out.status.success(), "{stderr}");
+    for want in [
+        "name: simple 32",
+        "dataset: scene simple 32",
+        "dims: 32x32x32",
+        "frames: 3",
+        "image: 48x40",
+        "cells: 64 of 8³ voxels",
+        "algorithm: Auto",
+        "cache per worker: 64 MiB",
+    ] {
+        assert!(stdout.contains(want), "{want} in {stdout}");
+    }
+    let out = paravol(&["check", good.to_str().unwrap(), "--json"]);
+    assert!(out.status.success(), "{}", text(&out).1);
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(json["frames"], 3);
+    assert_eq!(json["cells"], 64);
+    assert_eq!(json["cache_bytes"], 64 << 20);
+
+    // A store under --data-root resolves; outside it, or missing, it does not.
+    let store = dir.join("vols/small.pvs");
+    std::fs::create_dir_all(dir.join("vols")).unwrap();
+    let o = paravol(&[
+        "convert",
+        "--scene",
+        "simple",
+        "--size",
+        "16",
+        "--cell",
+        "8",
+        store.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o).1);
+    let stored = dir.join("stored.toml");
+    std::fs::write(
+        &stored,
+        "[dataset]\nstore = \"vols/small.pvs\"\n[path]\nkind = \"orbit\"\naxis = \"x\"\nstep_deg = 2.0\nframes = 2\n",
+    )
+    .unwrap();
+    let o = paravol(&[
+        "check",
+        stored.to_str().unwrap(),
+        "--data-root",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o).1);
+    assert!(
+        text(&o).0.contains("cells: 8 of 8³ voxels"),
+        "{}",
+        text(&o).0
+    );
+    let o = paravol(&[
+        "check",
+        stored.to_str().unwrap(),
+        "--data-root",
+        dir.join("vols").to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        text(&o)
+            .1
+            .contains("dataset.store: vols/small.pvs does not exist under the data root"),
+        "{}",
+        text(&o).1
+    );
+
+    for (body, field) in [
+        (
+            "[dataset]\nscene = \"simple\"\n[path]\nkind = \"orbit\"\naxis = \"y\"\nstep_deg = 1.0\nframes = 0\n",
+            "path.frames: 0 must be between",
+        ),
+        (
+            "[dataset]\nscene = \"blob\"\n[path]\nkind = \"orbit\"\naxis = \"y\"\nstep_deg = 1.0\nframes = 2\n",
+            "dataset.scene: unknown scene",
+        ),
+        (
+            "[dataset]\nstore = \"../x.pvs\"\n[path]\nkind = \"orbit\"\naxis = \"y\"\nstep_deg = 1.0\nframes = 2\n",
+            "dataset.store: \"../x.pvs\" is outside the data root",
+        ),
+        (
+            "[dataset]\nscene = \"simple\"\n[image]\nwidht = 3\n[path]\nkind = \"orbit\"\naxis = \"y\"\nstep_deg = 1.0\nframes = 2\n",
+            "image.widht: unknown field",
+        ),
+    ] {
+        let bad = dir.join("bad.toml");
+        std::fs::write(&bad, body).unwrap();
+        let o = paravol(&["check", bad.to_str().unwrap()]);
+        let (_, stderr) = text(&o);
+        assert!(!o.status.success(), "{body}");
+        assert!(
+            stderr.contains("bad.toml") && stderr.contains(field),
+            "{field}: {stderr}"
+        );
+        assert!(!stderr.contains("panicked"), "{stderr}");
+    }
+    let o = paravol(&["check", dir.join("absent.toml").to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(text(&o).1.contains("absent.toml"), "{}", text(&o).1);
+}
+
+/// `render --print-job` names an absolute --input file relative to its own
+/// directory, says which root, and the job resolves there.
+#[test]
+fn print_job_names_input_files_relative_to_a_data_root() {
+    let dir = temp_dir("print-job");
+    let store = dir.join("small.pvs");
+    let o = paravol(&[
+        "convert",
+        "--scene",
+        "simple",
+        "--size",
+        "16",
+        "--cell",
+        "8",
+        store.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o).1);
+    let o = paravol(&[
+        "render",
+        "--input",
+        store.to_str().unwrap(),
+        "--frames",
+        "2",
+        "--print-job",
+    ]);
+    let (stdout, stderr) = text(&o);
+    assert!(o.status.success(), "{stderr}");
+    assert!(stdout.contains("store = \"small.pvs\""), "{stdout}");
+    assert!(stdout.starts_with("# data root: "), "{stdout}");
+    let job = dir.join("job.toml");
+    std::fs::write(&job, &stdout).unwrap();
+    let o = paravol(&[
+        "check",
+        job.to_str().unwrap(),
+        "--data-root",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o).1);
+    assert!(text(&o).0.contains("frames: 2"), "{}", text(&o).0);
+}

@@ -138,19 +138,13 @@ mod tests {
     fn outcome(root: &Path, path: &str) -> String {
         let text = STORE.replace("volumes/small.pvs", path);
         let result = JobSpec::from_toml(&text).and_then(|s| s.resolve(&DataRoot::new(root)));
-        match result {
-            Ok(job) => format!("ok: {:?}", job.dataset).replace(
-                &root.canonicalize().unwrap().display().to_string(),
-                "<root>",
-            ),
-            Err(e) => e
-                .to_string()
-                .replace(
-                    &root.canonicalize().unwrap().display().to_string(),
-                    "<root>",
-                )
-                .replace(&root.display().to_string(), "<root>"),
-        }
+        let canonical = root.canonicalize().unwrap_or_else(|_| root.to_path_buf());
+        let text = match result {
+            Ok(job) => format!("ok: {:?}", job.dataset),
+            Err(e) => e.to_string(),
+        };
+        text.replace(&canonical.display().to_string(), "<root>")
+            .replace(&root.display().to_string(), "<root>")
     }
 
     #[test]
@@ -200,7 +194,7 @@ mod tests {
         let missing = r.0.join("no-such-root");
         let err = outcome(&missing, "volumes/small.pvs");
         assert!(
-            err.starts_with("dataset.store: the data root") && err.contains("no-such-root"),
+            err.starts_with("dataset.store: the data root <root> cannot be used: "),
             "{err}"
         );
         // Scene jobs need no root at all.
