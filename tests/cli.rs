@@ -420,3 +420,33 @@ fn print_job_names_input_files_relative_to_a_data_root() {
     assert!(o.status.success(), "{}", text(&o).1);
     assert!(text(&o).0.contains("frames: 2"), "{}", text(&o).0);
 }
+
+/// Existing job files keep loading: every `.toml` under deploy/ and docs/
+/// that is a job (has a `[dataset]` table) passes `paravol check`.
+#[test]
+fn the_shipped_job_files_still_check() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut jobs = Vec::new();
+    let mut dirs = vec![root.join("deploy"), root.join("docs")];
+    while let Some(dir) = dirs.pop() {
+        for entry in std::fs::read_dir(&dir).expect("a directory") {
+            let path = entry.expect("an entry").path();
+            if path.is_dir() {
+                dirs.push(path);
+            } else if path.extension().is_some_and(|e| e == "toml")
+                && std::fs::read_to_string(&path).is_ok_and(|t| t.contains("[dataset]"))
+            {
+                jobs.push(path);
+            }
+        }
+    }
+    assert!(
+        jobs.iter()
+            .any(|p| p.ends_with("deploy/docker/smoke-job.toml")),
+        "{jobs:?}"
+    );
+    for job in &jobs {
+        let out = paravol(&["check", job.to_str().expect("a UTF-8 path")]);
+        assert!(out.status.success(), "{}: {}", job.display(), text(&out).1);
+    }
+}
