@@ -13,9 +13,9 @@
 //!   daemon whose root is missing still serves scene jobs and fails only
 //!   the jobs that name a file, with an error that names the root.
 
-use std::path::{Component, Path, PathBuf};
+use std::path::{Path, PathBuf};
 
-use paravol_common::job::{DatasetOpener, JobError};
+use paravol_common::job::{DatasetOpener, JobError, check_relative};
 
 /// A directory that job files are confined to.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -38,23 +38,7 @@ impl DataRoot {
     /// anything that leaves it (symbolic links included); `field` names the
     /// job key in errors.
     pub fn confine(&self, field: &str, rel: &Path) -> Result<PathBuf, JobError> {
-        let outside = |why: String| JobError::OutsideDataRoot {
-            field: field.to_string(),
-            path: rel.display().to_string(),
-            root: Some(self.root.clone()),
-            why,
-        };
-        for component in rel.components() {
-            match component {
-                Component::Prefix(_) | Component::RootDir => {
-                    return Err(outside(
-                        "it is absolute; give a path relative to the data root".into(),
-                    ));
-                }
-                Component::ParentDir => return Err(outside("it has a `..` component".into())),
-                Component::CurDir | Component::Normal(_) => {}
-            }
-        }
+        check_relative(field, rel, Some(&self.root))?;
         let invalid = |reason: String| JobError::Invalid {
             field: field.to_string(),
             reason,
@@ -81,10 +65,15 @@ impl DataRoot {
             }
         };
         if !canonical.starts_with(&root) {
-            return Err(outside(format!(
-                "it leads to {} through a symbolic link",
-                canonical.display()
-            )));
+            return Err(JobError::OutsideDataRoot {
+                field: field.to_string(),
+                path: rel.display().to_string(),
+                root: Some(self.root.clone()),
+                why: format!(
+                    "it leads to {} through a symbolic link",
+                    canonical.display()
+                ),
+            });
         }
         if !canonical.is_file() {
             return Err(invalid(format!("{} is not a file", rel.display())));

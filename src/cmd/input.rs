@@ -9,7 +9,7 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use paravol_common::cell::DEFAULT_CELL_SIZE;
 use paravol_common::format;
-use paravol_common::job::{ByteSize, DEFAULT_SCENE, DEFAULT_SCENE_SIZE};
+use paravol_common::job::{ByteSize, DEFAULT_SCENE, DEFAULT_SCENE_SIZE, volume_name};
 use paravol_common::scene::{SceneSource, make_scene};
 use paravol_common::source::{CellSource, VolumeSource};
 use paravol_common::store::StoreSource;
@@ -67,16 +67,7 @@ impl InputArgs {
 
 /// Opens a volume file or a store.
 fn open_file(path: &Path, cell: Option<u32>) -> Result<Opened> {
-    let name = path
-        .file_name()
-        .map(|n| {
-            n.to_string_lossy()
-                .split('.')
-                .next()
-                .unwrap_or("volume")
-                .to_string()
-        })
-        .unwrap_or_else(|| "volume".into());
+    let name = volume_name(path);
     let is_store = path.extension().is_some_and(|e| e == "pvs");
     let source: Arc<dyn CellSource> = if is_store {
         let store =

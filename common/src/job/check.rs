@@ -375,8 +375,9 @@ pub(super) fn check_file_path(rel: &Path, root: Option<&Path>) -> Result<(), Job
 }
 
 /// A dataset path must be relative to the data root and have no `..`
-/// component; `field` names the job key in the error.
-pub(super) fn check_relative(field: &str, rel: &Path, root: Option<&Path>) -> Result<(), JobError> {
+/// component; `field` names the job key in the error and `root`, when
+/// known, the data root. Pure: it looks at the path's components only.
+pub fn check_relative(field: &str, rel: &Path, root: Option<&Path>) -> Result<(), JobError> {
     let outside = |why: &str| JobError::OutsideDataRoot {
         field: field.to_string(),
         path: rel.display().to_string(),

@@ -70,7 +70,8 @@ mod tests;
 pub use crate::camera::{DEFAULT_ORBIT_DISTANCE, MAX_FRAMES, MAX_IMAGE_SIDE, MAX_ZOOM};
 pub use crate::tile::DEFAULT_TILE_SIZE;
 pub use crate::units::ByteSize;
-pub use resolve::{DatasetOpener, DatasetRef, ResolvedJob};
+pub use check::check_relative;
+pub use resolve::{DatasetOpener, DatasetRef, ResolvedJob, volume_name};
 pub use spec::{
     CameraSpec, DatasetSpec, ExecutionSpec, ImageSpec, JobSpec, SamplingSpec, TfSpec, Transport,
     default_path,
