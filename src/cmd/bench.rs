@@ -1,15 +1,16 @@
 //! `paravol bench`: benchmarks that print figures (never timed assertions).
 
-use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
-use paravol_common::camera::{Axis, Projection, ViewPath};
-use paravol_common::render::kernel::Shading;
+use paravol_common::camera::{Axis, DEFAULT_ORBIT_DISTANCE, Projection, ViewPath};
+use paravol_common::job::{
+    CameraSpec, DatasetSpec, ExecutionSpec, ImageSpec, JobSpec, SamplingSpec, TfSpec,
+};
+use paravol_common::render::FrameRenderer;
 use paravol_common::render::sample::Interp;
-use paravol_common::render::{FrameRenderer, RenderSettings};
-use paravol_common::scene::{SceneSource, make_scene};
+use paravol_common::sim::scenario::ONE_PIXEL_PER_VOXEL_ZOOM;
 use serde::Serialize;
 
 use crate::output;
@@ -66,38 +67,64 @@ struct CaseResult {
     threads: usize,
 }
 
-fn run_case(case: &Case, frames: u32, warmup: u32) -> Result<CaseResult> {
-    let scene = make_scene(case.scene, case.size)?;
-    let source = Arc::new(SceneSource::new(
-        scene,
-        paravol_common::cell::DEFAULT_CELL_SIZE,
-    )?);
+/// The case as a job: one pixel per voxel, as the seed's screens (Table
+/// 3.1); the default framing shows 1.02 volume sides, so zoom by 1.02.
+fn case_spec(case: &Case, frames: u32) -> JobSpec {
     let tf = seed_tf(case.alpha, [0.6, 0.8, 1.0]);
-    let settings = RenderSettings {
-        interp: case.interp,
-        shading: case.shading.then(Shading::default),
-        ..RenderSettings::default()
-    };
-    let renderer =
-        FrameRenderer::new(source.clone(), &tf, settings, 16, 1 << 30).context("renderer")?;
-    let path = ViewPath::Orbit {
-        axis: Axis::Y,
-        start_deg: 0.0,
-        step_deg: 1.0,
-        frames: frames.max(1),
-        distance: 2.5,
-        elevation_deg: 20.0,
-    };
-    let grid = source.grid();
-    use paravol_common::source::CellSource;
-    // One pixel per voxel, as the seed's screens (Table 3.1): the default
-    // framing shows 1.02 volume sides, so zoom by 1.02.
-    let cameras = path.cameras(
-        grid.dims(),
-        source.spacing(),
-        Projection::Orthographic,
-        1.02,
-    );
+    JobSpec {
+        name: Some(case.name.clone()),
+        dataset: DatasetSpec {
+            scene: Some(case.scene.to_string()),
+            size: Some(case.size),
+            store: None,
+        },
+        transfer_function: Some(TfSpec {
+            preset: None,
+            opacity: Some(tf.opacity),
+            color: Some(tf.color),
+        }),
+        image: ImageSpec {
+            width: case.image,
+            height: case.image,
+        },
+        camera: CameraSpec {
+            projection: Projection::Orthographic,
+            zoom: ONE_PIXEL_PER_VOXEL_ZOOM,
+        },
+        path: ViewPath::Orbit {
+            axis: Axis::Y,
+            start_deg: 0.0,
+            step_deg: 1.0,
+            frames: frames.max(1),
+            distance: DEFAULT_ORBIT_DISTANCE,
+            elevation_deg: 20.0,
+        },
+        sampling: SamplingSpec {
+            interp: case.interp,
+            shading: case.shading,
+            ..SamplingSpec::default()
+        },
+        execution: ExecutionSpec {
+            cell_size: Some(paravol_common::cell::DEFAULT_CELL_SIZE),
+            ..ExecutionSpec::default()
+        },
+    }
+}
+
+fn run_case(case: &Case, frames: u32, warmup: u32) -> Result<CaseResult> {
+    let job = case_spec(case, frames)
+        .resolve(std::path::Path::new(""))
+        .with_context(|| format!("case {}", case.name))?;
+    let source = job.open_source()?;
+    let renderer = FrameRenderer::new(
+        source,
+        &job.tf,
+        job.settings.clone(),
+        job.tile_size,
+        1 << 30,
+    )
+    .context("renderer")?;
+    let cameras = &job.cameras;
     for camera in cameras.iter().take(warmup as usize) {
         renderer.render(camera, case.image, case.image)?;
     }
@@ -105,7 +132,7 @@ fn run_case(case: &Case, frames: u32, warmup: u32) -> Result<CaseResult> {
     let mut samples = 0u64;
     let mut rays = 0u64;
     let mut march = paravol_common::render::kernel::MarchStats::default();
-    for camera in &cameras {
+    for camera in cameras {
         let t = Instant::now();
         let (_, stats) = renderer.render(camera, case.image, case.image)?;
         times.push(t.elapsed().as_secs_f64() * 1e3);
