@@ -68,7 +68,7 @@ struct CaseResult {
 }
 
 /// The case as a job: one pixel per voxel, as the seed's screens (Table
-/// 3.1); the default framing shows 1.02 volume sides, so zoom by 1.02.
+/// 3.1): the half-extent framing shows 1.02 volume sides, so zoom by 1.02.
 fn case_spec(case: &Case, frames: u32) -> JobSpec {
     let tf = seed_tf(case.alpha, [0.6, 0.8, 1.0]);
     JobSpec {
@@ -77,6 +77,7 @@ fn case_spec(case: &Case, frames: u32) -> JobSpec {
             scene: Some(case.scene.to_string()),
             size: Some(case.size),
             store: None,
+            file: None,
         },
         transfer_function: Some(TfSpec {
             preset: None,
@@ -90,6 +91,7 @@ fn case_spec(case: &Case, frames: u32) -> JobSpec {
         camera: CameraSpec {
             projection: Projection::Orthographic,
             zoom: ONE_PIXEL_PER_VOXEL_ZOOM,
+            framing: paravol_common::camera::Framing::HalfExtent,
         },
         path: ViewPath::Orbit {
             axis: Axis::Y,

@@ -14,8 +14,8 @@ use serde::Serialize;
 
 use super::cluster::{rpc_error, wait_for_workers};
 use super::demo::{LocalCluster, connect_retry};
-use super::render::Spread;
 use crate::output;
+use paravol_common::stats::Spread;
 
 /// Arguments of `paravol bench cluster`.
 #[derive(Debug, Args)]
@@ -141,10 +141,15 @@ async fn one_job(
         if e.stats.is_some() {
             stats = e.stats.clone();
         }
-        match e.state.as_str() {
-            "finished" => break,
-            "failed" | "cancelled" => {
-                bail!("bench job {}: {} {}", reply.job_id, e.state, e.message)
+        match e.job_state() {
+            pb::JobState::Finished => break,
+            state if super::cluster::is_terminal(state) => {
+                bail!(
+                    "bench job {}: {} {}",
+                    reply.job_id,
+                    super::cluster::state_name(state),
+                    e.message
+                )
             }
             _ => {}
         }

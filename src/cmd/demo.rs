@@ -280,7 +280,7 @@ async fn demo(args: &DemoArgs, cluster: &LocalCluster) -> Result<()> {
         .into_inner();
     output::line(&format!("job {}: {}", reply.job_id, reply.summary));
     let outcome = follow(&mut client, reply.job_id, Some(&args.out), false).await?;
-    if outcome.state != "finished" {
+    if outcome.job_state != paravol_proto::pb::JobState::Finished {
         bail!("the demo job {}: {}", outcome.state, outcome.message);
     }
     let stats = outcome.stats.clone().unwrap_or_default();
@@ -402,12 +402,8 @@ async fn demo(args: &DemoArgs, cluster: &LocalCluster) -> Result<()> {
 pub async fn connect_retry(
     url: &str,
 ) -> Result<paravol_proto::pb::coordinator_client::CoordinatorClient<tonic::transport::Channel>> {
-    let started = Instant::now();
-    loop {
-        match connect(url).await {
-            Ok(c) => return Ok(c),
-            Err(e) if started.elapsed() > Duration::from_secs(20) => return Err(e),
-            Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
-        }
-    }
+    use paravol_daemon::backoff::{Backoff, connect_with_backoff};
+    let policy = Backoff::new(Duration::from_millis(100), Duration::from_millis(100))
+        .give_up_after(Duration::from_secs(20));
+    connect_with_backoff("the coordinator", policy, || connect(url)).await
 }

@@ -20,7 +20,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
-use paravol_common::camera::{Axis, Projection, ViewPath};
+use paravol_common::camera::{Axis, Framing, Projection, ViewPath};
 use paravol_common::image::{GifWriter, Image};
 use paravol_common::job::{
     ByteSize, DEFAULT_SCENE, DatasetSpec, JobSpec, MAX_IMAGE_SIDE, ResolvedJob, TfSpec,
@@ -29,6 +29,7 @@ use paravol_common::render::sample::Interp;
 use paravol_common::render::{FrameRenderer, FrameStats};
 use paravol_common::schedule::SchedulerKind;
 use paravol_common::source::CellSource;
+use paravol_common::stats::Spread;
 use paravol_common::tf::TransferFunction;
 use paravol_daemon::DataRoot;
 
@@ -104,6 +105,20 @@ pub struct ViewArgs {
     /// Zoom factor (2 shows half the width) [default: 1].
     #[arg(long)]
     pub zoom: Option<f32>,
+    /// What the view fits before zoom: the bounding sphere (the whole volume
+    /// at every angle) or half the largest extent (one pixel per voxel
+    /// face-on at zoom 1.02) [default: sphere].
+    #[arg(long, value_enum)]
+    pub framing: Option<FramingArg>,
+}
+
+/// Framing on the command line.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum FramingArg {
+    /// The volume's bounding sphere.
+    Sphere,
+    /// Half the volume's largest extent.
+    Extent,
 }
 
 /// Sampling settings: everything that changes pixels besides volume and
@@ -174,7 +189,7 @@ pub struct RenderArgs {
 }
 
 /// The flags that change the job, so conflict with `--job`.
-const JOB_FLAGS: [&str; 23] = [
+const JOB_FLAGS: [&str; 24] = [
     "scene",
     "input",
     "size",
@@ -188,6 +203,7 @@ const JOB_FLAGS: [&str; 23] = [
     "path",
     "projection",
     "zoom",
+    "framing",
     "interp",
     "step",
     "shading",
@@ -260,6 +276,12 @@ impl RenderArgs {
         }
         if let Some(zoom) = view.zoom {
             spec.camera.zoom = zoom;
+        }
+        if let Some(framing) = view.framing {
+            spec.camera.framing = match framing {
+                FramingArg::Sphere => Framing::BoundingSphere,
+                FramingArg::Extent => Framing::HalfExtent,
+            };
         }
         match &view.path {
             Some(file) => {
@@ -542,40 +564,6 @@ fn progress_bar(frames: usize) -> ProgressBar {
     bar
 }
 
-/// Median and spread of a set of timings.
-#[derive(Debug, Clone, Copy, serde::Serialize)]
-pub struct Spread {
-    /// Median.
-    pub median: f64,
-    /// 10th percentile.
-    pub p10: f64,
-    /// 90th percentile.
-    pub p90: f64,
-    /// Smallest.
-    pub min: f64,
-    /// Largest.
-    pub max: f64,
-    /// Samples.
-    pub n: usize,
-}
-
-impl Spread {
-    /// Summarises `values` (not empty).
-    pub fn of(values: &[f64]) -> Spread {
-        let mut v = values.to_vec();
-        v.sort_by(f64::total_cmp);
-        let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
-        Spread {
-            median: at(0.5),
-            p10: at(0.1),
-            p90: at(0.9),
-            min: v[0],
-            max: v[v.len() - 1],
-            n: v.len(),
-        }
-    }
-}
-
 /// The out-of-core render (`execution.out_of_core`, `--out-of-core`): the
 /// one-node RayFront of ch. 6, whatever the job's algorithm.
 fn run_out_of_core(
@@ -583,32 +571,23 @@ fn run_out_of_core(
     job: &ResolvedJob,
     source: Arc<dyn CellSource>,
 ) -> Result<()> {
-    use paravol_common::schedule::local::run_local;
+    use paravol_common::schedule::out_of_core::run_out_of_core as run_one_node;
     use paravol_common::schedule::{AlgoParams, JobPlan, NodeId};
     let (width, height) = (job.width, job.height);
     let cameras = &job.cameras;
-    let ranges = Arc::clone(&source);
-    let params = AlgoParams {
-        kind: SchedulerKind::RayFront,
-        ..job.params.clone()
+    // Out of core is RayFront on one node (ch. 6), whatever the job asks.
+    let job = ResolvedJob {
+        params: AlgoParams {
+            kind: SchedulerKind::RayFront,
+            ..job.params.clone()
+        },
+        ..job.clone()
     };
-    let memory = params.cache_bytes;
-    let frames_per_phase = params.frames_per_phase;
-    let plan = JobPlan::new(
-        source.grid(),
-        source.spacing(),
-        &|id| ranges.cell_range(id),
-        &job.tf,
-        &job.settings,
-        cameras,
-        width,
-        height,
-        job.tile_size,
-        &[NodeId(0)],
-        params,
-    )
-    .context("planning the out-of-core render")?;
-    let per_cell = paravol_common::schedule::auto::prepared_cell_bytes(&plan);
+    let memory = job.params.cache_bytes;
+    let frames_per_phase = job.params.frames_per_phase;
+    let plan = JobPlan::for_job(&job, source.as_ref(), &[NodeId(0)])
+        .context("planning the out-of-core render")?;
+    let per_cell = plan.cell_bytes();
     if memory < per_cell {
         bail!(
             "--memory {} is smaller than one prepared cell ({} bytes for cell size {}); give at least {} bytes",
@@ -641,7 +620,7 @@ fn run_out_of_core(
     let mut next_frame = 0u32;
     let started = Instant::now();
     let mut send_error = false;
-    let stats = run_local(plan.clone(), Arc::clone(&source), |tile| {
+    let stats = run_one_node(plan.clone(), Arc::clone(&source), |tile| {
         let entry = pending
             .entry(tile.frame)
             .or_insert_with(|| (Image::new(width, height, bg), 0));

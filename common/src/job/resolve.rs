@@ -32,7 +32,7 @@ use crate::format;
 use crate::render::RenderSettings;
 use crate::render::kernel::Shading;
 use crate::scene::{SceneSource, make_scene};
-use crate::schedule::plan::AlgoParams;
+use crate::schedule::params::AlgoParams;
 use crate::source::{CellSource, VolumeSource};
 use crate::store::StoreSource;
 use crate::tf::{TransferFunction, preset};
@@ -281,9 +281,13 @@ impl JobSpec {
             .map_err(|e| invalid("sampling", e.to_string()))?;
 
         let (width, height) = (self.image.width, self.image.height);
-        let cameras = self
-            .path
-            .cameras(dims, spacing, self.camera.projection, self.camera.zoom);
+        let cameras = self.path.cameras_framed(
+            dims,
+            spacing,
+            self.camera.projection,
+            self.camera.zoom,
+            self.camera.framing,
+        );
         for (i, camera) in cameras.iter().enumerate() {
             let usable = [camera.fov_y_deg, camera.ortho_height]
                 .iter()

@@ -19,9 +19,9 @@ use super::{
     DEFAULT_ORBIT_STEP_DEG, DEFAULT_SCENE, DEFAULT_SCENE_SIZE, DEFAULT_TILE_SIZE, JobError,
     MAX_SPEC_BYTES,
 };
-use crate::camera::{Axis, Projection, ViewPath};
+use crate::camera::{Axis, Framing, Projection, ViewPath};
 use crate::render::sample::Interp;
-use crate::schedule::plan::{AlgoParams, SchedulerKind};
+use crate::schedule::params::{AlgoParams, SchedulerKind};
 
 impl JobSpec {
     /// The demo job's spec (see [`demo_spec`](super::demo_spec)): the
@@ -163,6 +163,16 @@ pub struct CameraSpec {
     pub projection: Projection,
     /// Zoom (below 1 widens the view); default 1.
     pub zoom: f32,
+    /// What the view fits before zoom: `"sphere"` (default, the bounding
+    /// sphere: the whole volume shows at every angle) or `"extent"` (half
+    /// the largest side: one pixel per voxel face-on at zoom 1.02, for
+    /// benchmarks). See docs/conventions.md.
+    #[serde(skip_serializing_if = "is_default_framing")]
+    pub framing: Framing,
+}
+
+fn is_default_framing(framing: &Framing) -> bool {
+    *framing == Framing::default()
 }
 
 impl Default for CameraSpec {
@@ -170,6 +180,7 @@ impl Default for CameraSpec {
         CameraSpec {
             projection: Projection::Orthographic,
             zoom: 1.0,
+            framing: Framing::default(),
         }
     }
 }

@@ -18,7 +18,7 @@ use crate::render::RenderSettings;
 use crate::render::kernel::Shading;
 use crate::render::sample::Interp;
 use crate::scene::{SceneSource, make_scene};
-use crate::schedule::plan::{AlgoParams, SchedulerKind};
+use crate::schedule::params::{AlgoParams, SchedulerKind};
 use crate::source::CellSource;
 use crate::store::{StoreSource, write_store};
 use crate::tf::preset;

@@ -205,6 +205,8 @@ impl Scenario {
             camera: CameraSpec {
                 projection: Projection::Orthographic,
                 zoom: ONE_PIXEL_PER_VOXEL_ZOOM,
+                // One pixel per voxel, the view the figures were measured in.
+                framing: crate::camera::Framing::HalfExtent,
             },
             path: self.path(),
             sampling: SamplingSpec {

@@ -167,6 +167,8 @@ impl Scene {
             camera: CameraSpec {
                 projection: Projection::Orthographic,
                 zoom: options.zoom,
+                // One pixel per voxel, the view the figures were measured in.
+                framing: paravol_common::camera::Framing::HalfExtent,
             },
             path: options.path.clone(),
             sampling: SamplingSpec {
