@@ -137,7 +137,7 @@ pub struct SamplingArgs {
     /// Early ray termination threshold (1.0 turns it off) [default: 0.99].
     #[arg(long)]
     pub early_termination: Option<f32>,
-    /// Transfer function: a preset (simple, capsid, density, head, bone, soft) or a TOML file.
+    /// Transfer function: a preset (simple, capsid, density, head, bone, soft, labels) or a TOML file.
     #[arg(long)]
     pub tf: Option<String>,
 }
