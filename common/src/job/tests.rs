@@ -739,7 +739,7 @@ fn rejects_unknown_names() {
     check(
         &with("[transfer_function]\npreset = \"rainbow\""),
         expect![[
-            r#"transfer_function.preset: unknown preset "rainbow" (known: simple, capsid, density, head, bone, soft)"#
+            r#"transfer_function.preset: unknown preset "rainbow" (known: simple, capsid, density, head, bone, soft, labels)"#
         ]],
     );
 }
