@@ -140,21 +140,39 @@ impl Scene {
         })
     }
 
-    /// One setting of a built-in scene as a resolved job (images `side`
-    /// pixels square); `None` for a volume file, which a job cannot name
-    /// (a job's dataset is a scene or a store).
-    fn resolve(&self, s: &Setting, options: &Options, side: u32) -> Result<Option<ResolvedJob>> {
-        let Origin::Procedural { scene, size } = &self.origin else {
-            return Ok(None);
+    /// One setting as a resolved job (images `side` pixels square): a
+    /// built-in scene, or a volume file as `dataset.file` under its own
+    /// directory as the data root (as `paravol render --input` does).
+    fn resolve(&self, s: &Setting, options: &Options, side: u32) -> Result<ResolvedJob> {
+        let (dataset, root) = match &self.origin {
+            Origin::Procedural { scene, size } => (
+                DatasetSpec {
+                    scene: Some((*scene).to_string()),
+                    size: Some(*size),
+                    ..DatasetSpec::default()
+                },
+                None,
+            ),
+            Origin::File(path) => {
+                let name = path
+                    .file_name()
+                    .with_context(|| format!("{} names no file", path.display()))?;
+                let dir = match path.parent() {
+                    Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+                    _ => PathBuf::from("."),
+                };
+                (
+                    DatasetSpec {
+                        file: Some(name.to_string_lossy().into_owned()),
+                        ..DatasetSpec::default()
+                    },
+                    Some(dir),
+                )
+            }
         };
         let spec = JobSpec {
             name: Some(format!("{} {}", self.name, s.name)),
-            dataset: DatasetSpec {
-                scene: Some((*scene).to_string()),
-                size: Some(*size),
-                store: None,
-                file: None,
-            },
+            dataset,
             transfer_function: Some(TfSpec {
                 preset: None,
                 opacity: Some(self.tf.opacity.clone()),
@@ -183,16 +201,18 @@ impl Scene {
                 ..ExecutionSpec::default()
             },
         };
-        let job = spec
-            .resolve(Path::new(""))
-            .with_context(|| format!("setting {}", s.name))?;
+        let job = match &root {
+            None => spec.resolve(Path::new("")),
+            Some(dir) => spec.resolve(&paravol_daemon::DataRoot::new(dir)),
+        }
+        .with_context(|| format!("setting {}", s.name))?;
         if job.settings != s.render {
             bail!(
                 "setting {}: its render settings cannot be written as a job",
                 s.name
             );
         }
-        Ok(Some(job))
+        Ok(job)
     }
 
     fn source(&self, cell: u32) -> Result<Arc<dyn CellSource>> {
@@ -465,24 +485,13 @@ fn run_scene(scene: &Scene, settings: &[Setting], options: &Options) -> Result<S
         .iter()
         .map(|s| scene.resolve(s, options, side))
         .collect::<Result<Vec<_>>>()?;
-    // What each setting renders: its job's values for a built-in scene.
-    let render_of = |i: usize| match &jobs[i] {
-        Some(job) => (&job.tf, job.settings.clone(), job.tile_size),
-        None => (&scene.tf, settings[i].render.clone(), settings[i].tile),
-    };
+    // What each setting renders: its job's values.
+    let render_of = |i: usize| (&jobs[i].tf, jobs[i].settings.clone(), jobs[i].tile_size);
     let default_i = settings
         .iter()
         .position(|s| s.kind == Kind::Default)
         .context("invariant: the sweep holds the default")?;
-    let cameras: Vec<Camera> = match &jobs[default_i] {
-        Some(job) => job.cameras.clone(),
-        None => options.path.cameras(
-            grid.dims(),
-            source.spacing(),
-            Projection::Orthographic,
-            options.zoom,
-        ),
-    };
+    let cameras: Vec<Camera> = jobs[default_i].cameras.clone();
     let compared = reference_indices(options.frames, options.reference_frames);
 
     // The references first: one per compared camera, shared by every setting.
