@@ -209,11 +209,7 @@ fn domain_rooms_see_no_wire_types() {
 
 /// Files over the limit when this check was written; the helpers splitting
 /// them empty this list (an entry that is no longer over fails the test).
-const LONG_FILES_ALLOWED: &[&str] = &[
-    "common/src/job.rs",
-    "src/cmd/bench_accuracy.rs",
-    "src/cmd/sim.rs",
-];
+const LONG_FILES_ALLOWED: &[&str] = &[];
 
 /// Architecture Invariant: no non-test `.rs` file is over 1,000 lines
 /// (files named `tests.rs` and files under `tests/` are tests).
@@ -424,7 +420,7 @@ fn cycles(graph: &BTreeMap<String, BTreeSet<String>>) -> BTreeSet<Vec<String>> {
 /// Import cycles between modules of `common` when this check was written;
 /// the helper removing them empties this list (a cycle that is gone fails
 /// the test until its entry is removed).
-const CYCLES_ALLOWED: &[&[&str]] = &[&["schedule::auto", "schedule::plan"]];
+const CYCLES_ALLOWED: &[&[&str]] = &[];
 
 /// Architecture Invariant: no import cycle between the modules of `common`.
 #[test]

@@ -14,10 +14,11 @@ use std::path::{Component, Path};
 use glam::UVec3;
 
 use super::spec::JobSpec;
+use super::toml_error::shape_error;
 use super::{
     ByteSize, DEFAULT_SCENE_SIZE, JobError, MAX_CACHE_BYTES, MAX_CELL_SIZE, MAX_CELLS, MAX_FRAMES,
     MAX_FRAMES_PER_PHASE, MAX_IMAGE_SIDE, MAX_NAME_CHARS, MAX_PREFETCH_WINDOW, MAX_SCENE_SIZE,
-    MAX_TILE_SIZE, MAX_ZOOM, dims_text, invalid, prepared_cell_bytes_for,
+    MAX_SPEC_BYTES, MAX_TILE_SIZE, MAX_ZOOM, dims_text, invalid, prepared_cell_bytes_for,
 };
 use crate::camera::{CameraError, ViewPath};
 use crate::cell::DEFAULT_CELL_SIZE;
@@ -396,4 +397,34 @@ pub fn check_relative(field: &str, rel: &Path, root: Option<&Path>) -> Result<()
         }
     }
     Ok(())
+}
+
+impl JobSpec {
+    /// Parses and checks a spec: every field that needs no file, except the
+    /// dataset path, which [`JobSpec::resolve`] checks against the data root
+    /// (so its error can name the root).
+    pub fn from_toml(text: &str) -> Result<JobSpec, JobError> {
+        if text.len() > MAX_SPEC_BYTES {
+            return Err(JobError::TooLarge(text.len()));
+        }
+        let spec: JobSpec = toml::from_str(text).map_err(|e| shape_error(text, &e))?;
+        spec.check_static(StorePathCheck::Later)?;
+        Ok(spec)
+    }
+
+    /// The TOML form; [`JobSpec::from_toml`] reads it back to an equal spec.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("invariant: a job spec serialises to TOML")
+    }
+
+    /// Number of frames on the path (saturating).
+    pub fn frames(&self) -> u32 {
+        u32::try_from(path_frames(&self.path)).unwrap_or(u32::MAX)
+    }
+
+    /// Checks every field that needs no file, the dataset path's shape
+    /// included.
+    pub fn validate(&self) -> Result<(), JobError> {
+        self.check_static(StorePathCheck::WithoutRoot)
+    }
 }

@@ -11,13 +11,10 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::check::{StorePathCheck, path_frames};
 use super::strict::{exact_points, strict_path};
-use super::toml_error::shape_error;
 use super::{
     ByteSize, DEFAULT_CACHE_BYTES, DEFAULT_IMAGE_SIDE, DEFAULT_ORBIT_FRAMES,
     DEFAULT_ORBIT_STEP_DEG, DEFAULT_SCENE, DEFAULT_SCENE_SIZE, DEFAULT_TILE_SIZE, JobError,
-    MAX_SPEC_BYTES,
 };
 use crate::camera::{Axis, Framing, Projection, ViewPath};
 use crate::render::sample::Interp;
@@ -276,35 +273,5 @@ impl Transport {
             Transport::Grpc => "grpc",
             Transport::Quic => "quic",
         }
-    }
-}
-
-impl JobSpec {
-    /// Parses and checks a spec: every field that needs no file, except the
-    /// dataset path, which [`JobSpec::resolve`] checks against the data root
-    /// (so its error can name the root).
-    pub fn from_toml(text: &str) -> Result<JobSpec, JobError> {
-        if text.len() > MAX_SPEC_BYTES {
-            return Err(JobError::TooLarge(text.len()));
-        }
-        let spec: JobSpec = toml::from_str(text).map_err(|e| shape_error(text, &e))?;
-        spec.check_static(StorePathCheck::Later)?;
-        Ok(spec)
-    }
-
-    /// The TOML form; [`JobSpec::from_toml`] reads it back to an equal spec.
-    pub fn to_toml(&self) -> String {
-        toml::to_string(self).expect("invariant: a job spec serialises to TOML")
-    }
-
-    /// Number of frames on the path (saturating).
-    pub fn frames(&self) -> u32 {
-        u32::try_from(path_frames(&self.path)).unwrap_or(u32::MAX)
-    }
-
-    /// Checks every field that needs no file, the dataset path's shape
-    /// included.
-    pub fn validate(&self) -> Result<(), JobError> {
-        self.check_static(StorePathCheck::WithoutRoot)
     }
 }
