@@ -32,6 +32,10 @@ pub mod pb {
     tonic::include_proto!("paravol.v1");
 }
 
+pub mod job;
+
+pub use job::{PlanSummary, job_from_wire, job_to_wire, plan_from_wire, plan_to_wire};
+
 /// Largest message either service accepts (64 MiB).
 pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
 

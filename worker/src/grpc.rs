@@ -3,13 +3,19 @@
 //! out. (Peer cell messages are converted in `paravol_proto`, used by
 //! `net`.)
 //!
-//! Invariant: the runner never sees a `pb::` type; an assignment that does
-//! not decode (no body, an unknown transport) is refused with the reason.
+//! Invariants:
+//! - the runner never sees a `pb::` type; an assignment that does not
+//!   decode (no body, an unknown transport, a job value beyond the limits
+//!   of a job file) is refused with the reason;
+//! - the job arrives resolved; its store or file is looked up only inside
+//!   this worker's own data root.
 
-use anyhow::{Result, bail};
-use paravol_common::job::Transport;
+use std::sync::Arc;
+
+use anyhow::{Context, Result, bail};
+use paravol_common::job::{DatasetOpener, ResolvedJob, Transport};
 use paravol_daemon::counters::WorkerCounters;
-use paravol_proto::pb;
+use paravol_proto::{PlanSummary, pb};
 
 use crate::epoch::EpochId;
 use crate::net::{PeerAddr, resolve};
@@ -20,8 +26,11 @@ use crate::runner::TileOut;
 pub struct EpochStart {
     /// Which job and epoch.
     pub epoch: EpochId,
-    /// The job spec (TOML).
-    pub spec_toml: String,
+    /// The job as the coordinator resolved it, its dataset inside this
+    /// worker's data root.
+    pub job: Arc<ResolvedJob>,
+    /// The coordinator's plan of the epoch, in brief.
+    pub plan: PlanSummary,
     /// The members in node order.
     pub peers: Vec<PeerAddr>,
     /// Job frames still to render.
@@ -39,16 +48,26 @@ pub enum Order {
     Abort(EpochId),
 }
 
-/// Decodes an assignment.
-pub fn order(a: pb::Assignment) -> Result<Order> {
+/// Decodes an assignment, looking the job's dataset up in `datasets` (this
+/// worker's data root).
+pub fn order<O: DatasetOpener + ?Sized>(a: pb::Assignment, datasets: &O) -> Result<Order> {
     match a.kind {
         Some(pb::assignment::Kind::Start(s)) => Ok(Order::Start(EpochStart {
+            job: Arc::new(
+                paravol_proto::job_from_wire(
+                    s.job.context("an epoch start without its job")?,
+                    datasets,
+                )
+                .context("the epoch's job")?,
+            ),
+            plan: paravol_proto::plan_from_wire(
+                s.plan.context("an epoch start without its plan summary")?,
+            )?,
             epoch: EpochId {
                 job: s.job_id,
                 epoch: s.epoch,
             },
             transport: paravol_proto::transport_from_wire(s.transport)?,
-            spec_toml: s.spec_toml,
             peers: s
                 .peers
                 .into_iter()
@@ -123,13 +142,30 @@ pub fn tile(t: TileOut, worker: u32, incarnation: u64) -> pb::TileResult {
 mod tests {
     use super::*;
 
+    /// A small scene job, resolved as the coordinator would.
+    fn job() -> ResolvedJob {
+        paravol_common::job::JobSpec::from_toml(
+            "[dataset]\nscene = \"simple\"\nsize = 16\n[path]\nkind = \"orbit\"\naxis = \"y\"\nstart_deg = 0.0\nstep_deg = 5.0\nframes = 6\ndistance = 2.5\nelevation_deg = 10.0\n",
+        )
+        .unwrap()
+        .resolve(std::path::Path::new("/nonexistent"))
+        .unwrap()
+    }
+
     #[test]
     fn assignments_decode_and_bad_ones_are_refused() {
+        let no_root = std::path::Path::new("/nonexistent");
+        let job = job();
         let start = pb::Assignment {
             kind: Some(pb::assignment::Kind::Start(pb::StartJob {
                 job_id: 4,
                 epoch: 2,
-                spec_toml: "name = \"x\"".into(),
+                job: Some(paravol_proto::job_to_wire(&job).unwrap()),
+                plan: Some(pb::PlanSummary {
+                    tiles: 4,
+                    stripes: 2,
+                    phases: Vec::new(),
+                }),
                 peers: vec![pb::Peer {
                     worker_id: 7,
                     grpc_addr: "127.0.0.1:5".into(),
@@ -140,19 +176,34 @@ mod tests {
                 transport: pb::Transport::Quic as i32,
             })),
         };
-        let Order::Start(s) = order(start.clone()).unwrap() else {
+        let Order::Start(s) = order(start.clone(), no_root).unwrap() else {
             panic!("a start")
         };
         assert_eq!(s.epoch, EpochId { job: 4, epoch: 2 });
         assert_eq!(s.transport, Transport::Quic);
         assert_eq!(s.frames, vec![3, 5]);
+        assert_eq!(*s.job, job);
+        assert_eq!((s.plan.tiles, s.plan.stripes), (4, 2));
         assert_eq!(s.peers[0].quic, Some("127.0.0.1:6".parse().unwrap()));
-        let mut unknown = start;
-        if let Some(pb::assignment::Kind::Start(s)) = unknown.kind.as_mut() {
-            s.transport = 0;
-        }
-        assert!(order(unknown).is_err());
-        assert!(order(pb::Assignment { kind: None }).is_err());
+        let broken = |f: &dyn Fn(&mut pb::StartJob)| {
+            let mut a = start.clone();
+            if let Some(pb::assignment::Kind::Start(s)) = a.kind.as_mut() {
+                f(s);
+            }
+            order(a, no_root).unwrap_err().to_string()
+        };
+        assert!(broken(&|s| s.transport = 0).contains("transport"));
+        assert!(broken(&|s| s.job = None).contains("without its job"));
+        assert!(broken(&|s| s.plan = None).contains("plan summary"));
+        // A job value out of bounds, and a store this worker has no root for.
+        let width = broken(&|s| s.job.as_mut().unwrap().width = 0);
+        assert!(width.contains("the epoch's job"), "{width}");
+        let store = broken(&|s| {
+            s.job.as_mut().unwrap().dataset =
+                Some(pb::resolved_job::Dataset::Store("../outside.pvs".into()))
+        });
+        assert!(store.contains("the epoch's job"), "{store}");
+        assert!(order(pb::Assignment { kind: None }, no_root).is_err());
         let abort = pb::Assignment {
             kind: Some(pb::assignment::Kind::Abort(pb::AbortJob {
                 job_id: 4,
@@ -160,7 +211,7 @@ mod tests {
             })),
         };
         assert!(matches!(
-            order(abort).unwrap(),
+            order(abort, no_root).unwrap(),
             Order::Abort(EpochId { job: 4, epoch: 3 })
         ));
     }

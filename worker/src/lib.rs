@@ -31,7 +31,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
-use paravol_common::job::{JobSpec, Transport};
+use paravol_common::job::{ResolvedJob, Transport};
 use paravol_common::schedule::{JobPlan, NodeId};
 use paravol_daemon::backoff::{Backoff, connect_forever};
 use paravol_daemon::counters::WorkerCounters;
@@ -291,10 +291,11 @@ impl Worker {
             .await
             .context("opening the assignment stream")?
             .into_inner();
+        let data_root = paravol_daemon::DataRoot::new(&self.settings.config.data_root);
         let result = loop {
             tokio::select! {
                 msg = assignments.message() => match msg {
-                    Ok(Some(a)) => match grpc::order(a) {
+                    Ok(Some(a)) => match grpc::order(a, &data_root) {
                         Ok(order) => self.follow(order, reg, &current, &tiles_tx),
                         Err(e) => tracing::warn!(error = %e, "ignoring a malformed assignment"),
                     },
@@ -362,12 +363,7 @@ impl Worker {
         report: Arc<Notify>,
     ) -> Result<Runner> {
         let epoch = start.epoch;
-        let spec = JobSpec::from_toml(&start.spec_toml).context("the job spec")?;
-        let resolved = spec
-            .resolve(&paravol_daemon::DataRoot::new(
-                &self.settings.config.data_root,
-            ))
-            .context("resolving the job")?;
+        let resolved = &start.job;
         let source = resolved.open_source().context("opening the dataset")?;
         let nodes: Vec<NodeId> = start.peers.iter().map(|p| p.id).collect();
         let me = NodeId(reg.id);
@@ -384,21 +380,23 @@ impl Worker {
             })?;
             cameras.push(*cam);
         }
-        let ranges = Arc::clone(&source);
-        let plan = JobPlan::new(
-            source.grid(),
-            source.spacing(),
-            &|id| ranges.cell_range(id),
-            &resolved.tf,
-            &resolved.settings,
-            &cameras,
-            resolved.width,
-            resolved.height,
-            resolved.tile_size,
-            &nodes,
-            resolved.params.clone(),
-        )
-        .context("planning the job")?;
+        // This epoch plans the frames still to render only.
+        let epoch_job = ResolvedJob {
+            cameras,
+            ..ResolvedJob::clone(resolved)
+        };
+        let plan =
+            JobPlan::for_job(&epoch_job, source.as_ref(), &nodes).context("planning the job")?;
+        let layout = (plan.tiles.tiles.len(), plan.stripes.tiles.len());
+        if layout != (start.plan.tiles as usize, start.plan.stripes as usize) {
+            bail!(
+                "this worker's plan has {} tiles and {} stripes, the coordinator's {} and {}: refusing the epoch rather than send tiles it would assemble wrongly",
+                layout.0,
+                layout.1,
+                start.plan.tiles,
+                start.plan.stripes
+            );
+        }
         let plan = Arc::new(plan);
         // The coordinator's word on the transport; the spec says the same.
         let kind = start.transport;

@@ -57,7 +57,11 @@ pub fn assignment(a: Assignment) -> pb::Assignment {
         Assignment::Start(s) => Kind::Start(pb::StartJob {
             job_id: s.job,
             epoch: s.epoch,
-            spec_toml: s.spec_toml,
+            job: Some(
+                paravol_proto::job_to_wire(&s.resolved)
+                    .expect("invariant: epoch::portable names a dataset in UTF-8"),
+            ),
+            plan: Some(paravol_proto::plan_to_wire(&s.plan)),
             peers: s
                 .peers
                 .into_iter()

@@ -10,13 +10,16 @@
 //!   anything else (a stale tile of an old epoch, a frame already done) is
 //!   refused with the reason;
 //! - the epoch's screen layout and phase summary come from one plan over
-//!   its members, the plan each member makes too.
+//!   its members, the plan each member makes too; the members are told its
+//!   summary and the job as resolved, its dataset named relative to the
+//!   data root.
 
 use std::collections::BTreeSet;
-use std::sync::Arc;
+use std::path::{Path, PathBuf};
 
-use paravol_common::job::ResolvedJob;
+use paravol_common::job::{DatasetRef, ResolvedJob};
 use paravol_common::schedule::{JobPlan, NodeId};
+use paravol_proto::PlanSummary;
 
 use crate::service::TileResult;
 use crate::service::assembly::Layout;
@@ -118,26 +121,12 @@ impl Epochs {
 /// algorithm and reason for progress reports. Empty when it cannot be
 /// planned (the workers then fail the same way and no tile arrives).
 pub fn plan_epoch(resolved: &ResolvedJob, nodes: &[u32]) -> (Layout, Vec<String>) {
+    let node_ids: Vec<NodeId> = nodes.iter().map(|n| NodeId(*n)).collect();
     let plan = resolved
         .open_source()
         .map_err(|e| e.to_string())
         .and_then(|source| {
-            let node_ids: Vec<NodeId> = nodes.iter().map(|n| NodeId(*n)).collect();
-            let ranges = Arc::clone(&source);
-            JobPlan::new(
-                source.grid(),
-                source.spacing(),
-                &|id| ranges.cell_range(id),
-                &resolved.tf,
-                &resolved.settings,
-                &resolved.cameras,
-                resolved.width,
-                resolved.height,
-                resolved.tile_size,
-                &node_ids,
-                resolved.params.clone(),
-            )
-            .map_err(|e| e.to_string())
+            JobPlan::for_job(resolved, source.as_ref(), &node_ids).map_err(|e| e.to_string())
         });
     let plan = match plan {
         Ok(p) => p,
@@ -151,6 +140,51 @@ pub fn plan_epoch(resolved: &ResolvedJob, nodes: &[u32]) -> (Layout, Vec<String>
         stripes: plan.stripes.tiles.clone(),
     };
     (layout, phase_lines(&plan))
+}
+
+/// What the workers are told of the epoch's plan (each checks its own
+/// plan's screen layout against it).
+pub fn plan_summary(layout: &Layout, phases: &[String]) -> PlanSummary {
+    PlanSummary {
+        tiles: layout.tiles.len() as u32,
+        stripes: layout.stripes.len() as u32,
+        phases: phases.to_vec(),
+    }
+}
+
+/// The job as it travels to the workers: its store or file named relative
+/// to the data root (each worker confines the name to its own data root),
+/// everything else as resolved.
+pub fn portable(resolved: &ResolvedJob, data_root: &Path) -> Result<ResolvedJob, String> {
+    let relative = |path: &Path| -> Result<PathBuf, String> {
+        let root = data_root
+            .canonicalize()
+            .map_err(|e| format!("the data root {}: {e}", data_root.display()))?;
+        let rel = path.strip_prefix(&root).map_err(|_| {
+            format!(
+                "{} is not inside the data root {}",
+                path.display(),
+                root.display()
+            )
+        })?;
+        match rel.to_str() {
+            Some(_) => Ok(rel.to_path_buf()),
+            None => Err(format!("{} is not UTF-8 and cannot travel", rel.display())),
+        }
+    };
+    let dataset = match &resolved.dataset {
+        DatasetRef::Scene { .. } => resolved.dataset.clone(),
+        DatasetRef::Store { path } => DatasetRef::Store {
+            path: relative(path)?,
+        },
+        DatasetRef::File { path } => DatasetRef::File {
+            path: relative(path)?,
+        },
+    };
+    Ok(ResolvedJob {
+        dataset,
+        ..resolved.clone()
+    })
 }
 
 /// Consecutive phases with the same choice and reason share a line.

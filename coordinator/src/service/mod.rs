@@ -47,7 +47,6 @@ use watch::{EventTx, JobEvent, JobStats, Reports, StreamEnd, Watchers};
 
 #[derive(Debug)]
 struct LiveJob {
-    spec_toml: String,
     resolved: ResolvedJob,
     out_dir: PathBuf,
     state: JobState,
@@ -130,19 +129,20 @@ impl Service {
         let mut n = 0;
         for row in rows {
             let id = row.id.0;
-            let resolved =
-                match JobSpec::from_toml(&row.spec_toml).and_then(|s| s.resolve(&paravol_daemon::DataRoot::new(&self.data_root))) {
-                    Ok(r) => r,
-                    Err(e) => {
-                        let _ = self.store.set_state(
-                            row.id,
-                            JobState::Failed,
-                            Some(&e.to_string()),
-                            now_ms,
-                        );
-                        continue;
-                    }
-                };
+            let resolved = match JobSpec::from_toml(&row.spec_toml)
+                .and_then(|s| s.resolve(&paravol_daemon::DataRoot::new(&self.data_root)))
+            {
+                Ok(r) => r,
+                Err(e) => {
+                    let _ = self.store.set_state(
+                        row.id,
+                        JobState::Failed,
+                        Some(&e.to_string()),
+                        now_ms,
+                    );
+                    continue;
+                }
+            };
             let done = self.store.frames_done(row.id)?;
             tracing::info!(
                 job = id,
@@ -156,7 +156,7 @@ impl Service {
                 &format!("{} frames already written", done.len()),
                 now_ms,
             );
-            let live = live_job(row.spec_toml.clone(), resolved, self.out_dir(id), done);
+            let live = live_job(resolved, self.out_dir(id), done);
             self.jobs.insert(id, live);
             self.queue.push(id);
             n += 1;
@@ -360,6 +360,7 @@ impl Service {
             }
         };
         let (layout, phases) = plan_epoch(&job.resolved, &nodes);
+        let plan = epoch::plan_summary(&layout, &phases);
         job.assembly.start_epoch(layout);
         job.phases = phases;
         let remaining = job.epochs.begin(epoch, nodes.clone());
@@ -393,10 +394,18 @@ impl Service {
         if remaining.is_empty() {
             return;
         }
+        let resolved = match epoch::portable(&job.resolved, &self.data_root) {
+            Ok(r) => Arc::new(r),
+            Err(e) => {
+                tracing::error!(job = id, error = %e, "cannot send the job to the workers");
+                return;
+            }
+        };
         let start = StartJob {
             job: id,
             epoch,
-            spec_toml: job.spec_toml.clone(),
+            resolved,
+            plan,
             peers,
             frames: remaining,
             transport: job.resolved.transport,
@@ -443,7 +452,7 @@ impl Service {
             resolved.transport.name()
         );
         tracing::info!(job = id.0, %summary, "job submitted");
-        let live = live_job(canonical, resolved, out_dir, BTreeSet::new());
+        let live = live_job(resolved, out_dir, BTreeSet::new());
         self.jobs.insert(id.0, live);
         self.queue.push(id.0);
         self.schedule(now_ms);
@@ -736,12 +745,7 @@ impl Service {
     }
 }
 
-fn live_job(
-    spec_toml: String,
-    resolved: ResolvedJob,
-    out_dir: PathBuf,
-    done: BTreeSet<u32>,
-) -> LiveJob {
+fn live_job(resolved: ResolvedJob, out_dir: PathBuf, done: BTreeSet<u32>) -> LiveJob {
     let frames_total = resolved.cameras.len() as u32;
     let assembly = Assembly::new(
         resolved.width,
@@ -749,7 +753,6 @@ fn live_job(
         resolved.settings.background,
     );
     LiveJob {
-        spec_toml,
         resolved,
         out_dir,
         state: JobState::Queued,

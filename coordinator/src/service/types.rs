@@ -5,10 +5,12 @@
 //! Invariant: plain data only, no wire or RPC types.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 
 use paravol_common::image::Image;
-use paravol_common::job::Transport;
+use paravol_common::job::{ResolvedJob, Transport};
 use paravol_daemon::counters::WorkerCounters;
+use paravol_proto::PlanSummary;
 use tokio::sync::mpsc;
 
 use crate::job_store::{JobState, JobStoreError};
@@ -118,14 +120,17 @@ pub struct Peer {
 }
 
 /// An epoch for a worker to run.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct StartJob {
     /// The job.
     pub job: u64,
     /// The epoch.
     pub epoch: u64,
-    /// The job spec (canonical TOML).
-    pub spec_toml: String,
+    /// The job as resolved, its dataset relative to the data root
+    /// (`epoch::portable`).
+    pub resolved: Arc<ResolvedJob>,
+    /// The coordinator's plan of the epoch, in brief.
+    pub plan: PlanSummary,
     /// The epoch's members in node order.
     pub peers: Vec<Peer>,
     /// Job frames still to render.
@@ -135,7 +140,7 @@ pub struct StartJob {
 }
 
 /// What a worker's assignment stream carries.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub enum Assignment {
     /// Run an epoch.
     Start(StartJob),
