@@ -17,9 +17,11 @@ use std::sync::mpsc;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use paravol_common::cell::CellId;
 use paravol_common::render::kernel::Traversal;
-use paravol_common::render::sample::PreparedCell;
-use paravol_common::schedule::{Action, Event, JobPlan, Msg, Node, NodeId, NodeStats, Poll};
+use paravol_common::schedule::{
+    ActionHandler, Event, JobPlan, Msg, Node, NodeId, NodeStats, Poll, dispatch, spawn_home_load,
+};
 use paravol_common::source::CellSource;
 use paravol_daemon::counters::WorkerCounters;
 
@@ -181,39 +183,17 @@ fn drive(
         } else {
             node.poll(&mut out)
         };
-        let mut tiles = 0;
-        for action in out.drain(..) {
-            match action {
-                Action::Send { to, msg } => {
-                    let _ = outputs.sends.send((to, msg));
-                }
-                Action::LoadHome { cell } => {
-                    let (tx, source, lut) =
-                        (loader.clone(), Arc::clone(&source), Arc::clone(&plan.lut));
-                    rayon::spawn(move || {
-                        let loaded = source
-                            .load_cell(cell)
-                            .map(|raw| Arc::new(PreparedCell::new(&raw, Some(&lut))));
-                        let _ = tx.send(Inbound::Loaded(loaded));
-                    });
-                }
-                Action::TileDone {
-                    frame,
-                    tile,
-                    stripes,
-                    pixels,
-                } => {
-                    tiles += 1;
-                    let _ = outputs.tiles.send(TileOut {
-                        epoch,
-                        frame: frame_numbers[frame as usize],
-                        tile,
-                        stripes,
-                        pixels,
-                    });
-                }
-            }
-        }
+        let mut handler = Handler {
+            epoch,
+            frame_numbers: &frame_numbers,
+            outputs: &outputs,
+            loader: &loader,
+            source: &source,
+            plan: &plan,
+            tiles: 0,
+        };
+        let Ok(()) = dispatch(out.drain(..), &mut handler);
+        let tiles = handler.tiles;
         let worked = matches!(poll, Poll::Worked(_));
         if worked || tiles > 0 {
             let mut l = lock(&live);
@@ -271,6 +251,57 @@ fn drive(
             next = rx.try_recv().ok();
         }
         let _ = delivered;
+    }
+}
+
+/// The runner's way of carrying out the node's actions (the driver shared
+/// with the simulator and the out-of-core renderer): messages to the send
+/// loop, home loads on rayon back into the inbound queue, tiles (renumbered
+/// to job frames) to the uplink. Nothing here fails: a closed channel means
+/// the epoch is ending, and the stop arrives as an event.
+struct Handler<'a> {
+    epoch: EpochId,
+    frame_numbers: &'a [u32],
+    outputs: &'a Outputs,
+    loader: &'a mpsc::Sender<Inbound>,
+    source: &'a Arc<dyn CellSource>,
+    plan: &'a JobPlan,
+    /// Tiles emitted by this batch of actions.
+    tiles: u64,
+}
+
+impl ActionHandler for Handler<'_> {
+    type Error = std::convert::Infallible;
+
+    fn send(&mut self, to: NodeId, msg: Msg) -> Result<(), Self::Error> {
+        let _ = self.outputs.sends.send((to, msg));
+        Ok(())
+    }
+
+    fn load_home(&mut self, cell: CellId) -> Result<(), Self::Error> {
+        let tx = self.loader.clone();
+        spawn_home_load(self.source, &self.plan.lut, cell, move |loaded| {
+            let _ = tx.send(Inbound::Loaded(loaded));
+        });
+        Ok(())
+    }
+
+    fn tile_done(
+        &mut self,
+        frame: u32,
+        tile: u32,
+        stripes: bool,
+        pixels: Vec<[f32; 4]>,
+    ) -> Result<(), Self::Error> {
+        self.tiles += 1;
+        let _ = self.outputs.tiles.send(TileOut {
+            epoch: self.epoch,
+            frame: self.frame_numbers[frame as usize],
+            tile,
+            stripes,
+            pixels,
+        });
+        Ok(())
     }
 }
 
