@@ -207,14 +207,35 @@ fn domain_rooms_see_no_wire_types() {
     );
 }
 
+/// Architecture Invariant: workers never parse or resolve a job: the job
+/// arrives resolved (`paravol_proto::job_from_wire`), and a store or file is
+/// looked up only in the worker's own data root.
+#[test]
+fn workers_neither_parse_nor_resolve_jobs() {
+    let mut files = Vec::new();
+    rust_files(&root().join("worker/src"), &mut files);
+    let mut offenders = Vec::new();
+    for p in &files {
+        let text = std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+        for line in code_lines(&text) {
+            if ["from_toml", ".resolve(", "spec_toml"]
+                .iter()
+                .any(|w| line.contains(w))
+            {
+                offenders.push(format!("{}: {}", p.display(), line.trim()));
+            }
+        }
+    }
+    assert!(
+        offenders.is_empty(),
+        "the worker parses or resolves jobs:\n{}",
+        offenders.join("\n")
+    );
+}
+
 /// Files over the limit when this check was written; the helpers splitting
 /// them empty this list (an entry that is no longer over fails the test).
-const LONG_FILES_ALLOWED: &[&str] = &[
-    "common/src/job.rs",
-    "common/src/store/mod.rs",
-    "src/cmd/bench_accuracy.rs",
-    "src/cmd/sim.rs",
-];
+const LONG_FILES_ALLOWED: &[&str] = &["common/src/store/mod.rs"];
 
 /// Architecture Invariant: no non-test `.rs` file is over 1,000 lines
 /// (files named `tests.rs` and files under `tests/` are tests).
