@@ -3,12 +3,13 @@
 //!
 //! Who may call what: `/healthz`, `/login` and the static assets are open;
 //! every other GET needs a token the backend's `authorize_read` accepts
-//! (bearer header or login cookie); the two POST actions pass the request's
-//! token to the backend, which checks it exactly as the gRPC `submit` and
-//! `cancel` do, and refuse a browser request from another origin. Invariants: the backend is only called on blocking threads;
-//! no response contains a token; request bodies are capped at
-//! [`MAX_BODY_BYTES`]; the event stream polls the backend only while a client
-//! is connected.
+//! (bearer header or login cookie); the two POST actions refuse a browser
+//! request from another origin, then pass the request's token to the
+//! backend, which checks it exactly as the gRPC `submit` and `cancel` do.
+//! Invariants: the backend is only called on blocking threads; no response
+//! contains a token; request bodies are capped at [`MAX_BODY_BYTES`]; the
+//! event stream polls the backend only while a client is connected, and
+//! ends when [`serve`] shuts down.
 
 use std::convert::Infallible;
 use std::sync::Arc;
@@ -41,6 +42,9 @@ pub const EVENT_INTERVAL: Duration = Duration::from_millis(500);
 /// tile) does not flood the page.
 pub const MIN_EVENT_GAP: Duration = Duration::from_millis(100);
 
+/// How long [`serve`] lets requests finish after its shutdown signal.
+pub const SHUTDOWN_GRACE: Duration = Duration::from_secs(5);
+
 const INDEX_HTML: &str = include_str!("../assets/index.html");
 const LOGIN_HTML: &str = include_str!("../assets/login.html");
 const APP_JS: &str = include_str!("../assets/app.js");
@@ -49,9 +53,6 @@ const SNAPSHOT_PLACEHOLDER: &str = "{\"initial\":null}";
 const LOGIN_MESSAGE_PLACEHOLDER: &str = "<!--MESSAGE-->";
 const CSP: &str = "default-src 'self'; img-src 'self' data:; style-src 'self'; \
                    script-src 'self'; connect-src 'self'; frame-ancestors 'none'";
-
-/// How long [`serve`] lets requests finish after its shutdown signal.
-pub const SHUTDOWN_GRACE: Duration = Duration::from_secs(5);
 
 #[derive(Clone)]
 struct AppState {
