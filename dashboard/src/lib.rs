@@ -4,7 +4,8 @@
 //! A daemon implements [`Backend`] over its own state (in this crate's plain
 //! types, no protobuf), keeps one [`Metrics`] that it updates where things
 //! happen, and runs [`serve`] on its `--listen-http` listener with its
-//! shutdown future. The page (`assets/`) is embedded in the binary: no CDN, no
+//! shutdown future. A daemon without a page (a worker) serves only its
+//! metrics with [`metrics_router`]. The page (`assets/`) is embedded in the binary: no CDN, no
 //! external fonts, because the machines have no internet.
 //!
 //! Invariants: this crate depends on no other paravol crate, so worker and
@@ -29,7 +30,7 @@ pub use model::{
     ActionError, Backend, JobId, JobState, JobView, PhaseView, Snapshot, TrafficMatrix, WorkerId,
     WorkerState, WorkerView,
 };
-pub use server::{EVENT_INTERVAL, MAX_BODY_BYTES, SHUTDOWN_GRACE, router, serve};
+pub use server::{EVENT_INTERVAL, MAX_BODY_BYTES, SHUTDOWN_GRACE, metrics_router, router, serve};
 pub use view::{
     FrameStrip, JobRow, PageView, RateTracker, TrafficCell, TrafficView, WorkerRow, focus_job,
     page_view,

@@ -102,6 +102,32 @@ pub async fn serve(
     }
 }
 
+/// Only `/metrics` and `/healthz`, for a daemon without a page (a worker's
+/// `--listen-http`). With `read_token`, `/metrics` needs it as a bearer
+/// token, compared in constant time.
+pub fn metrics_router(metrics: Arc<Metrics>, read_token: Option<String>) -> Router {
+    let read_token = Arc::new(read_token);
+    let scrape = move |headers: HeaderMap| {
+        let metrics = metrics.clone();
+        let read_token = read_token.clone();
+        async move {
+            if let Some(want) = read_token.as_ref()
+                && !request_token(&headers).is_some_and(|got| crate::tokens_match(want, &got))
+            {
+                return json_error(
+                    StatusCode::UNAUTHORIZED,
+                    "the read token is missing or wrong",
+                    None,
+                );
+            }
+            metrics_response(metrics).await
+        }
+    };
+    Router::new()
+        .route("/metrics", get(scrape))
+        .route("/healthz", get(healthz))
+}
+
 fn build(
     backend: Arc<dyn Backend>,
     metrics: Arc<Metrics>,
@@ -415,8 +441,11 @@ async fn metrics_text(State(state): State<AppState>, headers: HeaderMap) -> Resp
     if let Err(r) = check_read(&state, &headers).await {
         return r;
     }
-    let m = state.metrics.clone();
-    match blocking(move || m.encode()).await {
+    metrics_response(state.metrics.clone()).await
+}
+
+async fn metrics_response(metrics: Arc<Metrics>) -> Response {
+    match blocking(move || metrics.encode()).await {
         Ok(text) => ([(CONTENT_TYPE, metrics::CONTENT_TYPE)], text).into_response(),
         Err(r) => r,
     }

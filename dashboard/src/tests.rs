@@ -698,3 +698,23 @@ async fn serve_ends_open_event_streams_on_shutdown() {
         .expect("no panic");
     assert!(result.is_ok(), "{result:?}");
 }
+
+#[tokio::test]
+async fn metrics_router_serves_metrics_behind_its_token() {
+    let metrics = Arc::new(Metrics::new());
+    let app = crate::metrics_router(metrics.clone(), Some(READ_TOKEN.into()));
+    let (status, _, _) = send(&app, get("/metrics", None)).await;
+    assert_eq!(status, StatusCode::UNAUTHORIZED);
+    let (status, _, _) = send(&app, get("/healthz", None)).await;
+    assert_eq!(status, StatusCode::OK);
+    metrics.tile_done();
+    let (status, _, body) = send(&app, get("/metrics", Some(READ_TOKEN))).await;
+    assert_eq!(status, StatusCode::OK);
+    assert_eq!(
+        sample(&parse_exposition(&body), "paravol_tiles_done_total"),
+        1.0
+    );
+    let open = crate::metrics_router(metrics, None);
+    let (status, _, _) = send(&open, get("/metrics", None)).await;
+    assert_eq!(status, StatusCode::OK);
+}
