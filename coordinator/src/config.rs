@@ -10,7 +10,15 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 
 /// The fields `PARAVOL_*` variables may set.
-const FIELDS: &[&str] = &["listen", "data_root", "state_dir", "lease_ms", "token"];
+const FIELDS: &[&str] = &[
+    "listen",
+    "listen_http",
+    "data_root",
+    "state_dir",
+    "lease_ms",
+    "token",
+    "read_token",
+];
 
 pub use paravol_daemon::config::ConfigError;
 use paravol_daemon::config::{Layered, Source};
@@ -29,6 +37,12 @@ pub struct CoordinatorConfig {
     pub lease_ms: u64,
     /// Token that submissions and cancellations must carry (none: open).
     pub token: Option<String>,
+    /// Where the web dashboard and `/metrics` listen (none: not served).
+    pub listen_http: Option<String>,
+    /// Token the dashboard's pages, JSON and `/metrics` need (none: reads
+    /// are open, as the read RPCs are); the submission token is accepted
+    /// for reads too.
+    pub read_token: Option<String>,
 }
 
 impl Default for CoordinatorConfig {
@@ -39,6 +53,8 @@ impl Default for CoordinatorConfig {
             state_dir: PathBuf::from("paravol-state"),
             lease_ms: 3000,
             token: None,
+            listen_http: None,
+            read_token: None,
         }
     }
 }
@@ -50,6 +66,8 @@ pub struct Settings {
     pub config: CoordinatorConfig,
     /// Parsed listen address.
     pub listen: SocketAddr,
+    /// Parsed dashboard address.
+    pub listen_http: Option<SocketAddr>,
 }
 
 impl Layered for CoordinatorConfig {
@@ -80,14 +98,26 @@ impl CoordinatorConfig {
                 format!("{} must be between 100 and 600000", self.lease_ms),
             ));
         }
-        if self.token.as_ref().is_some_and(|t| t.len() < 8) {
-            return Err(ConfigError::field::<CoordinatorConfig>(
-                "token",
-                "a token must have at least 8 characters",
-            ));
+        let listen_http = match &self.listen_http {
+            None => None,
+            Some(a) => Some(a.parse::<SocketAddr>().map_err(|e| {
+                ConfigError::field::<CoordinatorConfig>(
+                    "listen_http",
+                    format!("`{a}` is not an address like 127.0.0.1:8080 ({e})"),
+                )
+            })?),
+        };
+        for (field, token) in [("token", &self.token), ("read_token", &self.read_token)] {
+            if token.as_ref().is_some_and(|t| t.len() < 8) {
+                return Err(ConfigError::field::<CoordinatorConfig>(
+                    field,
+                    "a token must have at least 8 characters",
+                ));
+            }
         }
         Ok(Settings {
             listen,
+            listen_http,
             config: self,
         })
     }
@@ -112,6 +142,19 @@ mod tests {
         let s = CoordinatorConfig::load(None, &env).unwrap();
         assert_eq!(s.config.lease_ms, 2500);
         assert_eq!(s.config.state_dir, PathBuf::from("/var/lib/paravol"));
+        assert_eq!(s.listen_http, None);
+        let http: HashMap<String, String> =
+            [("PARAVOL_LISTEN_HTTP".to_string(), "127.0.0.1:0".to_string())].into();
+        let s = CoordinatorConfig::load(None, &http).unwrap();
+        assert_eq!(s.listen_http, Some("127.0.0.1:0".parse().unwrap()));
+        let bad_http: HashMap<String, String> =
+            [("PARAVOL_LISTEN_HTTP".to_string(), "nowhere".to_string())].into();
+        assert!(
+            CoordinatorConfig::load(None, &bad_http)
+                .unwrap_err()
+                .to_string()
+                .contains("listen_http")
+        );
         let bad: HashMap<String, String> =
             [("PARAVOL_LEASE_MS".to_string(), "5".to_string())].into();
         assert!(

@@ -6,7 +6,8 @@
 //! Rooms: `service` (domain logic: queue, epochs, assembly, watch) over
 //! `job_store` (SQLite) and `registry` (leases); `grpc` (the thin adapter,
 //! with `grpc::convert` the one place wire types meet domain types);
-//! `files` (PNG and GIF writing); `config`.
+//! `files` (PNG and GIF writing); `dashboard` (the web dashboard and
+//! `/metrics` over the service, on `listen_http`); `config`.
 //!
 //! Invariants:
 //! - `service`, `registry` and `job_store` see no `pb::` or `tonic` types
@@ -15,6 +16,7 @@
 //! - file writes run on blocking threads, never on the runtime's threads.
 
 pub mod config;
+pub mod dashboard;
 pub mod files;
 pub mod grpc;
 pub mod job_store;
@@ -33,12 +35,39 @@ use crate::config::Settings;
 use crate::job_store::JobStore;
 use crate::service::{Service, Shared};
 
+/// The addresses the coordinator bound.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Bound {
+    /// The gRPC API.
+    pub grpc: SocketAddr,
+    /// The web dashboard and `/metrics` (when `listen_http` is set).
+    pub http: Option<SocketAddr>,
+}
+
 /// Runs the coordinator until `shutdown` completes. `ready` is told the
-/// bound address once it listens.
+/// bound gRPC address once it listens.
 pub async fn run(
     settings: Settings,
     shutdown: impl Future<Output = ()> + Send + 'static,
     ready: Option<tokio::sync::oneshot::Sender<SocketAddr>>,
+) -> Result<()> {
+    let (tx, rx) = tokio::sync::oneshot::channel::<Bound>();
+    if let Some(ready) = ready {
+        tokio::spawn(async move {
+            if let Ok(bound) = rx.await {
+                let _ = ready.send(bound.grpc);
+            }
+        });
+    }
+    serve(settings, shutdown, Some(tx)).await
+}
+
+/// Runs the coordinator, and its dashboard when `listen_http` is set,
+/// until `shutdown` completes. `ready` is told both addresses once bound.
+pub async fn serve(
+    settings: Settings,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+    ready: Option<tokio::sync::oneshot::Sender<Bound>>,
 ) -> Result<()> {
     let cfg = &settings.config;
     std::fs::create_dir_all(&cfg.state_dir)
@@ -61,6 +90,7 @@ pub async fn run(
             "resuming unfinished jobs once workers register"
         );
     }
+    let metrics = service.metrics();
     let shared = Shared {
         service: Arc::new(Mutex::new(service)),
         epoch: start,
@@ -83,8 +113,32 @@ pub async fn run(
         .with_context(|| format!("binding {}", settings.listen))?;
     let addr = listener.local_addr()?;
     tracing::info!(listen = %addr, state = %cfg.state_dir.display(), data_root = %cfg.data_root.display(), "coordinator listening");
+    let (http_stop_tx, http_stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let http = match settings.listen_http {
+        Some(http_addr) => {
+            let listener = tokio::net::TcpListener::bind(http_addr)
+                .await
+                .with_context(|| format!("binding the dashboard address {http_addr}"))?;
+            let bound = listener.local_addr()?;
+            tracing::info!(listen_http = %bound, "dashboard listening");
+            let backend = Arc::new(dashboard::CoordinatorBackend::new(
+                shared.clone(),
+                cfg.read_token.clone(),
+            ));
+            tokio::spawn(async move {
+                let stop = async move {
+                    let _ = http_stop_rx.await;
+                };
+                if let Err(e) = paravol_dashboard::serve(listener, backend, metrics, stop).await {
+                    tracing::error!(error = %e, "the dashboard stopped");
+                }
+            });
+            Some(bound)
+        }
+        None => None,
+    };
     if let Some(tx) = ready {
-        let _ = tx.send(addr);
+        let _ = tx.send(Bound { grpc: addr, http });
     }
     // On shutdown, end the open streams first (workers register again with
     // the next coordinator; watchers are told why), then stop serving.
@@ -95,6 +149,7 @@ pub async fn run(
             shutdown.await;
             tracing::info!("shutting down: closing worker and watcher streams");
             shared.lock().shut_down();
+            let _ = http_stop_tx.send(());
             let _ = stop_tx.send(());
         });
     }

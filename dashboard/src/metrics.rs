@@ -215,7 +215,7 @@ impl Metrics {
         );
         r.register_with_unit(
             "frame_latency",
-            "Time from a frame's first tile assignment to its PNG being written",
+            "Time to produce each frame: from the previous frame of its epoch (or the epoch's start) to its PNG being recorded",
             Unit::Seconds,
             frame_latency.clone(),
         );
@@ -256,7 +256,8 @@ impl Metrics {
         }
     }
 
-    /// A frame was written, `latency` after its tiles were first dealt.
+    /// A frame was written, `latency` after the one before it (or after
+    /// its epoch started).
     pub fn frame_done(&self, latency: Duration) {
         self.frames_done.inc();
         self.frame_latency.observe(latency.as_secs_f64());

@@ -60,7 +60,11 @@ pub struct CoordinatorArgs {
     /// Lease length in ms.
     #[arg(long)]
     pub lease_ms: Option<u64>,
-    /// Print `listening on ADDR` on stdout once bound (for scripts).
+    /// Serve the web dashboard and `/metrics` here (e.g. 127.0.0.1:8080).
+    #[arg(long)]
+    pub listen_http: Option<String>,
+    /// Print `listening on ADDR` on stdout once bound (for scripts), and
+    /// `dashboard on http://ADDR/` after it with `--listen-http`.
     #[arg(long)]
     pub print_addr: bool,
 }
@@ -177,19 +181,23 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
         args.data_root.map(|p| p.to_string_lossy().into_owned()),
     );
     set("LEASE_MS", args.lease_ms.map(|t| t.to_string()));
+    set("LISTEN_HTTP", args.listen_http);
     let settings =
         paravol_coordinator::config::CoordinatorConfig::load(args.config.as_deref(), &env)?;
     let print = args.print_addr;
     runtime()?.block_on(async move {
-        let (tx, rx) = tokio::sync::oneshot::channel();
+        let (tx, rx) = tokio::sync::oneshot::channel::<paravol_coordinator::Bound>();
         tokio::spawn(async move {
-            if let Ok(addr) = rx.await
+            if let Ok(bound) = rx.await
                 && print
             {
-                output::line(&format!("listening on {addr}"));
+                output::line(&format!("listening on {}", bound.grpc));
+                if let Some(http) = bound.http {
+                    output::line(&format!("dashboard on http://{http}/"));
+                }
             }
         });
-        paravol_coordinator::run(settings, terminated(), Some(tx)).await
+        paravol_coordinator::serve(settings, terminated(), Some(tx)).await
     })
 }
 

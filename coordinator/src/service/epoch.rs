@@ -113,11 +113,42 @@ impl Epochs {
     }
 }
 
+/// A run of consecutive phases of an epoch's plan that share their
+/// algorithm and the reason it was chosen.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PhaseRun {
+    /// First phase of the run.
+    pub first: u32,
+    /// Last phase of the run.
+    pub last: u32,
+    /// Frames the run renders.
+    pub frames: u32,
+    /// The algorithm's name.
+    pub algorithm: String,
+    /// Why the planner chose it.
+    pub reason: String,
+}
+
+impl PhaseRun {
+    /// The run in one line, as progress reports show it.
+    pub fn line(&self) -> String {
+        let which = if self.first == self.last {
+            format!("phase {}", self.first)
+        } else {
+            format!("phases {}-{}", self.first, self.last)
+        };
+        format!(
+            "{which} ({} frames): {} — {}",
+            self.frames, self.algorithm, self.reason
+        )
+    }
+}
+
 /// The one plan of an epoch over `nodes` (the plan every worker of the
-/// epoch makes): its screen layout for assembly, and each phase's
+/// epoch makes): its screen layout for assembly, and each run of phases'
 /// algorithm and reason for progress reports. Empty when it cannot be
 /// planned (the workers then fail the same way and no tile arrives).
-pub fn plan_epoch(resolved: &ResolvedJob, nodes: &[u32]) -> (Layout, Vec<String>) {
+pub fn plan_epoch(resolved: &ResolvedJob, nodes: &[u32]) -> (Layout, Vec<PhaseRun>) {
     let plan = resolved
         .open_source()
         .map_err(|e| e.to_string())
@@ -150,41 +181,30 @@ pub fn plan_epoch(resolved: &ResolvedJob, nodes: &[u32]) -> (Layout, Vec<String>
         tiles: plan.tiles.tiles.clone(),
         stripes: plan.stripes.tiles.clone(),
     };
-    (layout, phase_lines(&plan))
+    (layout, phase_runs(&plan))
 }
 
-/// Consecutive phases with the same choice and reason share a line.
-fn phase_lines(plan: &JobPlan) -> Vec<String> {
-    let mut lines = Vec::new();
-    let mut run: Option<(u32, u32, usize, String, String)> = None;
-    let flush = |lines: &mut Vec<String>, r: (u32, u32, usize, String, String)| {
-        let (first, last, frames, alg, why) = r;
-        let which = if first == last {
-            format!("phase {first}")
-        } else {
-            format!("phases {first}-{last}")
-        };
-        lines.push(format!("{which} ({frames} frames): {alg} — {why}"));
-    };
+/// Consecutive phases with the same choice and reason share a run.
+fn phase_runs(plan: &JobPlan) -> Vec<PhaseRun> {
+    let mut runs: Vec<PhaseRun> = Vec::new();
     for p in &plan.phases {
-        let (alg, why) = (p.algorithm.name().to_string(), p.reason.clone());
-        match run.as_mut() {
-            Some(r) if r.3 == alg && r.4 == why => {
-                r.1 = p.index;
-                r.2 += p.frames.len();
+        let (algorithm, reason) = (p.algorithm.name().to_string(), p.reason.clone());
+        let frames = p.frames.len() as u32;
+        match runs.last_mut() {
+            Some(r) if r.algorithm == algorithm && r.reason == reason => {
+                r.last = p.index;
+                r.frames += frames;
             }
-            _ => {
-                if let Some(r) = run.take() {
-                    flush(&mut lines, r);
-                }
-                run = Some((p.index, p.index, p.frames.len(), alg, why));
-            }
+            _ => runs.push(PhaseRun {
+                first: p.index,
+                last: p.index,
+                frames,
+                algorithm,
+                reason,
+            }),
         }
     }
-    if let Some(r) = run.take() {
-        flush(&mut lines, r);
-    }
-    lines
+    runs
 }
 
 #[cfg(test)]

@@ -25,6 +25,7 @@
 pub mod assembly;
 pub mod epoch;
 pub mod queue;
+pub mod snapshot;
 mod types;
 pub mod watch;
 
@@ -37,11 +38,12 @@ use std::time::Instant;
 
 use paravol_common::job::{JobSpec, ResolvedJob};
 use paravol_daemon::counters::WorkerCounters;
+use paravol_dashboard::{Failure, Metrics, Refusal};
 
 use crate::job_store::{JobId, JobState, JobStore};
 use crate::registry::{Registry, WorkerHello};
 use assembly::{Added, Assembly};
-use epoch::{Epochs, plan_epoch};
+use epoch::{Epochs, PhaseRun, Refused, plan_epoch};
 use queue::Queue;
 use watch::{EventTx, JobEvent, JobStats, Reports, StreamEnd, Watchers};
 
@@ -55,8 +57,9 @@ struct LiveJob {
     assembly: Assembly,
     worker_losses: u64,
     detect_ms: Vec<u64>,
-    phases: Vec<String>,
+    phases: Vec<PhaseRun>,
     reports: Reports,
+    times: snapshot::JobTimes,
 }
 
 /// The coordinator's state.
@@ -72,6 +75,8 @@ pub struct Service {
     queue: Queue,
     watchers: Watchers,
     shutting_down: bool,
+    metrics: Arc<Metrics>,
+    changes: tokio::sync::watch::Sender<()>,
 }
 
 /// The service behind its lock, with the clock the adapters read.
@@ -120,6 +125,8 @@ impl Service {
             queue: Queue::default(),
             watchers: Watchers::default(),
             shutting_down: false,
+            metrics: Arc::new(Metrics::new()),
+            changes: tokio::sync::watch::Sender::new(()),
         }
     }
 
@@ -130,19 +137,20 @@ impl Service {
         let mut n = 0;
         for row in rows {
             let id = row.id.0;
-            let resolved =
-                match JobSpec::from_toml(&row.spec_toml).and_then(|s| s.resolve(&paravol_daemon::DataRoot::new(&self.data_root))) {
-                    Ok(r) => r,
-                    Err(e) => {
-                        let _ = self.store.set_state(
-                            row.id,
-                            JobState::Failed,
-                            Some(&e.to_string()),
-                            now_ms,
-                        );
-                        continue;
-                    }
-                };
+            let resolved = match JobSpec::from_toml(&row.spec_toml)
+                .and_then(|s| s.resolve(&paravol_daemon::DataRoot::new(&self.data_root)))
+            {
+                Ok(r) => r,
+                Err(e) => {
+                    let _ = self.store.set_state(
+                        row.id,
+                        JobState::Failed,
+                        Some(&e.to_string()),
+                        now_ms,
+                    );
+                    continue;
+                }
+            };
             let done = self.store.frames_done(row.id)?;
             tracing::info!(
                 job = id,
@@ -168,6 +176,7 @@ impl Service {
     pub fn register(&mut self, hello: &WorkerHello, now_ms: u64) -> Registered {
         let w = self.registry.register(hello, now_ms);
         tracing::info!(worker = w.id, name = %w.name, grpc = %w.grpc_addr, quic = %w.quic_addr, "worker registered");
+        self.changes.send_replace(());
         Registered {
             worker: w.id,
             lease_ms: self.registry.lease_ms(),
@@ -190,8 +199,16 @@ impl Service {
         {
             job.reports.keep_latest(worker, c.clone());
         }
-        self.registry
-            .heartbeat(worker, incarnation, counters, now_ms)
+        if let Some(c) = &counters {
+            self.report_metrics(worker, incarnation, c);
+        }
+        let ok = self
+            .registry
+            .heartbeat(worker, incarnation, counters, now_ms);
+        if ok {
+            self.metrics.lease_renewal();
+        }
+        ok
     }
 
     /// A worker opens its assignment stream.
@@ -206,6 +223,7 @@ impl Service {
             return Err(ServiceError::NotRegistered(worker));
         }
         self.streams.insert(worker, (incarnation, tx));
+        self.changes.send_replace(());
         self.schedule(now_ms);
         Ok(())
     }
@@ -218,6 +236,7 @@ impl Service {
         };
         self.streams.remove(&worker);
         tracing::info!(worker, name = %w.name, "worker left (shutting down)");
+        self.changes.send_replace(());
         if let Some(id) = self.active_involving(worker) {
             let _ = self.store.add_event(
                 JobId(id),
@@ -257,6 +276,10 @@ impl Service {
         for l in &lost {
             self.streams.remove(&l.worker.id);
             tracing::warn!(worker = l.worker.id, name = %l.worker.name, silent_ms = l.silent_ms, "worker lost: its lease lapsed");
+            self.metrics.failure(Failure::WorkerLost);
+        }
+        if !lost.is_empty() {
+            self.changes.send_replace(());
         }
         if let Some(id) = self.queue.active() {
             let lost_here: Vec<&crate::registry::Lost> = lost
@@ -315,6 +338,7 @@ impl Service {
                 .set_state(JobId(id), JobState::Running, None, now_ms);
             if let Some(j) = self.jobs.get_mut(&id) {
                 j.state = JobState::Running;
+                j.times.started_ms.get_or_insert(now_ms);
             }
             self.start_epoch(id, now_ms);
         }
@@ -362,6 +386,8 @@ impl Service {
         let (layout, phases) = plan_epoch(&job.resolved, &nodes);
         job.assembly.start_epoch(layout);
         job.phases = phases;
+        job.times.epoch_started(now_ms);
+        self.metrics.epoch_started();
         let remaining = job.epochs.begin(epoch, nodes.clone());
         let peers: Vec<Peer> = nodes
             .iter()
@@ -456,13 +482,29 @@ impl Service {
 
     fn authorize(&self, token: &str) -> Result<(), ServiceError> {
         match &self.token {
-            Some(t) if t != token => Err(ServiceError::Unauthorized),
+            Some(t) if t != token => {
+                self.metrics.message_refused(Refusal::Unauthorized);
+                Err(ServiceError::Unauthorized)
+            }
             _ => Ok(()),
         }
     }
 
     /// A tile arrives; returns a frame to write when it completes one.
+    /// Accepted and refused tiles are counted in the metrics.
     pub fn tile(&mut self, t: TileResult) -> Result<Option<FrameTask>, TileRefused> {
+        let result = self.accept_tile(t);
+        match &result {
+            Ok(_) => self.metrics.tile_done(),
+            Err(TileRefused::NotLive(_) | TileRefused::Epoch(Refused::StaleEpoch { .. })) => {
+                self.metrics.message_refused(Refusal::Stale);
+            }
+            Err(_) => self.metrics.message_refused(Refusal::Invalid),
+        }
+        result
+    }
+
+    fn accept_tile(&mut self, t: TileResult) -> Result<Option<FrameTask>, TileRefused> {
         if !self.registry.is_live(t.worker, t.incarnation) {
             return Err(TileRefused::NotLive(t.worker));
         }
@@ -515,6 +557,7 @@ impl Service {
             }
         }
         job.epochs.done.insert(frame);
+        self.metrics.frame_done(job.times.frame_done(now_ms));
         let gif = job.epochs.all_done().then(|| GifTask {
             job: job_id,
             frames: (0..job.epochs.frames_total)
@@ -529,6 +572,7 @@ impl Service {
     /// A frame could not be written.
     pub fn frame_failed(&mut self, job_id: u64, frame: u32, error: &str, now_ms: u64) {
         tracing::error!(job = job_id, frame, %error, "writing a frame failed");
+        self.metrics.failure(Failure::Frame);
         self.fail(job_id, &format!("writing frame {frame}: {error}"), now_ms);
     }
 
@@ -541,6 +585,7 @@ impl Service {
     }
 
     fn fail(&mut self, job_id: u64, error: &str, now_ms: u64) {
+        self.metrics.failure(Failure::Job);
         self.end_job(job_id, JobState::Failed, Some(error), now_ms);
     }
 
@@ -552,6 +597,7 @@ impl Service {
         }
         if let Some(job) = self.jobs.get_mut(&job_id) {
             job.state = state;
+            job.times.ended_ms = Some(now_ms);
             job.assembly.clear();
             let (epoch, nodes) = (job.epochs.epoch, job.epochs.nodes.clone());
             for n in nodes {
@@ -608,7 +654,7 @@ impl Service {
             let mut stats = JobStats {
                 workers: job.epochs.nodes.len() as u32,
                 epoch: job.epochs.epoch,
-                phases: job.phases.clone(),
+                phases: job.phases.iter().map(PhaseRun::line).collect(),
                 worker_losses: job.worker_losses,
                 lost_detect_ms: job.detect_ms.iter().copied().max().unwrap_or(0) as f64,
                 ..Default::default()
@@ -651,6 +697,7 @@ impl Service {
     }
 
     fn notify(&mut self, job_id: u64, frame: Option<u32>) {
+        self.changes.send_replace(());
         if !self.watchers.watched(job_id) {
             return;
         }
@@ -759,6 +806,7 @@ fn live_job(
         detect_ms: Vec::new(),
         phases: Vec::new(),
         reports: Reports::default(),
+        times: snapshot::JobTimes::default(),
     }
 }
 

@@ -89,6 +89,11 @@ impl Reports {
         }
     }
 
+    /// The latest counters of `worker` in `epoch`.
+    pub fn get(&self, epoch: u64, worker: u32) -> Option<&WorkerCounters> {
+        self.latest.get(&(epoch, worker))
+    }
+
     /// Adds the counters' sums to `stats`.
     pub fn sum_into(&self, stats: &mut JobStats) {
         for c in self.latest.values() {
