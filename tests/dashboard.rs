@@ -228,7 +228,7 @@ frames_per_phase = 4
     )
 }
 
-fn job<'a>(snapshot: &'a Value, id: u64) -> Option<&'a Value> {
+fn job(snapshot: &Value, id: u64) -> Option<&Value> {
     snapshot["jobs"]
         .as_array()?
         .iter()

@@ -32,8 +32,8 @@ use paravol_common::image::{Image, ImageDiff, compare};
 use paravol_common::job::{
     CameraSpec, DatasetSpec, ExecutionSpec, ImageSpec, JobSpec, ResolvedJob, SamplingSpec, TfSpec,
 };
-use paravol_common::render::reference::{REFERENCE_STEP, render_reference};
 use paravol_common::render::FrameRenderer;
+use paravol_common::render::reference::{REFERENCE_STEP, render_reference};
 use paravol_common::scene::{SceneSource, make_scene};
 use paravol_common::sim::scenario::seed_tf;
 use paravol_common::source::CellSource;
