@@ -19,6 +19,8 @@ use serde_json::Value;
 struct Dashboard {
     processes: Vec<Child>,
     http: SocketAddr,
+    /// Worker 0's own `/metrics` (PARAVOL_LISTEN_HTTP).
+    worker_http: SocketAddr,
     dir: std::path::PathBuf,
 }
 
@@ -36,12 +38,16 @@ impl Dashboard {
         let dir = support::temp_dir(name);
         let (coordinator, grpc, http) = start_coordinator(&dir);
         let mut processes = vec![coordinator];
+        let worker_http: SocketAddr = format!("127.0.0.1:{}", support::free_port())
+            .parse()
+            .unwrap();
         for i in 0..workers {
-            processes.push(support::start_worker(&dir, &format!("http://{grpc}"), i));
+            processes.push(start_worker(&dir, grpc, i, (i == 0).then_some(worker_http)));
         }
         Dashboard {
             processes,
             http,
+            worker_http,
             dir,
         }
     }
@@ -116,6 +122,35 @@ fn start_coordinator(dir: &Path) -> (Child, SocketAddr, SocketAddr) {
     let grpc = line("listening on ", "");
     let http = line("dashboard on http://", "/");
     (child, grpc, http)
+}
+
+/// Starts worker `i` with one thread; with `http`, it serves its own
+/// metrics there (set through the environment, as a service would).
+fn start_worker(dir: &Path, grpc: SocketAddr, i: usize, http: Option<SocketAddr>) -> Child {
+    let log = std::fs::File::create(dir.join(format!("worker-{i}.log"))).unwrap();
+    let mut cmd = Command::new(support::exe());
+    cmd.args(["worker", "--listen-grpc", "127.0.0.1:0"])
+        .args(["--listen-quic", "127.0.0.1:0", "--threads", "1"])
+        .args(["--coordinator", &format!("http://{grpc}")])
+        .args(["--name", &format!("w{i}")])
+        .arg("--data-root")
+        .arg(dir)
+        .env("PARAVOL_LOG", "info")
+        .env("PARAVOL_HEARTBEAT_MS", "200")
+        .stdout(Stdio::null())
+        .stderr(log);
+    if let Some(http) = http {
+        cmd.env("PARAVOL_LISTEN_HTTP", http.to_string());
+    }
+    cmd.spawn().unwrap()
+}
+
+fn sum_of(metrics: &str, name: &str) -> f64 {
+    parse_metrics(metrics)
+        .iter()
+        .filter(|(n, _)| n == name)
+        .map(|(_, v)| v)
+        .sum()
 }
 
 /// One HTTP/1.1 request with `Connection: close`; returns the status and
@@ -312,12 +347,26 @@ fn the_dashboard_shows_a_real_job_its_traffic_and_metrics_and_cancels_it() {
         "paravol_epochs_total",
         "paravol_peer_sent_bytes_total",
     ] {
-        let total: f64 = parse_metrics(&metrics)
-            .iter()
-            .filter(|(name, _)| name == rising)
-            .map(|(_, v)| v)
-            .sum();
+        let total = sum_of(&metrics, rising);
         assert!(total > 0.0, "{rising} is {total}\n{metrics}");
+    }
+    // The worker's own metrics, from the counters its heartbeats carry
+    // (polled: its next heartbeat may not have come yet).
+    let started = Instant::now();
+    loop {
+        let (status, own) = request(d.worker_http, "GET", "/metrics", "");
+        assert_eq!(status, 200, "{own}");
+        let renewals = sum_of(&own, "paravol_lease_renewals_total");
+        let lookups =
+            sum_of(&own, "paravol_cache_hits_total") + sum_of(&own, "paravol_cache_misses_total");
+        if renewals > 0.0 && lookups > 0.0 {
+            break;
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(30),
+            "worker metrics never rose\n{own}"
+        );
+        std::thread::sleep(Duration::from_millis(100));
     }
     let (status, png) = request_bytes(d.http, "GET", &format!("/api/jobs/{id}/frames/0.png"), "");
     assert_eq!(status, 200);

@@ -5,7 +5,7 @@
 //! types, no protobuf), keeps one [`Metrics`] that it updates where things
 //! happen, and runs [`serve`] on its `--listen-http` listener with its
 //! shutdown future. A daemon without a page (a worker) serves only its
-//! metrics with [`metrics_router`]. The page (`assets/`) is embedded in the binary: no CDN, no
+//! metrics with [`metrics_router`] (or [`serve_metrics`]). The page (`assets/`) is embedded in the binary: no CDN, no
 //! external fonts, because the machines have no internet.
 //!
 //! Invariants: this crate depends on no other paravol crate, so worker and
@@ -30,7 +30,9 @@ pub use model::{
     ActionError, Backend, JobId, JobState, JobView, PhaseView, Snapshot, TrafficMatrix, WorkerId,
     WorkerState, WorkerView,
 };
-pub use server::{EVENT_INTERVAL, MAX_BODY_BYTES, SHUTDOWN_GRACE, metrics_router, router, serve};
+pub use server::{
+    EVENT_INTERVAL, MAX_BODY_BYTES, SHUTDOWN_GRACE, metrics_router, router, serve, serve_metrics,
+};
 pub use view::{
     FrameStrip, JobRow, PageView, RateTracker, TrafficCell, TrafficView, WorkerRow, focus_job,
     page_view,

@@ -128,6 +128,19 @@ pub fn metrics_router(metrics: Arc<Metrics>, read_token: Option<String>) -> Rout
         .route("/healthz", get(healthz))
 }
 
+/// Serves [`metrics_router`] on `listener` until `shutdown` resolves, for a
+/// daemon that needs no axum of its own.
+pub async fn serve_metrics(
+    listener: tokio::net::TcpListener,
+    metrics: Arc<Metrics>,
+    read_token: Option<String>,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
+    axum::serve(listener, metrics_router(metrics, read_token))
+        .with_graceful_shutdown(shutdown)
+        .await
+}
+
 fn build(
     backend: Arc<dyn Backend>,
     metrics: Arc<Metrics>,

@@ -18,6 +18,7 @@ const FIELDS: &[&str] = &[
     "coordinator",
     "listen_grpc",
     "listen_quic",
+    "listen_http",
     "advertise_grpc",
     "advertise_quic",
     "data_root",
@@ -41,6 +42,8 @@ pub struct WorkerConfig {
     pub listen_grpc: String,
     /// Where the cell service listens for QUIC.
     pub listen_quic: String,
+    /// Where `/metrics` and `/healthz` are served (none: not served).
+    pub listen_http: Option<String>,
     /// The address peers should use for this worker's gRPC service (default:
     /// the bound address; set it when binding 0.0.0.0).
     pub advertise_grpc: Option<String>,
@@ -64,6 +67,7 @@ impl Default for WorkerConfig {
             coordinator: "http://127.0.0.1:7700".into(),
             listen_grpc: "127.0.0.1:0".into(),
             listen_quic: "127.0.0.1:0".into(),
+            listen_http: None,
             advertise_grpc: None,
             advertise_quic: None,
             data_root: PathBuf::from("."),
@@ -91,6 +95,8 @@ pub struct Settings {
     pub grpc: SocketAddr,
     /// Parsed QUIC listen address.
     pub quic: SocketAddr,
+    /// Parsed metrics address.
+    pub http: Option<SocketAddr>,
     /// Heartbeat interval.
     pub heartbeat: Duration,
     /// The longest wait for the coordinator to take the leave on SIGTERM.
@@ -121,6 +127,10 @@ impl WorkerConfig {
         };
         let grpc = addr("listen_grpc", &self.listen_grpc)?;
         let quic = addr("listen_quic", &self.listen_quic)?;
+        let http = match &self.listen_http {
+            Some(a) => Some(addr("listen_http", a)?),
+            None => None,
+        };
         if !(self.coordinator.starts_with("http://") || self.coordinator.starts_with("https://")) {
             return Err(ConfigError::field::<WorkerConfig>(
                 "coordinator",
@@ -142,6 +152,7 @@ impl WorkerConfig {
         Ok(Settings {
             grpc,
             quic,
+            http,
             heartbeat: Duration::from_millis(self.heartbeat_ms),
             drain: Duration::from_millis(self.drain_ms),
             config: self,

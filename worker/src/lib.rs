@@ -7,7 +7,9 @@
 //! Rooms: `epoch` (what an epoch is: id, driver events, byte counters),
 //! `runner` (the node driver, domain types only), `net`/`quic` (cell
 //! traffic), `grpc` (the one adapter between the coordinator's messages
-//! and domain types), `config`.
+//! and domain types), `config`. With `listen_http` it serves its own
+//! Prometheus `/metrics` (crate `paravol-dashboard`), fed from the same
+//! counters its heartbeats carry.
 //!
 //! Invariants:
 //! - rendering and cell preparation run on rayon or the node thread, never
@@ -53,6 +55,8 @@ pub struct Bound {
     pub grpc: SocketAddr,
     /// The QUIC endpoint.
     pub quic: SocketAddr,
+    /// `/metrics` and `/healthz` (when `listen_http` is set).
+    pub http: Option<SocketAddr>,
 }
 
 /// Runs a worker until `shutdown` completes, then drains. `ready` is told
@@ -91,10 +95,36 @@ pub async fn run(
     let quic_addr = endpoint.local_addr()?;
     tokio::spawn(net::quic_accept_loop(endpoint.clone(), Arc::clone(&router)));
     tracing::info!(grpc = %grpc_addr, quic = %quic_addr, "cell service listening");
+    let metrics = Arc::new(paravol_dashboard::Metrics::new());
+    // Dropped when `run` returns, which ends the metrics server.
+    let (_http_stop, http_stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let http_addr = match settings.http {
+        Some(addr) => {
+            let listener = tokio::net::TcpListener::bind(addr)
+                .await
+                .with_context(|| format!("binding the metrics address {addr}"))?;
+            let bound = listener.local_addr()?;
+            tracing::info!(listen_http = %bound, "metrics listening");
+            let metrics = Arc::clone(&metrics);
+            tokio::spawn(async move {
+                let stop = async move {
+                    let _ = http_stop_rx.await;
+                };
+                if let Err(e) =
+                    paravol_dashboard::serve_metrics(listener, metrics, None, stop).await
+                {
+                    tracing::error!(error = %e, "the metrics server stopped");
+                }
+            });
+            Some(bound)
+        }
+        None => None,
+    };
     if let Some(tx) = ready {
         let _ = tx.send(Bound {
             grpc: grpc_addr,
             quic: quic_addr,
+            http: http_addr,
         });
     }
     for (what, bound, advertised) in [
@@ -127,6 +157,7 @@ pub async fn run(
         advertise_grpc,
         advertise_quic,
         registered: std::sync::Mutex::new(None),
+        metrics,
     };
     tokio::select! {
         r = worker.serve() => r,
@@ -146,6 +177,8 @@ struct Worker {
     advertise_quic: String,
     /// The current registration, to leave with on shutdown.
     registered: std::sync::Mutex<Option<Registration>>,
+    /// This worker's own metrics (served with `listen_http`).
+    metrics: Arc<paravol_dashboard::Metrics>,
 }
 
 /// The registration of this worker.
@@ -253,11 +286,15 @@ impl Worker {
             let mut client = client.clone();
             let current = Arc::clone(&current);
             let every = self.settings.heartbeat;
+            let metrics = Arc::clone(&self.metrics);
+            let name = self.settings.config.name.clone();
             tokio::spawn(async move {
                 loop {
-                    let request = grpc::heartbeat(reg.id, reg.incarnation, current.counters());
+                    let counters = current.counters();
+                    metrics.worker_report(&name, &totals(&counters));
+                    let request = grpc::heartbeat(reg.id, reg.incarnation, counters);
                     match client.heartbeat(request).await {
-                        Ok(r) if r.get_ref().ok => {}
+                        Ok(r) if r.get_ref().ok => metrics.lease_renewal(),
                         Ok(r) => {
                             return format!(
                                 "the coordinator refused the heartbeat: {}",
@@ -477,5 +514,23 @@ impl Current {
             .unwrap_or_else(|e| e.into_inner())
             .clone()
             .unwrap_or_default()
+    }
+}
+
+/// The counters as metric totals; peers are labelled `worker-<id>`, the
+/// ids the coordinator gave them (a worker does not know their names).
+fn totals(c: &WorkerCounters) -> paravol_dashboard::WorkerTotals {
+    paravol_dashboard::WorkerTotals {
+        job: c.job,
+        epoch: c.epoch,
+        cache_hits: c.cache_hits,
+        cache_misses: c.cache_misses,
+        cache_evictions: c.cells_evicted,
+        blocked_ms: c.blocked_ms,
+        bytes_to: c
+            .bytes_to
+            .iter()
+            .map(|(to, bytes)| (format!("worker-{to}"), *bytes))
+            .collect(),
     }
 }
