@@ -28,6 +28,11 @@ if [[ ! -x "$paravol" ]]; then
     exit 2
 fi
 
+if ! command -v curl >/dev/null; then
+    echo "skipped: curl (which submits the job) is not installed"
+    exit 0
+fi
+
 dir="$(mktemp -d)"
 pids=()
 cleanup() {
