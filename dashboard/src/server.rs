@@ -3,12 +3,13 @@
 //!
 //! Who may call what: `/healthz`, `/login` and the static assets are open;
 //! every other GET needs a token the backend's `authorize_read` accepts
-//! (bearer header or login cookie); the two POST actions pass the request's
-//! token to the backend, which checks it exactly as the gRPC `submit` and
-//! `cancel` do, and refuse a browser request from another origin. Invariants: the backend is only called on blocking threads;
-//! no response contains a token; request bodies are capped at
-//! [`MAX_BODY_BYTES`]; the event stream polls the backend only while a client
-//! is connected.
+//! (bearer header or login cookie); the two POST actions refuse a browser
+//! request from another origin, then pass the request's token to the
+//! backend, which checks it exactly as the gRPC `submit` and `cancel` do.
+//! Invariants: the backend is only called on blocking threads; no response
+//! contains a token; request bodies are capped at [`MAX_BODY_BYTES`]; the
+//! event stream polls the backend only while a client is connected, and
+//! ends when [`serve`] shuts down.
 
 use std::convert::Infallible;
 use std::sync::Arc;
@@ -41,6 +42,9 @@ pub const EVENT_INTERVAL: Duration = Duration::from_millis(500);
 /// tile) does not flood the page.
 pub const MIN_EVENT_GAP: Duration = Duration::from_millis(100);
 
+/// How long [`serve`] lets requests finish after its shutdown signal.
+pub const SHUTDOWN_GRACE: Duration = Duration::from_secs(5);
+
 const INDEX_HTML: &str = include_str!("../assets/index.html");
 const LOGIN_HTML: &str = include_str!("../assets/login.html");
 const APP_JS: &str = include_str!("../assets/app.js");
@@ -49,9 +53,6 @@ const SNAPSHOT_PLACEHOLDER: &str = "{\"initial\":null}";
 const LOGIN_MESSAGE_PLACEHOLDER: &str = "<!--MESSAGE-->";
 const CSP: &str = "default-src 'self'; img-src 'self' data:; style-src 'self'; \
                    script-src 'self'; connect-src 'self'; frame-ancestors 'none'";
-
-/// How long [`serve`] lets requests finish after its shutdown signal.
-pub const SHUTDOWN_GRACE: Duration = Duration::from_secs(5);
 
 #[derive(Clone)]
 struct AppState {
@@ -99,6 +100,45 @@ pub async fn serve(
             Ok(())
         }
     }
+}
+
+/// Only `/metrics` and `/healthz`, for a daemon without a page (a worker's
+/// `--listen-http`). With `read_token`, `/metrics` needs it as a bearer
+/// token, compared in constant time.
+pub fn metrics_router(metrics: Arc<Metrics>, read_token: Option<String>) -> Router {
+    let read_token = Arc::new(read_token);
+    let scrape = move |headers: HeaderMap| {
+        let metrics = metrics.clone();
+        let read_token = read_token.clone();
+        async move {
+            if let Some(want) = read_token.as_ref()
+                && !request_token(&headers).is_some_and(|got| crate::tokens_match(want, &got))
+            {
+                return json_error(
+                    StatusCode::UNAUTHORIZED,
+                    "the read token is missing or wrong",
+                    None,
+                );
+            }
+            metrics_response(metrics).await
+        }
+    };
+    Router::new()
+        .route("/metrics", get(scrape))
+        .route("/healthz", get(healthz))
+}
+
+/// Serves [`metrics_router`] on `listener` until `shutdown` resolves, for a
+/// daemon that needs no axum of its own.
+pub async fn serve_metrics(
+    listener: tokio::net::TcpListener,
+    metrics: Arc<Metrics>,
+    read_token: Option<String>,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
+    axum::serve(listener, metrics_router(metrics, read_token))
+        .with_graceful_shutdown(shutdown)
+        .await
 }
 
 fn build(
@@ -414,8 +454,11 @@ async fn metrics_text(State(state): State<AppState>, headers: HeaderMap) -> Resp
     if let Err(r) = check_read(&state, &headers).await {
         return r;
     }
-    let m = state.metrics.clone();
-    match blocking(move || m.encode()).await {
+    metrics_response(state.metrics.clone()).await
+}
+
+async fn metrics_response(metrics: Arc<Metrics>) -> Response {
+    match blocking(move || metrics.encode()).await {
         Ok(text) => ([(CONTENT_TYPE, metrics::CONTENT_TYPE)], text).into_response(),
         Err(r) => r,
     }
