@@ -395,3 +395,135 @@ fn only_non_empty_cells_are_loaded() {
     let non_empty = r.empty_mask().iter().filter(|e| !**e).count();
     assert!(non_empty * 2 < r.empty_mask().len(), "{non_empty}");
 }
+
+/// Labels 0, 1, 2: a ball of 1 holding a ball of 2.
+fn label_volume(n: u32) -> Arc<Volume> {
+    let centre = Vec3::splat(n as f32 * 0.5);
+    let data: Vec<u8> = (0..voxel_count(UVec3::splat(n)))
+        .map(|i| {
+            let (x, y, z) = (i as u32 % n, (i as u32 / n) % n, i as u32 / (n * n));
+            let d = (UVec3::new(x, y, z).as_vec3() + 0.5).distance(centre);
+            if d <= n as f32 * 0.2 {
+                2
+            } else if d <= n as f32 * 0.4 {
+                1
+            } else {
+                0
+            }
+        })
+        .collect();
+    Arc::new(Volume::new(UVec3::splat(n), Vec3::ONE, VoxelData::U8(data)).unwrap())
+}
+
+/// Issue 12: on a label map with steps at 1 and 2 the fast renderer agrees
+/// with the f64 reference on the same lattice (the table interpolated
+/// across the steps and gave about 22 dB).
+#[test]
+fn i12_label_map_matches_the_reference() {
+    let n = 32;
+    let vol = label_volume(n);
+    let tf = TransferFunction {
+        opacity: vec![[0.0, 0.0], [1.0, 0.0], [1.0, 0.05], [2.0, 0.05], [2.0, 0.3]],
+        color: vec![
+            [0.0, 0.0, 0.0, 0.0],
+            [1.0, 0.0, 0.0, 0.0],
+            [1.0, 1.0, 0.6, 0.2],
+            [2.0, 1.0, 0.6, 0.2],
+            [2.0, 0.2, 0.4, 1.0],
+        ],
+    };
+    // The reference samples trilinearly; so does the fast path here.
+    for shaded in [false, true] {
+        let s = RenderSettings {
+            early_termination: 1.0,
+            ..settings(Interp::Trilinear, shaded)
+        };
+        for cam in cameras(UVec3::splat(n), Projection::Orthographic, 2) {
+            let src: Arc<dyn CellSource> =
+                Arc::new(VolumeSource::new(vol.clone(), 16, "labels").unwrap());
+            let img = render_with(src.clone(), &tf, &s, 16, &cam, 48, 48);
+            let reference = render_reference(src.as_ref(), &tf, &s, &cam, 48, 48, 1.0).unwrap();
+            let e = compare(&img, &reference).unwrap();
+            assert!(
+                e.psnr_db > 50.0,
+                "shaded {shaded}: {:.1} dB, want above 50 dB",
+                e.psnr_db
+            );
+        }
+    }
+}
+
+/// Issue 12: a constant volume shows as the top of a scaled preset, the
+/// same whatever the constant (180 rendered black with `soft`, 77 did not).
+#[test]
+fn i12_constant_volumes_render_alike() {
+    let dims = UVec3::splat(16);
+    let cam = cameras(dims, Projection::Orthographic, 1)[0];
+    for name in ["soft", "bone", "density"] {
+        let mut centres = Vec::new();
+        for value in [180u8, 77, 0, 1, 255] {
+            let vol = constant_volume(dims, value);
+            let tf = preset(name, vol.value_range()).unwrap();
+            let src: Arc<dyn CellSource> = Arc::new(VolumeSource::new(vol, 8, "const").unwrap());
+            let img = render_with(
+                src,
+                &tf,
+                &settings(Interp::Trilinear, true),
+                8,
+                &cam,
+                16,
+                16,
+            );
+            let centre = img.pixels[(8 * 16 + 8) as usize];
+            assert!(centre[3] > 0.5, "{name} on constant {value}: {centre:?}");
+            centres.push(centre);
+        }
+        for c in &centres {
+            for (a, b) in c.iter().zip(&centres[0]) {
+                assert!((a - b).abs() < 1e-3, "{name}: {centres:?}");
+            }
+        }
+    }
+}
+
+/// Issue 12: a frame with the eye on the orbit axis is the limit of the
+/// frames approaching it, and pole frames still turn with the angle.
+#[test]
+fn i12_pole_frames_are_the_limit_and_turn() {
+    // A block in one corner of the x-z plane, so a turn about y shows.
+    let n = 32u32;
+    let data: Vec<u8> = (0..voxel_count(UVec3::splat(n)))
+        .map(|i| {
+            let (x, z) = (i as u32 % n, i as u32 / (n * n));
+            if x < 12 && z < 8 { 200 } else { 0 }
+        })
+        .collect();
+    let vol = Arc::new(Volume::new(UVec3::splat(n), Vec3::ONE, VoxelData::U8(data)).unwrap());
+    let src: Arc<dyn CellSource> = Arc::new(VolumeSource::new(vol, 16, "corner").unwrap());
+    let tf = TransferFunction::ramp(50.0, 200.0, 0.1, [1.0, 0.8, 0.6]);
+    let s = settings(Interp::Trilinear, true);
+    let frame = |angle: f32, elevation_deg: f32| {
+        let path = ViewPath::Orbit {
+            axis: Axis::Y,
+            start_deg: angle,
+            step_deg: 1.0,
+            frames: 1,
+            distance: 2.5,
+            elevation_deg,
+        };
+        let cam = path.cameras(UVec3::splat(32), Vec3::ONE, Projection::Perspective, 1.0)[0];
+        render_with(src.clone(), &tf, &s, 16, &cam, 48, 48)
+    };
+    for angle in [0.0, 40.0] {
+        let near = frame(angle, 89.9);
+        let pole = frame(angle, 90.0);
+        let e = compare(&pole, &near).unwrap();
+        assert!(e.psnr_db > 35.0, "{angle}°: {:.1} dB", e.psnr_db);
+    }
+    let e = compare(&frame(0.0, 90.0), &frame(40.0, 90.0)).unwrap();
+    assert!(
+        e.psnr_db < 30.0,
+        "pole frames do not turn: {:.1} dB",
+        e.psnr_db
+    );
+}
