@@ -99,13 +99,31 @@ pub struct TileAssignment {
 }
 
 impl TileAssignment {
-    /// Square tiles dealt block-cyclically: runs of `block` consecutive
-    /// tiles (row-major) go to one node, nodes taken in turn (§4.3.1).
-    pub fn block_cyclic(grid: &TileGrid, nodes: &[NodeId], block: u32) -> TileAssignment {
-        let block = block.max(1) as usize;
+    /// Square tiles dealt in a skewed block-cyclic order: within a row,
+    /// runs of `block` consecutive tiles go to consecutive nodes, and each
+    /// row starts `row_step` nodes after the previous one, where `row_step`
+    /// is the smallest number of at least the blocks per row that is
+    /// coprime with the node count (§4.3.1, balanced). Down a column the
+    /// owners therefore cycle through every node, so no node owns a tile
+    /// column at any node count (the plain row-major deal does whenever the
+    /// blocks per row are a multiple of the node count), and over any `N`
+    /// consecutive rows every node gets the same share.
+    pub fn balanced(grid: &TileGrid, nodes: &[NodeId], block: u32) -> TileAssignment {
+        let block = block.max(1);
+        let n = nodes.len().max(1) as u64;
         let tiles = grid.tiles();
-        let owners = (0..tiles.len())
-            .map(|i| nodes[(i / block) % nodes.len()])
+        // Row-major tiles: the first row is the tiles at y = 0.
+        let tiles_x = (tiles.iter().filter(|t| t.y == 0).count() as u32).max(1);
+        let blocks_per_row = u64::from(tiles_x.div_ceil(block));
+        let row_step = coprime_at_least(blocks_per_row, n);
+        let owners = tiles
+            .iter()
+            .enumerate()
+            .map(|(i, _)| {
+                let (tx, ty) = (i as u32 % tiles_x, i as u32 / tiles_x);
+                let slot = u64::from(tx / block) + u64::from(ty) * row_step;
+                nodes[(slot % n) as usize]
+            })
             .collect();
         TileAssignment { tiles, owners }
     }
@@ -275,7 +293,7 @@ impl JobPlan {
             })
             .collect::<Result<Vec<_>, _>>()?;
         let tile_grid = TileGrid::new(width, height, tile_size.max(1));
-        let tiles = TileAssignment::block_cyclic(&tile_grid, nodes, params.tile_block);
+        let tiles = TileAssignment::balanced(&tile_grid, nodes, params.tile_block);
         let stripes = TileAssignment::stripes(width, height, nodes, params.stripe_cyclicity);
         let homes = Homes::new(nodes, params.seed);
         let mut plan = JobPlan {
@@ -342,6 +360,14 @@ impl JobPlan {
     }
 }
 
+/// The smallest `k >= from` with `gcd(k, n) == 1`.
+fn coprime_at_least(from: u64, n: u64) -> u64 {
+    fn gcd(a: u64, b: u64) -> u64 {
+        if b == 0 { a } else { gcd(b, a % b) }
+    }
+    (from..).find(|&k| gcd(k, n) == 1).unwrap_or(from)
+}
+
 impl AsRef<CellGrid> for JobPlan {
     fn as_ref(&self) -> &CellGrid {
         &self.grid
@@ -359,7 +385,7 @@ mod tests {
         fn every_tile_owned_once(w in 1u32..200, h in 1u32..200, t in 1u32..40, n in 1u32..9, block in 1u32..5, cyc in 1u32..5) {
             let nodes: Vec<NodeId> = (0..n).map(NodeId).collect();
             for assignment in [
-                TileAssignment::block_cyclic(&TileGrid::new(w, h, t), &nodes, block),
+                TileAssignment::balanced(&TileGrid::new(w, h, t), &nodes, block),
                 TileAssignment::stripes(w, h, &nodes, cyc),
             ] {
                 let mut seen = vec![0u8; (w * h) as usize];
@@ -372,6 +398,29 @@ mod tests {
                 }
                 prop_assert!(seen.iter().all(|&c| c == 1));
             }
+        }
+
+        /// The balanced deal never gives a node a whole tile column (with at
+        /// least two nodes and two rows), and node tile counts differ by at
+        /// most one row of tiles.
+        #[test]
+        fn balanced_deal_owns_no_column(cols in 1u32..40, rows in 2u32..40, n in 2u32..130, block in 1u32..4) {
+            let t = 8;
+            let grid = TileGrid::new(cols * t, rows * t, t);
+            let nodes: Vec<NodeId> = (0..n).map(NodeId).collect();
+            let deal = TileAssignment::balanced(&grid, &nodes, block);
+            prop_assert_eq!(deal.owners.len(), (cols * rows) as usize);
+            for c in 0..cols {
+                let first = deal.owners[c as usize];
+                let whole = (0..rows).all(|r| deal.owners[(r * cols + c) as usize] == first);
+                prop_assert!(!whole, "node {} owns column {}", first.0, c);
+            }
+            let mut count = vec![0u32; n as usize];
+            for o in &deal.owners {
+                count[o.0 as usize] += 1;
+            }
+            let (lo, hi) = (count.iter().min().copied().unwrap_or(0), count.iter().max().copied().unwrap_or(0));
+            prop_assert!(hi - lo <= cols.max(block), "counts {lo}..{hi}");
         }
     }
 

@@ -130,19 +130,20 @@ impl Service {
         let mut n = 0;
         for row in rows {
             let id = row.id.0;
-            let resolved =
-                match JobSpec::from_toml(&row.spec_toml).and_then(|s| s.resolve(&paravol_daemon::DataRoot::new(&self.data_root))) {
-                    Ok(r) => r,
-                    Err(e) => {
-                        let _ = self.store.set_state(
-                            row.id,
-                            JobState::Failed,
-                            Some(&e.to_string()),
-                            now_ms,
-                        );
-                        continue;
-                    }
-                };
+            let resolved = match JobSpec::from_toml(&row.spec_toml)
+                .and_then(|s| s.resolve(&paravol_daemon::DataRoot::new(&self.data_root)))
+            {
+                Ok(r) => r,
+                Err(e) => {
+                    let _ = self.store.set_state(
+                        row.id,
+                        JobState::Failed,
+                        Some(&e.to_string()),
+                        now_ms,
+                    );
+                    continue;
+                }
+            };
             let done = self.store.frames_done(row.id)?;
             tracing::info!(
                 job = id,
