@@ -237,6 +237,36 @@ impl SimResult {
         self.total_ns as f64 / 1e6 / self.frames.len().max(1) as f64
     }
 
+    /// When the initial distribution ends, ns: the time the last frame of
+    /// the first phase is done. The first phase is where every cell a node
+    /// needs is first loaded from the source and moved to it (the seed's
+    /// preprocessing stage, which its tables leave out); later phases move
+    /// only what the view change needs. `None` for a single-phase job.
+    pub fn distribution_ns(&self) -> Option<u64> {
+        if !self.frames.iter().any(|f| f.phase > 0) {
+            return None;
+        }
+        self.frames
+            .iter()
+            .filter(|f| f.phase == 0)
+            .map(|f| f.done_ns)
+            .max()
+    }
+
+    /// Mean time per frame after the initial distribution, ms: the frames
+    /// of the phases after the first over the time from the end of the
+    /// first phase to the end of the job. The same as
+    /// [`ms_per_frame`](Self::ms_per_frame) for a single-phase job.
+    pub fn ms_per_frame_after_distribution(&self) -> f64 {
+        match self.distribution_ns() {
+            Some(end) => {
+                let later = self.frames.iter().filter(|f| f.phase > 0).count();
+                self.total_ns.saturating_sub(end) as f64 / 1e6 / later.max(1) as f64
+            }
+            None => self.ms_per_frame(),
+        }
+    }
+
     /// Cells received by all nodes.
     pub fn cells_received(&self) -> u64 {
         self.per_node.iter().map(|n| n.stats.cells.received).sum()

@@ -455,3 +455,34 @@ fn auto_logs_a_reason_for_every_phase() {
     );
     let _ = Vec3::ZERO;
 }
+
+#[test]
+fn frame_time_after_distribution_leaves_the_first_phase_out() {
+    let frame = |frame, phase, done_ns| FrameReport {
+        frame,
+        phase,
+        done_ns,
+    };
+    let mut r = SimResult {
+        nodes: 1,
+        total_ns: 50_000_000,
+        frames: vec![
+            frame(0, 0, 20_000_000),
+            frame(1, 0, 30_000_000),
+            frame(2, 1, 40_000_000),
+            frame(3, 1, 50_000_000),
+        ],
+        per_node: Vec::new(),
+        phases: Vec::new(),
+        cell_loads: 0,
+        images: Vec::new(),
+    };
+    assert_eq!(r.distribution_ns(), Some(30_000_000));
+    assert!((r.ms_per_frame() - 12.5).abs() < 1e-9);
+    assert!((r.ms_per_frame_after_distribution() - 10.0).abs() < 1e-9);
+    for f in &mut r.frames {
+        f.phase = 0;
+    }
+    assert_eq!(r.distribution_ns(), None);
+    assert!((r.ms_per_frame_after_distribution() - 12.5).abs() < 1e-9);
+}

@@ -1,5 +1,5 @@
 //! `paravol sim figures`: the seed's figures (speedup, frames per phase,
-//! traversals, cache size, cell size, jumps) as JSON and charts, each point
+//! traversals, cache size, cell size, load balance vs tile size, jumps) as JSON and charts, each point
 //! a [`Scenario`] simulated with the calibrated cost model.
 //!
 //! Invariant: deterministic for a given cost model: the same command writes
@@ -25,6 +25,7 @@ use crate::output;
 struct Point {
     scenario: Scenario,
     ms_per_frame: f64,
+    ms_per_frame_after_distribution: f64,
     total_ms: f64,
     cells_received: u64,
     cells_received_per_node: f64,
@@ -40,6 +41,7 @@ fn measure(sc: &Scenario, cost: &CostModel) -> Result<(Point, SimResult)> {
     let p = Point {
         scenario: sc.clone(),
         ms_per_frame: r.ms_per_frame(),
+        ms_per_frame_after_distribution: r.ms_per_frame_after_distribution(),
         total_ms: r.total_ns as f64 / 1e6,
         cells_received: r.cells_received(),
         cells_received_per_node: r.cells_received() as f64 / n,
@@ -110,6 +112,12 @@ pub(super) fn figures(args: &FiguresArgs) -> Result<()> {
     }
     if want("cellsize") {
         summary.insert("cellsize".into(), fig_cellsize(args, &cost, slowdown)?);
+    }
+    if want("loadbalance") {
+        summary.insert(
+            "loadbalance".into(),
+            fig_loadbalance(args, &cost, slowdown, frames)?,
+        );
     }
     if want("jumps") {
         summary.insert("jumps".into(), fig_jumps(args, &cost, slowdown, frames)?);
@@ -191,10 +199,9 @@ fn fig_speedup(
                 .map(|(p, _)| p)
                 .filter(|p| p.scenario.algorithm == a)
                 .collect();
-            let t1 = pts
-                .iter()
-                .find(|p| p.scenario.nodes == 1)
-                .map_or(1.0, |p| p.ms_per_frame);
+            let one = pts.iter().find(|p| p.scenario.nodes == 1);
+            let t1 = one.map_or(1.0, |p| p.ms_per_frame);
+            let t1_after = one.map_or(1.0, |p| p.ms_per_frame_after_distribution);
             chart.series.push(Series::line(
                 a.name(),
                 pts.iter()
@@ -203,10 +210,14 @@ fn fig_speedup(
             ));
             for p in pts {
                 let s = t1 / p.ms_per_frame;
+                let s_after = t1_after / p.ms_per_frame_after_distribution;
                 rows.push(json!({
                     "algorithm": a.name(), "nodes": p.scenario.nodes,
                     "seconds_per_frame": p.ms_per_frame / 1e3, "speedup": s,
                     "efficiency": s / f64::from(p.scenario.nodes),
+                    "seconds_per_frame_after_distribution": p.ms_per_frame_after_distribution / 1e3,
+                    "speedup_after_distribution": s_after,
+                    "efficiency_after_distribution": s_after / f64::from(p.scenario.nodes),
                     "cells_received_per_node": p.cells_received_per_node,
                     "blocked_fraction": p.blocked_fraction,
                 }));
@@ -557,5 +568,95 @@ fn fig_jumps(
     chart.write(&args.out.join("jumps"))?;
     let v = serde_json::Value::Object(rows);
     write_json(&args.out, "jumps", &v)?;
+    Ok(v)
+}
+
+/// Figs 4.3 (ActiveRay) and 5.9 (RayFront): time each of 8 nodes spends
+/// per frame as a function of tile size, on simple128 and capsid256, with
+/// the balanced tile deal. A node's time is its busy time (work and
+/// messages); the spread between the busiest and the idlest node is the
+/// static load imbalance.
+fn fig_loadbalance(
+    args: &FiguresArgs,
+    cost: &CostModel,
+    slowdown: f64,
+    frames: u32,
+) -> Result<serde_json::Value> {
+    let tiles: &[u32] = if args.quick {
+        &[4, 16, 64]
+    } else {
+        &[4, 8, 16, 32, 64, 128]
+    };
+    let nodes = 8u32;
+    let algos = [SchedulerKind::ActiveRay, SchedulerKind::RayFront];
+    let mut out = serde_json::Map::new();
+    for (scene, size, cell) in [("simple", 128u32, 8u32), ("capsid", 256, 16)] {
+        let base = Scenario {
+            frames,
+            slowdown,
+            nodes,
+            ..Scenario::seed(scene, size, cell)
+        };
+        let volume = base.volume_bytes()?;
+        let cache = ((volume as f64 * 3.5) / f64::from(nodes)) as u64;
+        let scenarios: Vec<Scenario> = algos
+            .iter()
+            .flat_map(|&a| tiles.iter().map(move |&t| (a, t)))
+            .map(|(a, t)| Scenario {
+                algorithm: a,
+                tile: t,
+                cache_bytes: cache,
+                ..base.clone()
+            })
+            .collect();
+        let results = measure_all(&scenarios, cost)?;
+        let mut rows = Vec::new();
+        for &a in &algos {
+            let mut chart = Chart::new(
+                &format!(
+                    "{scene}{size}, {nodes} nodes, {}: time per frame by node",
+                    a.name()
+                ),
+                "tile size (pixels)",
+                "seconds per frame (simulated T3D)",
+            );
+            chart.log_x = true;
+            let mut lines: [Vec<(f64, f64)>; 4] = Default::default();
+            for (p, r) in results.iter().filter(|(p, _)| p.scenario.algorithm == a) {
+                let per_frame = |ns: u64| ns as f64 / 1e9 / f64::from(frames.max(1));
+                let busy: Vec<f64> = r.per_node.iter().map(|n| per_frame(n.busy_ns)).collect();
+                let lo = busy.iter().copied().fold(f64::INFINITY, f64::min);
+                let hi = busy.iter().copied().fold(0.0, f64::max);
+                let mean = busy.iter().sum::<f64>() / busy.len().max(1) as f64;
+                let t = f64::from(p.scenario.tile);
+                lines[0].push((t, lo));
+                lines[1].push((t, mean));
+                lines[2].push((t, hi));
+                lines[3].push((t, p.ms_per_frame / 1e3));
+                rows.push(json!({
+                    "algorithm": a.name(), "tile": p.scenario.tile, "nodes": nodes,
+                    "seconds_per_frame": p.ms_per_frame / 1e3,
+                    "busy_seconds_per_frame_by_node": busy,
+                    "busy_min": lo, "busy_mean": mean, "busy_max": hi,
+                    "imbalance": if mean > 0.0 { hi / mean } else { 1.0 },
+                    "blocked_fraction": p.blocked_fraction,
+                }));
+            }
+            for (name, line) in ["idlest node", "mean node", "busiest node", "frame time"]
+                .iter()
+                .zip(lines)
+            {
+                chart.series.push(Series::line(name, line));
+            }
+            chart.write(
+                &args
+                    .out
+                    .join(format!("loadbalance-{scene}{size}-{}", a.name())),
+            )?;
+        }
+        out.insert(format!("{scene}{size}"), json!(rows));
+    }
+    let v = serde_json::Value::Object(out);
+    write_json(&args.out, "loadbalance", &v)?;
     Ok(v)
 }

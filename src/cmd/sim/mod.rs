@@ -108,7 +108,7 @@ pub struct FiguresArgs {
     /// Cost model JSON from `paravol sim calibrate` (default: built in).
     #[arg(long)]
     pub calibration: Option<PathBuf>,
-    /// Only these figures (speedup, fpp, traversal, cache, cellsize, jumps).
+    /// Only these figures (speedup, fpp, traversal, cache, cellsize, loadbalance, jumps).
     #[arg(long, value_delimiter = ',')]
     pub only: Vec<String>,
 }
