@@ -126,6 +126,13 @@ pub fn plan_phases(plan: &PhaseInputs<'_>) -> Vec<Phase> {
         .first()
         .map_or(Projection::Orthographic, |f| f.projection);
     for phase in &mut phases {
+        if params.kind == SchedulerKind::CellFlow {
+            phase.reason = format!(
+                "chosen by the job; {}",
+                crate::schedule::plan::StripeAxis::of_path(plan.cameras).why()
+            );
+            continue;
+        }
         if params.kind != SchedulerKind::Auto {
             phase.reason = "chosen by the job".into();
             continue;
@@ -149,8 +156,9 @@ pub fn plan_phases(plan: &PhaseInputs<'_>) -> Vec<Phase> {
             (
                 SchedulerKind::CellFlow,
                 format!(
-                    "smooth known path and the padding ({:.1} MiB) fits the cache: CellFlow prefetches from neighbours",
-                    padding as f64 / 1048576.0
+                    "smooth known path and the padding ({:.1} MiB) fits the cache: CellFlow prefetches from neighbours; {}",
+                    padding as f64 / 1048576.0,
+                    crate::schedule::plan::StripeAxis::of_path(plan.cameras).why()
                 ),
             )
         } else {

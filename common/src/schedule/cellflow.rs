@@ -1,7 +1,11 @@
 //! CellFlow (§3.1–3.4) on one node for one phase, generalised from
 //! y-rotation to any view path known ahead.
 //!
-//! The screen is cut into full-width stripes dealt cyclically. A node's
+//! The screen is cut into stripes dealt cyclically, parallel to the axis
+//! the view turns about ([`StripeAxis`](crate::schedule::plan::StripeAxis)):
+//! vertical for an orbit about y (the seed's 3-D extrusion, §3.3), so cells
+//! flow between ring neighbours from phase to phase; rows for a turn about
+//! the screen's horizontal axis. A node's
 //! *padding* for a phase is every non-empty cell its stripes' rays enter in
 //! any frame of the phase (computed exactly by walking the rays). During
 //! phase p the node asks its ring neighbours (whose stripes border its own)

@@ -89,6 +89,52 @@ impl Homes {
     }
 }
 
+/// Which way CellFlow's stripes run: parallel to the axis the view turns
+/// about (§3.3).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum StripeAxis {
+    /// Full-width rows: the view turns about the screen's horizontal axis
+    /// (or does not turn, or rolls about the view direction).
+    Rows,
+    /// Full-height columns: the view turns about the screen's vertical
+    /// axis (an orbit about y with y up).
+    Columns,
+}
+
+impl StripeAxis {
+    /// The orientation for a path: the rotation axis of each pair of
+    /// consecutive view directions (their cross product) is compared with
+    /// the first camera's screen axes; columns when it lies mostly along
+    /// the screen's vertical, rows otherwise.
+    pub fn of_path(cameras: &[Camera]) -> StripeAxis {
+        let (mut along_up, mut along_right) = (0.0f32, 0.0f32);
+        for pair in cameras.windows(2) {
+            let (f0, right, up) = pair[0].basis();
+            let (f1, _, _) = pair[1].basis();
+            let axis = f0.cross(f1);
+            along_up += axis.dot(up).abs();
+            along_right += axis.dot(right).abs();
+        }
+        if along_up > along_right {
+            StripeAxis::Columns
+        } else {
+            StripeAxis::Rows
+        }
+    }
+
+    /// Why this orientation, for `auto`'s reason.
+    pub fn why(self) -> &'static str {
+        match self {
+            StripeAxis::Columns => {
+                "the view turns about the screen's vertical axis, so the stripes are vertical and cells flow between ring neighbours"
+            }
+            StripeAxis::Rows => {
+                "the view turns about the screen's horizontal axis (or not at all), so row stripes are parallel to it"
+            }
+        }
+    }
+}
+
 /// Screen regions (tiles, or stripes for CellFlow) and their owners.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TileAssignment {
@@ -149,6 +195,53 @@ impl TileAssignment {
             }
         }
         TileAssignment { tiles, owners }
+    }
+
+    /// Full-height vertical stripes, `cyclicity` per node, dealt
+    /// cyclically: stripe `s` (from the left) goes to node `s mod N`. The
+    /// seed's 3-D CellFlow for a rotation about the screen's vertical axis
+    /// (§3.3, Figs 3.3–3.4): the stripes are parallel to the axis, so as
+    /// the view turns, rays of a stripe move into the cells of its ring
+    /// neighbours' stripes and cells flow between neighbours.
+    pub fn column_stripes(
+        width: u32,
+        height: u32,
+        nodes: &[NodeId],
+        cyclicity: u32,
+    ) -> TileAssignment {
+        let n_stripes = (nodes.len() as u32 * cyclicity.max(1)).clamp(1, width.max(1));
+        let mut tiles = Vec::with_capacity(n_stripes as usize);
+        let mut owners = Vec::with_capacity(n_stripes as usize);
+        for s in 0..n_stripes {
+            let x0 = (u64::from(s) * u64::from(width) / u64::from(n_stripes)) as u32;
+            let x1 = (u64::from(s + 1) * u64::from(width) / u64::from(n_stripes)) as u32;
+            if x1 > x0 {
+                tiles.push(TileRect {
+                    id: crate::tile::TileId(tiles.len() as u32),
+                    x: x0,
+                    y: 0,
+                    w: x1 - x0,
+                    h: height,
+                });
+                owners.push(nodes[s as usize % nodes.len()]);
+            }
+        }
+        TileAssignment { tiles, owners }
+    }
+
+    /// CellFlow's stripes for a path: parallel to its rotation axis
+    /// ([`StripeAxis::of_path`]).
+    pub fn stripes_for(
+        axis: StripeAxis,
+        width: u32,
+        height: u32,
+        nodes: &[NodeId],
+        cyclicity: u32,
+    ) -> TileAssignment {
+        match axis {
+            StripeAxis::Rows => TileAssignment::stripes(width, height, nodes, cyclicity),
+            StripeAxis::Columns => TileAssignment::column_stripes(width, height, nodes, cyclicity),
+        }
     }
 
     /// Indices of the tiles a node owns, in order.
@@ -294,7 +387,13 @@ impl JobPlan {
             .collect::<Result<Vec<_>, _>>()?;
         let tile_grid = TileGrid::new(width, height, tile_size.max(1));
         let tiles = TileAssignment::balanced(&tile_grid, nodes, params.tile_block);
-        let stripes = TileAssignment::stripes(width, height, nodes, params.stripe_cyclicity);
+        let stripes = TileAssignment::stripes_for(
+            StripeAxis::of_path(cameras),
+            width,
+            height,
+            nodes,
+            params.stripe_cyclicity,
+        );
         let homes = Homes::new(nodes, params.seed);
         let mut plan = JobPlan {
             grid,
@@ -387,6 +486,7 @@ mod tests {
             for assignment in [
                 TileAssignment::balanced(&TileGrid::new(w, h, t), &nodes, block),
                 TileAssignment::stripes(w, h, &nodes, cyc),
+                TileAssignment::column_stripes(w, h, &nodes, cyc),
             ] {
                 let mut seen = vec![0u8; (w * h) as usize];
                 for node in &nodes {

@@ -486,3 +486,55 @@ fn frame_time_after_distribution_leaves_the_first_phase_out() {
     assert_eq!(r.distribution_ns(), None);
     assert!((r.ms_per_frame_after_distribution() - 12.5).abs() < 1e-9);
 }
+
+/// Under a y orbit CellFlow's stripes are vertical and cells really flow:
+/// every node receives cells for every phase after the first (counted as
+/// the growth of its received cells when the job gets one more phase).
+#[test]
+fn cellflow_cells_flow_in_every_phase_under_a_y_orbit() {
+    let src = source(48, 8);
+    let tf = tf(0.05);
+    let s = settings(0.97);
+    let params = AlgoParams {
+        kind: SchedulerKind::CellFlow,
+        frames_per_phase: 4,
+        cache_bytes: 10_000 * cell_bytes(&src),
+        stripe_cyclicity: 1,
+        ..AlgoParams::default()
+    };
+    for nodes in [2u32, 4] {
+        let received = |phases: u32| -> Vec<u64> {
+            let cams = orbit(&src, Projection::Orthographic, 4 * phases, 5.0);
+            let r = run(
+                &src,
+                &tf,
+                &s,
+                &cams,
+                (32, 32),
+                8,
+                nodes,
+                params.clone(),
+                &config(false),
+            );
+            assert_eq!(r.phases.len() as u32, phases);
+            assert!(
+                r.phases.iter().all(|p| p.reason.contains("vertical")),
+                "{:?}",
+                r.phases
+            );
+            r.per_node.iter().map(|n| n.stats.cells.received).collect()
+        };
+        let mut before = received(1);
+        for phases in 2..=4 {
+            let now = received(phases);
+            for (node, (a, b)) in before.iter().zip(&now).enumerate() {
+                assert!(
+                    b > a,
+                    "{nodes} nodes: node {node} received no cell for phase {}",
+                    phases - 1
+                );
+            }
+            before = now;
+        }
+    }
+}
