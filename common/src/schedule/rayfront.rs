@@ -4,8 +4,10 @@
 //!
 //! All rays of all frames of the phase over the node's tiles form one ray
 //! front. The FTBL is the list of non-empty cells those rays can enter, in
-//! front-to-back order. Cells are requested in FTBL order, at most `W + 1`
-//! ahead of the active one (the prefetch window the seed lacked, §7.1), and
+//! front-to-back order. Cells are requested in FTBL order while fewer than
+//! `W + 1` requested cells are still missing (the prefetch window the seed
+//! lacked, §7.1, counted in missing cells so that cells already held do not
+//! shorten the look-ahead), and
 //! activated one at a time: every waiting ray of every frame advances
 //! through the active cell, which then stays cached only while the budget
 //! has room for it (least recently used first out).
@@ -15,8 +17,9 @@
 //!   cells fetched equal the distinct non-home cells the rays can enter that
 //!   are not already held (exactly, without early termination) at any cache
 //!   of `W + 1` cells or more;
-//! - the window never holds more than `W + 1` cells, so memory stays bounded
-//!   by the cache budget (the window shrinks to fit a budget below `W + 1`
+//! - at most `W + 1` requested cells are awaited at a time, and the phase
+//!   pins at most the budget's worth of cells, so memory stays bounded by
+//!   the cache budget (the window shrinks to fit a budget below `W + 1`
 //!   cells);
 //! - activation order is the front's order, a valid front-to-back order for
 //!   every frame of the phase (see `render::front`).
@@ -47,7 +50,11 @@ pub struct RayFrontPhase {
     /// Index in the FTBL of the next cell to activate.
     act_pos: usize,
     pinned: BTreeSet<CellId>,
+    /// Requested cells not yet held (the window's count).
+    awaited: BTreeSet<CellId>,
     window: usize,
+    /// Cells the budget holds.
+    fits: usize,
     started: bool,
     setup_work: Work,
 }
@@ -187,7 +194,9 @@ impl RayFrontPhase {
             fetch_pos: 0,
             act_pos: 0,
             pinned,
+            awaited: BTreeSet::new(),
             window,
+            fits,
             started: false,
             setup_work: Work {
                 march,
@@ -276,6 +285,7 @@ impl RayFrontPhase {
     /// Done with a cell for this phase: it stays cached, least recently
     /// used, while the budget has room (a later phase may need it).
     fn release(&mut self, id: CellId, ctx: &mut Ctx<'_>) {
+        self.awaited.remove(&id);
         if self.pinned.remove(&id) {
             ctx.cells.unpin(id);
         }
@@ -284,12 +294,21 @@ impl RayFrontPhase {
         debug_assert!(out.is_empty(), "untracked eviction sends nothing");
     }
 
-    /// Requests cells up to the window, pinned so they stay until used.
+    /// Requests cells while fewer than `W + 1` requested cells are missing
+    /// and the budget has room for one more pinned cell; each is pinned so
+    /// it stays until used.
     fn top_up(&mut self, ctx: &mut Ctx<'_>, out: &mut Vec<Action>) {
-        while self.fetch_pos < self.ftbl.len() && self.fetch_pos - self.act_pos < self.window + 1 {
+        self.awaited.retain(|id| !ctx.cells.has(*id));
+        while self.fetch_pos < self.ftbl.len()
+            && self.awaited.len() < self.window + 1
+            && (self.pinned.len() < self.fits || self.fetch_pos == self.act_pos)
+        {
             let id = self.ftbl[self.fetch_pos];
             if self.pinned.insert(id) {
                 ctx.cells.pin(id);
+            }
+            if !ctx.cells.has(id) {
+                self.awaited.insert(id);
             }
             ctx.cells.request(id, false, out);
             self.fetch_pos += 1;
