@@ -89,6 +89,52 @@ impl Homes {
     }
 }
 
+/// Which way CellFlow's stripes run: parallel to the axis the view turns
+/// about (§3.3).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum StripeAxis {
+    /// Full-width rows: the view turns about the screen's horizontal axis
+    /// (or does not turn, or rolls about the view direction).
+    Rows,
+    /// Full-height columns: the view turns about the screen's vertical
+    /// axis (an orbit about y with y up).
+    Columns,
+}
+
+impl StripeAxis {
+    /// The orientation for a path: the rotation axis of each pair of
+    /// consecutive view directions (their cross product) is compared with
+    /// the first camera's screen axes; columns when it lies mostly along
+    /// the screen's vertical, rows otherwise.
+    pub fn of_path(cameras: &[Camera]) -> StripeAxis {
+        let (mut along_up, mut along_right) = (0.0f32, 0.0f32);
+        for pair in cameras.windows(2) {
+            let (f0, right, up) = pair[0].basis();
+            let (f1, _, _) = pair[1].basis();
+            let axis = f0.cross(f1);
+            along_up += axis.dot(up).abs();
+            along_right += axis.dot(right).abs();
+        }
+        if along_up > along_right {
+            StripeAxis::Columns
+        } else {
+            StripeAxis::Rows
+        }
+    }
+
+    /// Why this orientation, for `auto`'s reason.
+    pub fn why(self) -> &'static str {
+        match self {
+            StripeAxis::Columns => {
+                "the view turns about the screen's vertical axis, so the stripes are vertical and cells flow between ring neighbours"
+            }
+            StripeAxis::Rows => {
+                "the view turns about the screen's horizontal axis (or not at all), so row stripes are parallel to it"
+            }
+        }
+    }
+}
+
 /// Screen regions (tiles, or stripes for CellFlow) and their owners.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TileAssignment {
@@ -99,13 +145,31 @@ pub struct TileAssignment {
 }
 
 impl TileAssignment {
-    /// Square tiles dealt block-cyclically: runs of `block` consecutive
-    /// tiles (row-major) go to one node, nodes taken in turn (§4.3.1).
-    pub fn block_cyclic(grid: &TileGrid, nodes: &[NodeId], block: u32) -> TileAssignment {
-        let block = block.max(1) as usize;
+    /// Square tiles dealt in a skewed block-cyclic order: within a row,
+    /// runs of `block` consecutive tiles go to consecutive nodes, and each
+    /// row starts `row_step` nodes after the previous one, where `row_step`
+    /// is the smallest number of at least the blocks per row that is
+    /// coprime with the node count (§4.3.1, balanced). Down a column the
+    /// owners therefore cycle through every node, so no node owns a tile
+    /// column at any node count (the plain row-major deal does whenever the
+    /// blocks per row are a multiple of the node count), and over any `N`
+    /// consecutive rows every node gets the same share.
+    pub fn balanced(grid: &TileGrid, nodes: &[NodeId], block: u32) -> TileAssignment {
+        let block = block.max(1);
+        let n = nodes.len().max(1) as u64;
         let tiles = grid.tiles();
-        let owners = (0..tiles.len())
-            .map(|i| nodes[(i / block) % nodes.len()])
+        // Row-major tiles: the first row is the tiles at y = 0.
+        let tiles_x = (tiles.iter().filter(|t| t.y == 0).count() as u32).max(1);
+        let blocks_per_row = u64::from(tiles_x.div_ceil(block));
+        let row_step = coprime_at_least(blocks_per_row, n);
+        let owners = tiles
+            .iter()
+            .enumerate()
+            .map(|(i, _)| {
+                let (tx, ty) = (i as u32 % tiles_x, i as u32 / tiles_x);
+                let slot = u64::from(tx / block) + u64::from(ty) * row_step;
+                nodes[(slot % n) as usize]
+            })
             .collect();
         TileAssignment { tiles, owners }
     }
@@ -131,6 +195,53 @@ impl TileAssignment {
             }
         }
         TileAssignment { tiles, owners }
+    }
+
+    /// Full-height vertical stripes, `cyclicity` per node, dealt
+    /// cyclically: stripe `s` (from the left) goes to node `s mod N`. The
+    /// seed's 3-D CellFlow for a rotation about the screen's vertical axis
+    /// (§3.3, Figs 3.3–3.4): the stripes are parallel to the axis, so as
+    /// the view turns, rays of a stripe move into the cells of its ring
+    /// neighbours' stripes and cells flow between neighbours.
+    pub fn column_stripes(
+        width: u32,
+        height: u32,
+        nodes: &[NodeId],
+        cyclicity: u32,
+    ) -> TileAssignment {
+        let n_stripes = (nodes.len() as u32 * cyclicity.max(1)).clamp(1, width.max(1));
+        let mut tiles = Vec::with_capacity(n_stripes as usize);
+        let mut owners = Vec::with_capacity(n_stripes as usize);
+        for s in 0..n_stripes {
+            let x0 = (u64::from(s) * u64::from(width) / u64::from(n_stripes)) as u32;
+            let x1 = (u64::from(s + 1) * u64::from(width) / u64::from(n_stripes)) as u32;
+            if x1 > x0 {
+                tiles.push(TileRect {
+                    id: crate::tile::TileId(tiles.len() as u32),
+                    x: x0,
+                    y: 0,
+                    w: x1 - x0,
+                    h: height,
+                });
+                owners.push(nodes[s as usize % nodes.len()]);
+            }
+        }
+        TileAssignment { tiles, owners }
+    }
+
+    /// CellFlow's stripes for a path: parallel to its rotation axis
+    /// ([`StripeAxis::of_path`]).
+    pub fn stripes_for(
+        axis: StripeAxis,
+        width: u32,
+        height: u32,
+        nodes: &[NodeId],
+        cyclicity: u32,
+    ) -> TileAssignment {
+        match axis {
+            StripeAxis::Rows => TileAssignment::stripes(width, height, nodes, cyclicity),
+            StripeAxis::Columns => TileAssignment::column_stripes(width, height, nodes, cyclicity),
+        }
     }
 
     /// Indices of the tiles a node owns, in order.
@@ -275,8 +386,14 @@ impl JobPlan {
             })
             .collect::<Result<Vec<_>, _>>()?;
         let tile_grid = TileGrid::new(width, height, tile_size.max(1));
-        let tiles = TileAssignment::block_cyclic(&tile_grid, nodes, params.tile_block);
-        let stripes = TileAssignment::stripes(width, height, nodes, params.stripe_cyclicity);
+        let tiles = TileAssignment::balanced(&tile_grid, nodes, params.tile_block);
+        let stripes = TileAssignment::stripes_for(
+            StripeAxis::of_path(cameras),
+            width,
+            height,
+            nodes,
+            params.stripe_cyclicity,
+        );
         let homes = Homes::new(nodes, params.seed);
         let mut plan = JobPlan {
             grid,
@@ -342,6 +459,14 @@ impl JobPlan {
     }
 }
 
+/// The smallest `k >= from` with `gcd(k, n) == 1`.
+fn coprime_at_least(from: u64, n: u64) -> u64 {
+    fn gcd(a: u64, b: u64) -> u64 {
+        if b == 0 { a } else { gcd(b, a % b) }
+    }
+    (from..).find(|&k| gcd(k, n) == 1).unwrap_or(from)
+}
+
 impl AsRef<CellGrid> for JobPlan {
     fn as_ref(&self) -> &CellGrid {
         &self.grid
@@ -359,8 +484,9 @@ mod tests {
         fn every_tile_owned_once(w in 1u32..200, h in 1u32..200, t in 1u32..40, n in 1u32..9, block in 1u32..5, cyc in 1u32..5) {
             let nodes: Vec<NodeId> = (0..n).map(NodeId).collect();
             for assignment in [
-                TileAssignment::block_cyclic(&TileGrid::new(w, h, t), &nodes, block),
+                TileAssignment::balanced(&TileGrid::new(w, h, t), &nodes, block),
                 TileAssignment::stripes(w, h, &nodes, cyc),
+                TileAssignment::column_stripes(w, h, &nodes, cyc),
             ] {
                 let mut seen = vec![0u8; (w * h) as usize];
                 for node in &nodes {
@@ -372,6 +498,29 @@ mod tests {
                 }
                 prop_assert!(seen.iter().all(|&c| c == 1));
             }
+        }
+
+        /// The balanced deal never gives a node a whole tile column (with at
+        /// least two nodes and two rows), and node tile counts differ by at
+        /// most one row of tiles.
+        #[test]
+        fn balanced_deal_owns_no_column(cols in 1u32..40, rows in 2u32..40, n in 2u32..130, block in 1u32..4) {
+            let t = 8;
+            let grid = TileGrid::new(cols * t, rows * t, t);
+            let nodes: Vec<NodeId> = (0..n).map(NodeId).collect();
+            let deal = TileAssignment::balanced(&grid, &nodes, block);
+            prop_assert_eq!(deal.owners.len(), (cols * rows) as usize);
+            for c in 0..cols {
+                let first = deal.owners[c as usize];
+                let whole = (0..rows).all(|r| deal.owners[(r * cols + c) as usize] == first);
+                prop_assert!(!whole, "node {} owns column {}", first.0, c);
+            }
+            let mut count = vec![0u32; n as usize];
+            for o in &deal.owners {
+                count[o.0 as usize] += 1;
+            }
+            let (lo, hi) = (count.iter().min().copied().unwrap_or(0), count.iter().max().copied().unwrap_or(0));
+            prop_assert!(hi - lo <= cols.max(block), "counts {lo}..{hi}");
         }
     }
 
