@@ -37,6 +37,7 @@ fn sources() -> Vec<PathBuf> {
         "coordinator/src",
         "proto/src",
         "daemon/src",
+        "dashboard/src",
         "tests",
     ] {
         rust_files(&root().join(dir), &mut files);

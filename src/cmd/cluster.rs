@@ -40,6 +40,9 @@ pub struct WorkerArgs {
     /// Rendering threads (0: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Serve this worker's /metrics and /healthz here (HOST:PORT).
+    #[arg(long)]
+    pub listen_http: Option<String>,
 }
 
 /// Arguments of `paravol coordinator`.
@@ -159,6 +162,7 @@ pub fn worker(args: WorkerArgs) -> Result<()> {
     );
     set("NAME", args.name);
     set("THREADS", args.threads.map(|t| t.to_string()));
+    set("LISTEN_HTTP", args.listen_http);
     let settings = paravol_worker::config::WorkerConfig::load(args.config.as_deref(), &env)?;
     runtime()?.block_on(paravol_worker::run(settings, terminated(), None))
 }

@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 use super::strict::{exact_points, strict_path};
 use super::{
     ByteSize, DEFAULT_CACHE_BYTES, DEFAULT_IMAGE_SIDE, DEFAULT_ORBIT_FRAMES,
-    DEFAULT_ORBIT_STEP_DEG, DEFAULT_SCENE, DEFAULT_SCENE_SIZE, DEFAULT_TILE_SIZE, JobError,
+    DEFAULT_ORBIT_STEP_DEG, DEFAULT_SCENE, DEFAULT_SCENE_SIZE, DEFAULT_TILE_SIZE,
 };
 use crate::camera::{Axis, Framing, Projection, ViewPath};
 use crate::render::sample::Interp;
