@@ -55,6 +55,8 @@ pub struct LocalCluster {
     children: Vec<Child>,
     /// The coordinator's URL.
     pub url: String,
+    /// The coordinator's web dashboard.
+    pub dashboard: String,
     /// Logs and state.
     pub dir: PathBuf,
 }
@@ -83,12 +85,15 @@ impl LocalCluster {
         let mut cluster = LocalCluster {
             children: Vec::new(),
             url: String::new(),
+            dashboard: String::new(),
             dir: dir.to_path_buf(),
         };
         let mut coordinator = Command::new(&exe)
             .args([
                 "coordinator",
                 "--listen",
+                "127.0.0.1:0",
+                "--listen-http",
                 "127.0.0.1:0",
                 "--print-addr",
                 "--lease-ms",
@@ -108,8 +113,9 @@ impl LocalCluster {
             .take()
             .context("the coordinator's stdout")?;
         cluster.children.push(coordinator);
+        let mut stdout = BufReader::new(stdout);
         let mut line = String::new();
-        BufReader::new(stdout)
+        stdout
             .read_line(&mut line)
             .context("reading the coordinator's address")?;
         let addr = line
@@ -123,6 +129,15 @@ impl LocalCluster {
             })?
             .to_string();
         cluster.url = format!("http://{addr}");
+        let mut line = String::new();
+        stdout
+            .read_line(&mut line)
+            .context("reading the dashboard's address")?;
+        cluster.dashboard = line
+            .trim()
+            .strip_prefix("dashboard on ")
+            .with_context(|| format!("the coordinator printed no dashboard address: {line}"))?
+            .to_string();
         for i in 0..workers {
             let child = Command::new(&exe)
                 .args([
@@ -251,6 +266,10 @@ pub fn run(args: DemoArgs) -> Result<()> {
         cluster.url,
         args.workers,
         dir.display()
+    ));
+    output::line(&format!(
+        "dashboard: {} (jobs, workers and live cell traffic while the demo runs)",
+        cluster.dashboard
     ));
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()

@@ -878,9 +878,9 @@ fn rejects_unknown_fields_naming_the_key() {
     );
     check(
         &format!("{BASE}[camera]\nfov = 30\n"),
-        expect![[
-            r#"camera.fov: unknown field `fov`, expected `projection` or `zoom` (line 13, column 1)"#
-        ]],
+        expect![
+            "camera.fov: unknown field `fov`, expected one of `projection`, `zoom`, `framing` (line 13, column 1)"
+        ],
     );
     check(
         &format!("{BASE}[transfer_function]\npresets = \"bone\"\n"),

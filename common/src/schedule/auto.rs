@@ -129,7 +129,7 @@ pub fn plan_phases(plan: &PhaseInputs<'_>) -> Vec<Phase> {
         if params.kind == SchedulerKind::CellFlow {
             phase.reason = format!(
                 "chosen by the job; {}",
-                crate::schedule::plan::StripeAxis::of_path(plan.cameras).why()
+                crate::schedule::params::StripeAxis::of_path(plan.cameras).why()
             );
             continue;
         }
@@ -158,7 +158,7 @@ pub fn plan_phases(plan: &PhaseInputs<'_>) -> Vec<Phase> {
                 format!(
                     "smooth known path and the padding ({:.1} MiB) fits the cache: CellFlow prefetches from neighbours; {}",
                     padding as f64 / 1048576.0,
-                    crate::schedule::plan::StripeAxis::of_path(plan.cameras).why()
+                    crate::schedule::params::StripeAxis::of_path(plan.cameras).why()
                 ),
             )
         } else {

@@ -7,6 +7,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::camera::Camera;
 use crate::cell::CellGrid;
 
 /// Which scheduling algorithm renders a phase.
@@ -105,4 +106,50 @@ impl Default for AlgoParams {
 pub fn prepared_cell_bytes(grid: &CellGrid) -> u64 {
     let side = u64::from(grid.block_side());
     side * side * side * 4 + 256
+}
+
+/// Which way CellFlow's stripes run: parallel to the axis the view turns
+/// about (§3.3).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum StripeAxis {
+    /// Full-width rows: the view turns about the screen's horizontal axis
+    /// (or does not turn, or rolls about the view direction).
+    Rows,
+    /// Full-height columns: the view turns about the screen's vertical
+    /// axis (an orbit about y with y up).
+    Columns,
+}
+
+impl StripeAxis {
+    /// The orientation for a path: the rotation axis of each pair of
+    /// consecutive view directions (their cross product) is compared with
+    /// the first camera's screen axes; columns when it lies mostly along
+    /// the screen's vertical, rows otherwise.
+    pub fn of_path(cameras: &[Camera]) -> StripeAxis {
+        let (mut along_up, mut along_right) = (0.0f32, 0.0f32);
+        for pair in cameras.windows(2) {
+            let (f0, right, up) = pair[0].basis();
+            let (f1, _, _) = pair[1].basis();
+            let axis = f0.cross(f1);
+            along_up += axis.dot(up).abs();
+            along_right += axis.dot(right).abs();
+        }
+        if along_up > along_right {
+            StripeAxis::Columns
+        } else {
+            StripeAxis::Rows
+        }
+    }
+
+    /// Why this orientation, for `auto`'s reason.
+    pub fn why(self) -> &'static str {
+        match self {
+            StripeAxis::Columns => {
+                "the view turns about the screen's vertical axis, so the stripes are vertical and cells flow between ring neighbours"
+            }
+            StripeAxis::Rows => {
+                "the view turns about the screen's horizontal axis (or not at all), so row stripes are parallel to it"
+            }
+        }
+    }
 }
