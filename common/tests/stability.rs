@@ -29,6 +29,7 @@ use paravol_common::camera::{
 };
 use paravol_common::cell::CellId;
 use paravol_common::image::Image;
+use paravol_common::job::{DatasetRef, ResolvedJob, Transport};
 use paravol_common::render::front::FtbOrder;
 use paravol_common::render::kernel::{FrameShading, RayState, Shading, Traversal};
 use paravol_common::render::sample::{Interp, sample_volume};
@@ -1055,23 +1056,27 @@ fn simulate_job(
     check: bool,
 ) -> (Arc<JobPlan>, SimResult) {
     let ids: Vec<NodeId> = (0..nodes).map(NodeId).collect();
-    let ranges = src.clone();
-    let plan = Arc::new(
-        JobPlan::new(
-            src.grid(),
-            src.spacing(),
-            &|id| ranges.cell_range(id),
-            tf,
-            s,
-            cams,
-            w,
-            h,
-            tile,
-            &ids,
-            params,
-        )
-        .unwrap(),
-    );
+    let grid = src.grid();
+    let job = ResolvedJob {
+        name: "stability".into(),
+        dataset: DatasetRef::Scene {
+            name: "stability".into(),
+            size: grid.dims().max_element(),
+        },
+        dims: grid.dims(),
+        spacing: src.spacing(),
+        tf: tf.clone(),
+        settings: s.clone(),
+        cameras: cams.to_vec(),
+        width: w,
+        height: h,
+        tile_size: tile,
+        cell_size: grid.cell_size(),
+        params,
+        transport: Transport::Grpc,
+        out_of_core: false,
+    };
+    let plan = Arc::new(JobPlan::for_job(&job, src.as_ref(), &ids).unwrap());
     let config = SimConfig {
         network: NetworkConfig::preset("gige").unwrap(),
         cost: CostModel::default(),

@@ -42,7 +42,8 @@ cleanup() {
     for pid in "${pids[@]}"; do
         wait "$pid" 2>/dev/null || true
     done
-    rm -rf "$dir"
+    rm -rf "$dir" 2>/dev/null || true
+    return 0
 }
 trap cleanup EXIT
 

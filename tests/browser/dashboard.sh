@@ -82,10 +82,18 @@ log="$(mktemp)"
 chromium_pid=""
 cleanup() {
     if [[ -n "$chromium_pid" ]]; then
+        # Chromium's helper processes outlive the browser for a moment and
+        # keep writing to the profile: stop them too, then remove it, and
+        # never let the clean-up decide the test's exit status.
+        pkill -P "$chromium_pid" 2>/dev/null || true
         kill "$chromium_pid" 2>/dev/null || true
         wait "$chromium_pid" 2>/dev/null || true
     fi
-    rm -rf "$profile" "$log"
+    for _ in 1 2 3 4 5; do
+        rm -rf "$profile" "$log" 2>/dev/null && break
+        sleep 0.5
+    done
+    return 0
 }
 trap cleanup EXIT
 

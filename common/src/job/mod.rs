@@ -160,7 +160,7 @@ pub enum JobError {
 
 /// Bytes a worker keeps per prepared cell of edge `cell_size`: the f32 block
 /// with its apron plus bookkeeping (the arithmetic of
-/// [`prepared_cell_bytes`](crate::schedule::auto::prepared_cell_bytes)).
+/// [`prepared_cell_bytes`](crate::schedule::params::prepared_cell_bytes)).
 pub fn prepared_cell_bytes_for(cell_size: u32) -> u64 {
     let side = u64::from(cell_size) + 2 * u64::from(APRON);
     side * side * side * 4 + 256

@@ -967,10 +967,7 @@ fn prepared_cell_bytes_match_the_planner() {
         AlgoParams::default(),
     )
     .unwrap();
-    assert_eq!(
-        crate::schedule::auto::prepared_cell_bytes(&plan),
-        prepared_cell_bytes_for(8)
-    );
+    assert_eq!(plan.cell_bytes(), prepared_cell_bytes_for(8));
 }
 
 /// Texts spliced into specs by the mutation proptest.

@@ -61,14 +61,6 @@ pub struct PhaseInputs<'a> {
     pub params: &'a AlgoParams,
 }
 
-/// Transitional: bytes a node keeps per prepared cell of a plan's grid
-/// ([`params::prepared_cell_bytes`](crate::schedule::params::prepared_cell_bytes)),
-/// under its old name: src/cmd/render.rs and a job.rs test still call it
-/// with a plan. Remove once they call `JobPlan::cell_bytes`.
-pub fn prepared_cell_bytes(grid: &impl AsRef<CellGrid>) -> u64 {
-    crate::schedule::params::prepared_cell_bytes(grid.as_ref())
-}
-
 /// Splits the frames into phases and chooses each phase's algorithm.
 pub fn plan_phases(plan: &PhaseInputs<'_>) -> Vec<Phase> {
     let params = plan.params;

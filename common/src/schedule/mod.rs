@@ -48,10 +48,3 @@ pub use rays::{
     InOrderEnd, InOrderFrames, InOrderRays, OwnedRay, RayOutcome, TileSink, background,
     frame_params, frame_rays, kernel_params, tag, untag, walk_cells,
 };
-
-/// Transitional: the out-of-core driver under its old module name, for
-/// src/cmd/render.rs (`schedule::local::run_local`). Remove when it calls
-/// [`out_of_core::run_out_of_core`].
-pub mod local {
-    pub use super::out_of_core::run_out_of_core as run_local;
-}

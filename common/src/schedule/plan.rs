@@ -306,10 +306,10 @@ impl JobPlan {
         )
     }
 
-    /// Plans a job from its parts (prefer [`JobPlan::for_job`]; this long
-    /// form stays for the callers that have no resolved job yet).
+    /// Plans a job from its parts: the crate's own tests and the out-of-core
+    /// driver's re-planning; everything else plans with [`JobPlan::for_job`].
     #[allow(clippy::too_many_arguments)]
-    pub fn new(
+    pub(crate) fn new(
         grid: CellGrid,
         spacing: glam::Vec3,
         cell_range: &dyn Fn(CellId) -> crate::volume::ValueRange,
@@ -420,12 +420,6 @@ fn coprime_at_least(from: u64, n: u64) -> u64 {
         if b == 0 { a } else { gcd(b, a % b) }
     }
     (from..).find(|&k| gcd(k, n) == 1).unwrap_or(from)
-}
-
-impl AsRef<CellGrid> for JobPlan {
-    fn as_ref(&self) -> &CellGrid {
-        &self.grid
-    }
 }
 
 #[cfg(test)]
