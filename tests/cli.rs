@@ -260,7 +260,7 @@ fn the_readme_job_example_is_a_valid_job() {
     let spec = paravol_common::job::JobSpec::from_toml(&block[open..close])
         .unwrap_or_else(|e| panic!("the README's job example: {e}"));
     let resolved = spec
-        .resolve(std::env::temp_dir().as_path())
+        .resolve(&paravol_common::job::ScenesOnly)
         .unwrap_or_else(|e| panic!("the README's job example: {e}"));
     assert_eq!(resolved.cameras.len(), 120);
 }

@@ -194,7 +194,10 @@ transport = "{transport}"
 
 /// The single-process frames of a spec, as PNG bytes.
 fn expected_pngs(spec_text: &str, dir: &Path) -> Vec<Vec<u8>> {
-    let resolved = JobSpec::from_toml(spec_text).unwrap().resolve(dir).unwrap();
+    let resolved = JobSpec::from_toml(spec_text)
+        .unwrap()
+        .resolve(&paravol_daemon::DataRoot::new(dir))
+        .unwrap();
     let source = resolved.open_source().unwrap();
     let r = FrameRenderer::new(
         Arc::clone(&source),

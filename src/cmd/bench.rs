@@ -115,7 +115,7 @@ fn case_spec(case: &Case, frames: u32) -> JobSpec {
 
 fn run_case(case: &Case, frames: u32, warmup: u32) -> Result<CaseResult> {
     let job = case_spec(case, frames)
-        .resolve(std::path::Path::new(""))
+        .resolve(&paravol_common::job::ScenesOnly)
         .with_context(|| format!("case {}", case.name))?;
     let source = job.open_source()?;
     let renderer = FrameRenderer::new(

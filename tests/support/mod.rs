@@ -222,7 +222,10 @@ pub async fn wait_job(client: &mut CoordinatorClient<Channel>, job: u64) -> pb::
         .await
         .unwrap()
     {
-        let end = matches!(e.state.as_str(), "finished" | "failed" | "cancelled");
+        let end = matches!(
+            e.job_state(),
+            pb::JobState::Finished | pb::JobState::Failed | pb::JobState::Cancelled
+        );
         last = Some(e);
         if end {
             break;

@@ -148,13 +148,13 @@ mod tests {
             "[dataset]\nscene = \"simple\"\nsize = 16\n[path]\nkind = \"orbit\"\naxis = \"y\"\nstart_deg = 0.0\nstep_deg = 5.0\nframes = 6\ndistance = 2.5\nelevation_deg = 10.0\n",
         )
         .unwrap()
-        .resolve(std::path::Path::new("/nonexistent"))
+        .resolve(&paravol_common::job::ScenesOnly)
         .unwrap()
     }
 
     #[test]
     fn assignments_decode_and_bad_ones_are_refused() {
-        let no_root = std::path::Path::new("/nonexistent");
+        let no_root = &paravol_common::job::ScenesOnly;
         let job = job();
         let start = pb::Assignment {
             kind: Some(pb::assignment::Kind::Start(pb::StartJob {

@@ -71,7 +71,7 @@ pub use crate::camera::{DEFAULT_ORBIT_DISTANCE, MAX_FRAMES, MAX_IMAGE_SIDE, MAX_
 pub use crate::tile::DEFAULT_TILE_SIZE;
 pub use crate::units::ByteSize;
 pub use check::check_relative;
-pub use resolve::{DatasetOpener, DatasetRef, ResolvedJob, volume_name};
+pub use resolve::{DatasetOpener, DatasetRef, ResolvedJob, ScenesOnly, volume_name};
 pub use spec::{
     CameraSpec, DatasetSpec, ExecutionSpec, ImageSpec, JobSpec, SamplingSpec, TfSpec, Transport,
     default_path,

@@ -67,10 +67,13 @@ pub trait DatasetOpener {
     }
 }
 
-/// A bare path opens no file: it resolves jobs of built-in scenes only and
-/// refuses every dataset path, since nothing would confine it. Callers that
-/// open files pass a `paravol_daemon::DataRoot`.
-impl DatasetOpener for Path {
+/// The opener of callers that render built-in scenes only (benchmarks, the
+/// simulator, tests): it refuses every dataset path, since nothing would
+/// confine it. Callers that open files pass a `paravol_daemon::DataRoot`.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct ScenesOnly;
+
+impl DatasetOpener for ScenesOnly {
     fn locate(&self, field: &str, rel: &Path) -> Result<PathBuf, JobError> {
         Err(invalid(
             field,

@@ -237,7 +237,7 @@ fn resolves_typed_values() {
     assert_eq!(job.params.cache_bytes, 1 << 20);
     assert_eq!(job.params.seed, AlgoParams::default().seed);
 
-    let demo = demo_spec().resolve(Path::new("/nonexistent")).unwrap();
+    let demo = demo_spec().resolve(&ScenesOnly).unwrap();
     assert_eq!(demo.frames(), 120);
     assert_eq!(demo_spec().frames(), 120);
     assert_eq!(
@@ -520,11 +520,10 @@ fn confines_store_paths_to_the_data_root() {
     std::fs::write(root.join("volumes/bad.pvs"), b"not a store at all").unwrap();
     expect![[r#"dataset.store: <root>/volumes/bad.pvs: not a paravol store (it starts with [6e, 6f, 74, 20, 61, 20, 73, 74], not the magic "PARAVOLS")"#]]
         .assert_eq(&outcome(&store("volumes/bad.pvs"), &root));
-    // A bare path resolves scenes only: it confines nothing, so it opens
-    // nothing.
+    // The scenes-only opener confines nothing, so it opens nothing.
     let err = JobSpec::from_toml(STORE_BASE)
         .unwrap()
-        .resolve(root.as_ref() as &Path)
+        .resolve(&ScenesOnly)
         .unwrap_err()
         .to_string();
     assert!(err.contains("built-in scenes only"), "{err}");
@@ -1253,5 +1252,5 @@ fn out_of_core_is_an_additive_key() {
     let on = JobSpec::from_toml(&format!("{BASE}[execution]\nout_of_core = true\n")).unwrap();
     assert!(on.execution.out_of_core);
     assert_eq!(JobSpec::from_toml(&on.to_toml()).unwrap(), on);
-    assert!(on.resolve(Path::new("/nonexistent")).unwrap().out_of_core);
+    assert!(on.resolve(&ScenesOnly).unwrap().out_of_core);
 }

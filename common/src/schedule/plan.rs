@@ -500,7 +500,7 @@ frames_per_phase = 2
 "#,
         )
         .unwrap();
-        let job = spec.resolve(std::path::Path::new("")).unwrap();
+        let job = spec.resolve(&crate::job::ScenesOnly).unwrap();
         let source = job.open_source().unwrap();
         let nodes = [NodeId(0), NodeId(1)];
         let plan = JobPlan::for_job(&job, source.as_ref(), &nodes).unwrap();

@@ -9,7 +9,6 @@
 //! - the serialised form of [`Scenario`] is part of `paravol sim figures`'
 //!   JSON: its field names and order are stable.
 
-use std::path::Path;
 use std::sync::Arc;
 
 use serde::Serialize;
@@ -229,7 +228,7 @@ impl Scenario {
 
     /// The resolved job (a built-in scene: no data root is read).
     pub fn resolve(&self) -> Result<ResolvedJob, SimError> {
-        let mut job = self.spec().resolve(Path::new(""))?;
+        let mut job = self.spec().resolve(&crate::job::ScenesOnly)?;
         job.cameras.truncate(self.frames as usize);
         Ok(job)
     }

@@ -32,7 +32,7 @@ step = 0.37
 "#;
     JobSpec::from_toml(text)
         .unwrap()
-        .resolve(Path::new("/nonexistent"))
+        .resolve(&paravol_common::job::ScenesOnly)
         .unwrap()
 }
 
@@ -50,7 +50,7 @@ fn a_scene_job_round_trips_bit_for_bit() {
     let job = scene_job();
     assert!(job.settings.shading.is_some());
     let wire = job_to_wire(&job).unwrap();
-    let back = job_from_wire(wire, Path::new("/nonexistent")).unwrap();
+    let back = job_from_wire(wire, &paravol_common::job::ScenesOnly).unwrap();
     assert_eq!(back, job);
     assert_eq!(back.cameras.len(), 7);
     for (a, b) in back.cameras.iter().zip(&job.cameras) {
@@ -102,7 +102,11 @@ fn a_store_travels_relative_and_is_confined_to_the_receivers_root() {
     portable.dataset = DatasetRef::File {
         path: "v/small.pvs".into(),
     };
-    let err = job_from_wire(job_to_wire(&portable).unwrap(), Path::new("/")).unwrap_err();
+    let err = job_from_wire(
+        job_to_wire(&portable).unwrap(),
+        &paravol_common::job::ScenesOnly,
+    )
+    .unwrap_err();
     assert!(err.to_string().contains("dataset.file"), "{err}");
 }
 
@@ -110,7 +114,7 @@ fn a_store_travels_relative_and_is_confined_to_the_receivers_root() {
 fn refused(field: &str, f: impl FnOnce(&mut pb::ResolvedJob)) {
     let mut wire = job_to_wire(&scene_job()).unwrap();
     f(&mut wire);
-    let err = job_from_wire(wire, Path::new("/nonexistent")).unwrap_err();
+    let err = job_from_wire(wire, &paravol_common::job::ScenesOnly).unwrap_err();
     assert!(
         err.to_string().contains(field),
         "expected a refusal naming {field}, got {err}"

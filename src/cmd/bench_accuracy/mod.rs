@@ -202,7 +202,7 @@ impl Scene {
             },
         };
         let job = match &root {
-            None => spec.resolve(Path::new("")),
+            None => spec.resolve(&paravol_common::job::ScenesOnly),
             Some(dir) => spec.resolve(&paravol_daemon::DataRoot::new(dir)),
         }
         .with_context(|| format!("setting {}", s.name))?;

@@ -92,7 +92,7 @@ pub(super) fn calibrate(args: &CalibrateArgs) -> Result<()> {
             // The scene's own preset.
             spec.transfer_function = None;
         }
-        let job = spec.resolve(std::path::Path::new(""))?;
+        let job = spec.resolve(&paravol_common::job::ScenesOnly)?;
         let source: Arc<dyn CellSource> = job.open_source()?;
         let r = FrameRenderer::new(source.clone(), &job.tf, job.settings.clone(), 16, 1 << 30)?;
         let cams = &job.cameras;
