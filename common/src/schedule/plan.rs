@@ -132,24 +132,7 @@ impl TileAssignment {
     /// Full-width horizontal stripes, `cyclicity` per node, dealt
     /// cyclically (§3.2.2): stripe `s` goes to node `s mod N`.
     pub fn stripes(width: u32, height: u32, nodes: &[NodeId], cyclicity: u32) -> TileAssignment {
-        let n_stripes = (nodes.len() as u32 * cyclicity.max(1)).clamp(1, height.max(1));
-        let mut tiles = Vec::with_capacity(n_stripes as usize);
-        let mut owners = Vec::with_capacity(n_stripes as usize);
-        for s in 0..n_stripes {
-            let y0 = (u64::from(s) * u64::from(height) / u64::from(n_stripes)) as u32;
-            let y1 = (u64::from(s + 1) * u64::from(height) / u64::from(n_stripes)) as u32;
-            if y1 > y0 {
-                tiles.push(TileRect {
-                    id: crate::tile::TileId(tiles.len() as u32),
-                    x: 0,
-                    y: y0,
-                    w: width,
-                    h: y1 - y0,
-                });
-                owners.push(nodes[s as usize % nodes.len()]);
-            }
-        }
-        TileAssignment { tiles, owners }
+        TileAssignment::cyclic_stripes(height, nodes, cyclicity, |y0, h| (0, y0, width, h))
     }
 
     /// Full-height vertical stripes, `cyclicity` per node, dealt
@@ -164,19 +147,31 @@ impl TileAssignment {
         nodes: &[NodeId],
         cyclicity: u32,
     ) -> TileAssignment {
-        let n_stripes = (nodes.len() as u32 * cyclicity.max(1)).clamp(1, width.max(1));
+        TileAssignment::cyclic_stripes(width, nodes, cyclicity, |x0, w| (x0, 0, w, height))
+    }
+
+    /// Cuts `extent` pixels into `nodes × cyclicity` near-equal stripes
+    /// dealt cyclically; `rect(start, len)` places a stripe as (x, y, w, h).
+    fn cyclic_stripes(
+        extent: u32,
+        nodes: &[NodeId],
+        cyclicity: u32,
+        rect: impl Fn(u32, u32) -> (u32, u32, u32, u32),
+    ) -> TileAssignment {
+        let n_stripes = (nodes.len() as u32 * cyclicity.max(1)).clamp(1, extent.max(1));
         let mut tiles = Vec::with_capacity(n_stripes as usize);
         let mut owners = Vec::with_capacity(n_stripes as usize);
         for s in 0..n_stripes {
-            let x0 = (u64::from(s) * u64::from(width) / u64::from(n_stripes)) as u32;
-            let x1 = (u64::from(s + 1) * u64::from(width) / u64::from(n_stripes)) as u32;
-            if x1 > x0 {
+            let a = (u64::from(s) * u64::from(extent) / u64::from(n_stripes)) as u32;
+            let b = (u64::from(s + 1) * u64::from(extent) / u64::from(n_stripes)) as u32;
+            if b > a {
+                let (x, y, w, h) = rect(a, b - a);
                 tiles.push(TileRect {
                     id: crate::tile::TileId(tiles.len() as u32),
-                    x: x0,
-                    y: 0,
-                    w: x1 - x0,
-                    h: height,
+                    x,
+                    y,
+                    w,
+                    h,
                 });
                 owners.push(nodes[s as usize % nodes.len()]);
             }
