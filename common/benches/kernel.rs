@@ -13,8 +13,9 @@ use std::sync::Arc;
 
 use glam::Vec3;
 use paravol_common::camera::{Axis, Camera, Framing, Projection, ViewPath};
-use paravol_common::cell::DEFAULT_CELL_SIZE;
+use paravol_common::cell::{CellId, DEFAULT_CELL_SIZE};
 use paravol_common::render::kernel::Shading;
+use paravol_common::render::sample::PreparedCell;
 use paravol_common::render::{FrameRenderer, RenderSettings};
 use paravol_common::scene::{SceneSource, make_scene};
 use paravol_common::source::CellSource;
@@ -22,7 +23,43 @@ use paravol_common::tf::{Lut, TransferFunction, preset};
 use paravol_common::volume::ValueRange;
 
 fn main() {
+    // `PARAVOL_PROFILE_FRAMES=n`: render n frames of the capsid case after
+    // the warm-up and print the kernel counters instead of benchmarking:
+    // the run to give `valgrind --tool=callgrind` (whose instruction counts
+    // are stable on a loaded machine), e.g. with
+    // `--toggle-collect='*profile_frames*'`.
+    if let Some(n) = std::env::var("PARAVOL_PROFILE_FRAMES")
+        .ok()
+        .and_then(|s| s.parse::<usize>().ok())
+    {
+        let frame = frame_setup();
+        for cam in &frame.cameras {
+            frame
+                .renderer
+                .render(cam, frame.side, frame.side)
+                .expect("warm-up frame");
+        }
+        profile_frames(&frame, n);
+        return;
+    }
     divan::main();
+}
+
+/// Renders `n` frames of the orbit and prints their summed counters.
+#[inline(never)]
+fn profile_frames(frame: &Frame, n: usize) {
+    let mut march = paravol_common::render::kernel::MarchStats::default();
+    let mut rays = 0;
+    for i in 0..n {
+        let cam = &frame.cameras[i % frame.cameras.len()];
+        let (_, stats) = frame
+            .renderer
+            .render(cam, frame.side, frame.side)
+            .expect("frame");
+        march.add(&stats.march);
+        rays += stats.rays;
+    }
+    println!("frames {n} rays {rays} {march:?}");
 }
 
 /// The capsid/simple transfer function of `paravol bench render`.
@@ -119,6 +156,25 @@ fn lut_lookup(bencher: divan::Bencher, kind: &str) {
         }
         acc
     });
+}
+
+/// Preparing one cell for sampling (f32 values and the occupancy bytes
+/// for the table): what a cache miss costs besides the load. The cell is
+/// the non-empty cell of capsid 256³ with the widest value range, loaded
+/// once outside the timing.
+#[divan::bench(sample_count = 20)]
+fn prepare_cell(bencher: divan::Bencher) {
+    let scene = make_scene("capsid", size()).expect("capsid scene");
+    let source = SceneSource::new(scene, DEFAULT_CELL_SIZE).expect("scene source");
+    let lut = Lut::new(&seed_tf(0.01), 1.0);
+    let grid = source.grid();
+    let id = (0..grid.n_cells())
+        .map(CellId)
+        .filter(|&id| !lut.is_transparent(source.cell_range(id)))
+        .max_by_key(|&id| source.cell_range(id).max as i64 - source.cell_range(id).min as i64)
+        .expect("a non-empty cell");
+    let raw = source.load_cell(id).expect("cell");
+    bencher.bench_local(|| PreparedCell::new(divan::black_box(&raw), Some(&lut)));
 }
 
 /// Building the table for a job.
