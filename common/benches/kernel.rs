@@ -47,6 +47,7 @@ fn main() {
 
 /// Renders `n` frames of the orbit and prints their summed counters.
 #[inline(never)]
+#[allow(clippy::print_stdout)] // a benchmark's output is its figures
 fn profile_frames(frame: &Frame, n: usize) {
     let mut march = paravol_common::render::kernel::MarchStats::default();
     let mut rays = 0;
