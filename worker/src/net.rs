@@ -9,16 +9,22 @@
 //! `schedule::cells`).
 //!
 //! Invariants:
-//! - messages of another job or epoch are dropped on arrival;
-//! - every frame is length-prefixed and capped at `MAX_MESSAGE_BYTES`;
-//!   cells are decompressed with a hard cap of one block (`proto`);
+//! - messages of another job or epoch are dropped on arrival, except
+//!   control messages for the next epoch, held within byte bounds per
+//!   sender and in all ([`Router`]); every drop is counted
+//!   ([`RouterCounters`]) and refusals are logged with the claimed sender;
+//! - every message is capped at the largest legal cell message: of any job
+//!   on the gRPC service ([`max_any_peer_message_bytes`]), of the running
+//!   epoch's grid for QUIC frames (checked before the frame is allocated)
+//!   and for every message dispatched; cells are decompressed with a hard
+//!   cap of one block (`proto`);
 //! - QUIC peers are authenticated by pinning the certificate each worker
 //!   registered with the coordinator.
 
 use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use paravol_common::cell::CellGrid;
 use paravol_common::job::Transport;
@@ -30,9 +36,7 @@ use paravol_daemon::backoff::{Backoff, connect_forever};
 use paravol_proto::pb::worker_client::WorkerClient;
 use paravol_proto::pb::worker_server::{Worker, WorkerServer};
 use paravol_proto::pb::{CellsReply, PeerMessage};
-use paravol_proto::{
-    Incoming, MAX_MESSAGE_BYTES, cell_message, decode_cell, decode_peer, encode_peer,
-};
+use paravol_proto::{Incoming, cell_message, decode_cell, decode_peer, encode_peer};
 use prost::Message;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::UnboundedReceiverStream;
@@ -56,21 +60,132 @@ pub struct Route {
     pub traffic: Arc<Traffic>,
 }
 
-/// Messages that arrived for an epoch this worker has not started yet are
-/// held, up to this many bytes, and handed over when it starts (a peer may
-/// get its assignment first and ask for cells at once).
-const EARLY_CAP_BYTES: u64 = 256 << 20;
+/// Early messages (for the next epoch, not started here yet) held per
+/// claimed sender. Only control messages arrive early (nobody can answer a
+/// request this worker has not made), and one is some 20 bytes, so this
+/// holds tens of thousands of requests.
+pub const EARLY_PEER_BYTES: u64 = 1 << 20;
+
+/// Early messages held in all.
+pub const EARLY_CAP_BYTES: u64 = 8 << 20;
+
+/// The largest frame read before any epoch is running: a control message.
+pub const CONTROL_FRAME_BYTES: usize = 1 << 10;
+
+/// How long an early message is held before it is dropped.
+pub const EARLY_TTL: Duration = Duration::from_secs(60);
+
+/// Protobuf framing around a cell's compressed voxels (ids, flags, tags).
+const PEER_MESSAGE_OVERHEAD: usize = 256;
+
+/// zstd's worst case for `n` input bytes (`ZSTD_COMPRESSBOUND`).
+const fn zstd_bound(n: usize) -> usize {
+    let small = if n < (128 << 10) {
+        ((128 << 10) - n) >> 11
+    } else {
+        0
+    };
+    n + (n >> 8) + small
+}
+
+/// The largest legal peer message of a job with this grid and voxel type:
+/// one block, incompressible, with its framing.
+pub fn max_peer_message_bytes(grid: &CellGrid, ty: VoxelType) -> usize {
+    zstd_bound(grid.block_voxels() * ty.size_bytes()) + PEER_MESSAGE_OVERHEAD
+}
+
+/// The largest legal peer message of any job: a block of the largest cell
+/// side in f32. The cell service's decoding limit.
+pub fn max_any_peer_message_bytes() -> usize {
+    let side = paravol_common::job::MAX_CELL_SIZE as usize + 2 * paravol_common::cell::APRON as usize;
+    zstd_bound(side * side * side * VoxelType::F32.size_bytes()) + PEER_MESSAGE_OVERHEAD
+}
+
+/// What the router dropped, for counters and tests.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub struct RouterCounters {
+    /// Messages of an epoch that already ran here (peers finishing late).
+    pub stale: u64,
+    /// Messages refused: malformed, oversized, for an epoch that is not the
+    /// next of a known job, early cells, or over the early bounds.
+    pub refused: u64,
+}
+
+#[derive(Debug)]
+struct Early {
+    pm: PeerMessage,
+    bytes: u64,
+    at: Instant,
+}
 
 #[derive(Debug, Default)]
 struct RouterState {
     route: Option<Route>,
     /// The newest epoch ever installed; anything older is stale.
     newest: Option<EpochId>,
-    early: Vec<(PeerMessage, u64)>,
+    early: Vec<Early>,
     early_bytes: u64,
+    early_by_peer: HashMap<u32, u64>,
+    counters: RouterCounters,
+}
+
+impl RouterState {
+    /// Whether messages for `k` may be held until it starts: the next epoch
+    /// of the newest job, or an epoch of a job not seen here yet (a worker
+    /// learns of a job only when its epoch starts).
+    fn is_next(&self, k: (u64, u64)) -> bool {
+        match self.newest {
+            None => true,
+            Some(n) => (k.0 == n.job && k.1 == n.epoch + 1) || k.0 > n.job,
+        }
+    }
+
+    fn forget(&mut self, e: &Early) {
+        self.early_bytes -= e.bytes;
+        if let Some(b) = self.early_by_peer.get_mut(&e.pm.from) {
+            *b -= e.bytes;
+            if *b == 0 {
+                self.early_by_peer.remove(&e.pm.from);
+            }
+        }
+    }
+
+    /// Drops early messages held too long, or for epochs no longer next.
+    fn prune(&mut self, now: Instant) {
+        let early = std::mem::take(&mut self.early);
+        for e in early {
+            let k = (e.pm.job_id, e.pm.epoch);
+            if now.duration_since(e.at) > EARLY_TTL || !self.is_next(k) {
+                self.forget(&e);
+                self.counters.refused += 1;
+            } else {
+                self.early.push(e);
+            }
+        }
+    }
+
+    fn refuse(&mut self, pm: &PeerMessage, bytes: u64, why: &str) {
+        self.counters.refused += 1;
+        let n = self.counters.refused;
+        if n <= 16 || n.is_power_of_two() {
+            tracing::warn!(
+                peer = pm.from,
+                job = pm.job_id,
+                epoch = pm.epoch,
+                bytes,
+                refused = n,
+                "refused a peer message: {why}"
+            );
+        }
+    }
 }
 
 /// Routes messages to the current epoch's driver.
+///
+/// Invariants: a message is dispatched only to the epoch it names; held
+/// early messages are control messages for the next epoch of a known job
+/// (or a job not seen yet), at most [`EARLY_PEER_BYTES`] per claimed sender
+/// and [`EARLY_CAP_BYTES`] in all, for at most [`EARLY_TTL`].
 #[derive(Debug, Default)]
 pub struct Router {
     state: std::sync::Mutex<RouterState>,
@@ -80,13 +195,39 @@ fn key(e: EpochId) -> (u64, u64) {
     (e.job, e.epoch)
 }
 
+fn carries_cell(pm: &PeerMessage) -> bool {
+    use paravol_proto::pb::peer_message::Msg as M;
+    matches!(pm.msg, Some(M::Data(_) | M::Ret(_)))
+}
+
 impl Router {
     fn lock(&self) -> std::sync::MutexGuard<'_, RouterState> {
         self.state.lock().unwrap_or_else(|e| e.into_inner())
     }
 
+    /// What was dropped so far.
+    pub fn counters(&self) -> RouterCounters {
+        self.lock().counters
+    }
+
+    /// Bytes of early messages held now.
+    pub fn early_bytes(&self) -> u64 {
+        self.lock().early_bytes
+    }
+
+    /// The largest frame worth reading now: the current epoch's largest
+    /// legal message, or a control message when no epoch runs (cells never
+    /// arrive early). Readers refuse larger frames before allocating.
+    pub fn max_frame_bytes(&self) -> usize {
+        match &self.lock().route {
+            Some(r) => max_peer_message_bytes(&r.grid, r.voxel_type).max(CONTROL_FRAME_BYTES),
+            None => CONTROL_FRAME_BYTES,
+        }
+    }
+
     /// Sets (or clears) the current epoch; messages that arrived early for
-    /// it are delivered now, in arrival order.
+    /// it are delivered now, in arrival order, and those no longer for the
+    /// next epoch are dropped.
     pub fn set(&self, route: Option<Route>) {
         let mut st = self.lock();
         if let Some(r) = &route
@@ -97,52 +238,79 @@ impl Router {
         st.route = route.clone();
         let Some(route) = route else { return };
         let early = std::mem::take(&mut st.early);
-        st.early_bytes = 0;
-        for (pm, bytes) in early {
-            let k = (pm.job_id, pm.epoch);
-            if k == key(route.epoch) {
-                route.traffic.add_received(bytes);
-                dispatch(&route, pm);
-            } else if k > key(route.epoch) {
-                st.early_bytes += bytes;
-                st.early.push((pm, bytes));
+        let mut held = Vec::new();
+        for e in early {
+            if (e.pm.job_id, e.pm.epoch) == key(route.epoch) {
+                st.forget(&e);
+                route.traffic.add_received(e.bytes);
+                if !dispatch(&route, e.pm) {
+                    st.counters.refused += 1;
+                }
+            } else {
+                held.push(e);
             }
         }
+        st.early = held;
+        st.prune(Instant::now());
     }
 
     /// Hands a message to the current epoch's driver (cells decoded and
-    /// prepared on rayon first); holds it if it is for an epoch not started
-    /// yet; drops it if it is stale.
+    /// prepared on rayon first); holds it if it is for the next epoch;
+    /// drops and counts anything else.
     pub fn deliver(&self, pm: PeerMessage, wire_bytes: u64) {
         let mut st = self.lock();
         let k = (pm.job_id, pm.epoch);
         if let Some(route) = &st.route
             && k == key(route.epoch)
         {
+            if wire_bytes > max_peer_message_bytes(&route.grid, route.voxel_type) as u64 {
+                st.refuse(&pm, wire_bytes, "larger than the epoch's largest cell");
+                return;
+            }
             route.traffic.add_received(wire_bytes);
-            dispatch(route, pm);
+            if !dispatch(route, pm) {
+                st.counters.refused += 1;
+            }
             return;
         }
         if st.newest.is_some_and(|n| k <= key(n)) {
-            return; // stale: an epoch that ran here already
+            st.counters.stale += 1; // an epoch that ran here already
+            return;
         }
-        if st.early_bytes + wire_bytes > EARLY_CAP_BYTES {
-            tracing::warn!(
-                job = pm.job_id,
-                epoch = pm.epoch,
-                "dropping a message for an epoch not started here: the early buffer is full"
-            );
+        if !st.is_next(k) {
+            st.refuse(&pm, wire_bytes, "not for the next epoch of a known job");
+            return;
+        }
+        if carries_cell(&pm) {
+            st.refuse(&pm, wire_bytes, "a cell for an epoch not started here");
+            return;
+        }
+        st.prune(Instant::now());
+        let peer = st.early_by_peer.get(&pm.from).copied().unwrap_or(0);
+        if peer + wire_bytes > EARLY_PEER_BYTES || st.early_bytes + wire_bytes > EARLY_CAP_BYTES {
+            st.refuse(&pm, wire_bytes, "the early buffer is full");
             return;
         }
         st.early_bytes += wire_bytes;
-        st.early.push((pm, wire_bytes));
+        *st.early_by_peer.entry(pm.from).or_default() += wire_bytes;
+        st.early.push(Early {
+            pm,
+            bytes: wire_bytes,
+            at: Instant::now(),
+        });
     }
 }
 
-/// Decodes one message of the route's epoch and hands it to the driver.
-fn dispatch(route: &Route, pm: PeerMessage) {
+/// Decodes one message of the route's epoch and hands it to the driver;
+/// false when it is malformed (a corrupt cell is found later, on rayon,
+/// and only logged).
+fn dispatch(route: &Route, pm: PeerMessage) -> bool {
+    let peer = pm.from;
     match decode_peer(pm, route.grid.n_cells()) {
-        Err(e) => tracing::warn!(error = %e, "dropping a malformed peer message"),
+        Err(e) => {
+            tracing::warn!(peer, error = %e, "refused a malformed peer message");
+            return false;
+        }
         Ok((from, Incoming::Control(msg))) => {
             let _ = route.inbound.send(Inbound::Peer { from, msg });
         }
@@ -165,11 +333,12 @@ fn dispatch(route: &Route, pm: PeerMessage) {
                             msg: cell_message(prepared, tracked, is_return),
                         });
                     }
-                    Err(e) => tracing::warn!(error = %e, %from, "dropping a corrupt cell"),
+                    Err(e) => tracing::warn!(error = %e, peer = %from, "refused a corrupt cell"),
                 }
             });
         }
     }
+    true
 }
 
 /// The gRPC cell service.
@@ -198,8 +367,8 @@ impl Worker for CellService {
 /// The gRPC server for the cell service.
 pub fn grpc_service(router: Arc<Router>) -> WorkerServer<CellService> {
     WorkerServer::new(CellService { router })
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(MAX_MESSAGE_BYTES)
+        .max_decoding_message_size(max_any_peer_message_bytes())
+        .max_encoding_message_size(max_any_peer_message_bytes())
 }
 
 /// How a peer is reached.
@@ -281,8 +450,8 @@ async fn grpc_lane(peer: PeerAddr, rx: mpsc::UnboundedReceiver<(PeerMessage, boo
     })
     .await;
     let mut client = client
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+        .max_decoding_message_size(max_any_peer_message_bytes())
+        .max_encoding_message_size(max_any_peer_message_bytes());
     let stream = UnboundedReceiverStream::new(rx);
     let messages = tokio_stream::StreamExt::map(stream, |(pm, _)| pm);
     if let Err(e) = client.cells(messages).await {
@@ -366,8 +535,11 @@ pub async fn quic_accept_loop(endpoint: quinn::Endpoint, router: Arc<Router>) {
                             return;
                         }
                         let n = u32::from_le_bytes(len) as usize;
-                        if n > MAX_MESSAGE_BYTES {
-                            tracing::warn!(bytes = n, "dropping an oversized QUIC stream");
+                        // Checked before allocating: at most the running
+                        // epoch's largest cell, a control message otherwise.
+                        if n > router.max_frame_bytes() {
+                            router.lock().counters.refused += 1;
+                            tracing::warn!(bytes = n, "refused an oversized QUIC frame");
                             return;
                         }
                         let mut buf = vec![0u8; n];
@@ -385,5 +557,184 @@ pub async fn quic_accept_loop(endpoint: quinn::Endpoint, router: Arc<Router>) {
                 });
             }
         });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use paravol_common::schedule::Msg;
+    use paravol_common::tf::TransferFunction;
+    use paravol_proto::pb;
+    use pb::peer_message::Msg as M;
+
+    /// 16³ voxels in 8³ cells (built through serde: this crate has no glam).
+    fn grid_16_in_8() -> CellGrid {
+        let grid: CellGrid = serde_json::from_str(
+            r#"{"dims":[16,16,16],"cell_size":8,"counts":[2,2,2]}"#,
+        )
+        .unwrap();
+        assert_eq!(grid.n_cells(), 8);
+        assert_eq!(grid.block_side(), 12);
+        grid
+    }
+
+    fn route(job: u64, epoch: u64) -> (Route, std::sync::mpsc::Receiver<Inbound>) {
+        let (tx, rx) = std::sync::mpsc::channel();
+        let tf = TransferFunction::ramp(0.0, 1.0, 1.0, [1.0; 3]);
+        let route = Route {
+            epoch: EpochId { job, epoch },
+            inbound: tx,
+            grid: grid_16_in_8(),
+            voxel_type: VoxelType::U8,
+            lut: Arc::new(Lut::new(&tf, 1.0)),
+            traffic: Arc::new(Traffic::default()),
+        };
+        (route, rx)
+    }
+
+    fn rqst(job: u64, epoch: u64, from: u32, cell: u32) -> PeerMessage {
+        PeerMessage {
+            job_id: job,
+            epoch,
+            from,
+            msg: Some(M::Rqst(pb::Rqst {
+                cell,
+                requester: from,
+                tracked: false,
+            })),
+        }
+    }
+
+    fn data(job: u64, epoch: u64, from: u32, bytes: usize) -> PeerMessage {
+        PeerMessage {
+            job_id: job,
+            epoch,
+            from,
+            msg: Some(M::Data(pb::CellData {
+                cell: 0,
+                tracked: false,
+                voxels_zstd: vec![7; bytes],
+            })),
+        }
+    }
+
+    fn deliver(r: &Router, pm: PeerMessage) {
+        let n = pm.encoded_len() as u64;
+        r.deliver(pm, n);
+    }
+
+    #[test]
+    fn far_future_and_early_cell_messages_are_refused_not_held() {
+        let r = Router::default();
+        let (cur, _rx) = route(3, 2);
+        r.set(Some(cur));
+        // The probe: five 60 MiB messages for far-future epochs.
+        for i in 0..5 {
+            deliver(&r, data(3, 1000 + i, 9, 60 << 20));
+        }
+        assert_eq!(r.early_bytes(), 0);
+        assert_eq!(r.counters().refused, 5);
+        // Even for the next epoch a cell is not held: nobody asked for it.
+        deliver(&r, data(3, 3, 1, 1000));
+        assert_eq!(r.early_bytes(), 0);
+        assert_eq!(r.counters().refused, 6);
+        // Stale messages are counted apart.
+        deliver(&r, rqst(3, 1, 1, 0));
+        deliver(&r, rqst(2, 9, 1, 0));
+        assert_eq!(r.counters().stale, 2);
+    }
+
+    #[test]
+    fn next_epoch_control_messages_are_held_per_peer_and_delivered_in_order() {
+        let r = Router::default();
+        let (cur, _rx) = route(3, 2);
+        r.set(Some(cur));
+        r.set(None);
+        deliver(&r, rqst(3, 3, 1, 5));
+        deliver(&r, rqst(3, 3, 1, 6));
+        deliver(&r, rqst(3, 4, 1, 7)); // two epochs ahead: refused
+        assert_eq!(r.counters().refused, 1);
+        let held = r.early_bytes();
+        assert!(held > 0);
+        // One peer fills its share; another still gets in.
+        let one = rqst(3, 3, 2, 1).encoded_len() as u64;
+        let fits = (EARLY_PEER_BYTES - held) / one;
+        for _ in 0..fits + 10 {
+            deliver(&r, rqst(3, 3, 1, 1));
+        }
+        assert!(r.early_bytes() <= EARLY_PEER_BYTES);
+        assert!(r.counters().refused >= 10);
+        deliver(&r, rqst(3, 3, 2, 8));
+        assert!(r.early_bytes() > EARLY_PEER_BYTES - one);
+        let (next, rx) = route(3, 3);
+        r.set(Some(next));
+        assert_eq!(r.early_bytes(), 0);
+        let cells: Vec<u32> = rx
+            .try_iter()
+            .filter_map(|m| match m {
+                Inbound::Peer {
+                    msg: Msg::Rqst { cell, .. },
+                    ..
+                } => Some(cell.0),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(&cells[..2], &[5, 6]);
+        assert_eq!(*cells.last().unwrap(), 8);
+    }
+
+    #[test]
+    fn the_early_buffer_is_bounded_in_all_across_claimed_senders() {
+        let r = Router::default();
+        for from in 0..10_000u32 {
+            for cell in 0..100 {
+                deliver(&r, rqst(1, 1, from, cell));
+            }
+        }
+        assert!(r.early_bytes() <= EARLY_CAP_BYTES);
+        assert!(r.counters().refused > 0);
+        // A new epoch drops what is no longer for the next one.
+        let (cur, _rx) = route(1, 5);
+        r.set(Some(cur));
+        assert_eq!(r.early_bytes(), 0);
+    }
+
+    #[test]
+    fn message_limits_are_the_largest_legal_cell_message() {
+        let (cur, _rx) = route(1, 1);
+        let legal = max_peer_message_bytes(&cur.grid, cur.voxel_type);
+        // A 12³ u8 block, incompressible, with framing, fits.
+        let block = cur.grid.block_voxels();
+        let noise: Vec<u8> = (0..block as u64)
+            .map(|i| (paravol_common::schedule::plan::mix64(i) & 0xff) as u8)
+            .collect();
+        let z = zstd::bulk::compress(&noise, paravol_proto::WIRE_ZSTD_LEVEL).unwrap();
+        let pm = PeerMessage {
+            job_id: u64::MAX,
+            epoch: u64::MAX,
+            from: u32::MAX,
+            msg: Some(M::Data(pb::CellData {
+                cell: u32::MAX,
+                tracked: true,
+                voxels_zstd: z,
+            })),
+        };
+        assert!(pm.encoded_len() <= legal, "{} > {legal}", pm.encoded_len());
+        assert!(legal < 2 * block + 4096);
+        let r = Router::default();
+        assert_eq!(r.max_frame_bytes(), CONTROL_FRAME_BYTES);
+        r.set(Some(cur));
+        assert_eq!(r.max_frame_bytes(), legal.max(CONTROL_FRAME_BYTES));
+        // A message above the epoch's bound is refused.
+        let big = data(1, 1, 2, legal);
+        deliver(&r, big);
+        assert_eq!(r.counters().refused, 1);
+        // The service limit admits the largest cell of any job, and no more
+        // than a little over it.
+        let side = (paravol_common::job::MAX_CELL_SIZE + 4) as usize;
+        let largest = side * side * side * 4;
+        assert!(max_any_peer_message_bytes() > largest);
+        assert!(max_any_peer_message_bytes() < largest + largest / 100);
     }
 }

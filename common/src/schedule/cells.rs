@@ -17,14 +17,23 @@
 //!   back at rest in its store, from which it can always reload it;
 //! - links are FIFO, so a holder always serves every FRWD sent to it before
 //!   the INV or RETURN-ACK that ends its copy;
-//! - a cell is requested at most once until it arrives.
+//! - a cell is requested at most once until it arrives;
+//! - a peer's message is admitted only if an honest member could have sent
+//!   it in the node's current state ([`CellManager::admit`]): it comes from
+//!   another member of the epoch, names a cell of the grid, carries a block
+//!   of the grid's shape, and answers something this node asked (DATA,
+//!   MISS), was listed for (RETURN), or is pending (INV, DINV, RETURN-ACK),
+//!   and only the home forwards, acknowledges or invalidates. Anything else
+//!   is a [`Refusal`]: dropped, counted in [`CellStats::refused`], and
+//!   never changes the cache or the directory, so no peer can break the
+//!   invariants above or panic the node.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
-use crate::cell::CellId;
+use crate::cell::{CellGrid, CellId};
 use crate::render::cache::IdMap;
 use crate::render::sample::PreparedCell;
 use crate::schedule::plan::{Homes, NodeId};
@@ -47,10 +56,55 @@ pub struct CellStats {
     pub returned_home: u64,
     /// Home cells loaded (decompressed or made) from this node's store.
     pub loaded: u64,
-    /// Forwards that found no copy (must stay 0).
+    /// Forwards from the home that found no copy, or a home listed without
+    /// its copy (must stay 0).
     pub anomalies: u64,
     /// Peak bytes held.
     pub peak_bytes: u64,
+    /// Peer messages refused as protocol errors (dropped unhandled).
+    #[serde(default)]
+    pub refused: u64,
+}
+
+/// Why a peer's message was refused: the sequence would break an invariant
+/// of the cell layer, so no honest member of the epoch could have sent it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
+pub enum Refusal {
+    /// The sender is this node.
+    #[error("the message claims to come from this node")]
+    FromSelf,
+    /// The sender is not a member of the epoch.
+    #[error("the sender is not a member of the epoch")]
+    NotMember,
+    /// The cell id is outside the job's grid.
+    #[error("the cell is outside the grid")]
+    NoSuchCell,
+    /// The voxel block does not have the grid's shape or place.
+    #[error("the voxel block does not have the grid's shape")]
+    WrongShape,
+    /// Only a cell's home takes this message, and this node is not it.
+    #[error("this node is not the cell's home")]
+    NotHome,
+    /// Only the cell's home sends this message, and the sender is not it.
+    #[error("the sender is not the cell's home")]
+    NotFromHome,
+    /// The requester named is not the sender, or not a member.
+    #[error("the requester named is not allowed")]
+    WrongRequester,
+    /// A cell (or a miss) this node never asked for, or a forward for a
+    /// cell it neither holds nor awaits.
+    #[error("this node did not ask for the cell")]
+    Unrequested,
+    /// A DATA whose tracking differs from the request's.
+    #[error("the copy's tracking differs from the request's")]
+    TrackedMismatch,
+    /// A RETURN from a node the directory does not list as a holder.
+    #[error("the sender does not hold a tracked copy")]
+    NotHolder,
+    /// An INV, DINV or RETURN-ACK for a copy with no such request pending.
+    #[error("no invalidation or return of the cell is pending")]
+    NotPending,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -98,6 +152,9 @@ pub struct CellManager {
     pins_pending: IdMap<CellId, u32>,
     /// Forwards for cells on their way here, served when they arrive.
     deferred: IdMap<CellId, Vec<NodeId>>,
+    /// The job's grid, when known: cell ids and block shapes are checked
+    /// against it.
+    grid: Option<CellGrid>,
     /// Traffic counters.
     pub stats: CellStats,
 }
@@ -122,8 +179,14 @@ impl CellManager {
             loading: IdMap::default(),
             pins_pending: IdMap::default(),
             deferred: IdMap::default(),
+            grid: None,
             stats: CellStats::default(),
         }
+    }
+
+    /// Checks cell ids and the shape of arriving blocks against `grid`.
+    pub fn set_grid(&mut self, grid: CellGrid) {
+        self.grid = Some(grid);
     }
 
     /// This node.
@@ -274,8 +337,101 @@ impl CellManager {
         send(out, neighbour, Msg::NbrRqst { cell });
     }
 
-    /// Handles a message from `from`.
-    pub fn handle(&mut self, from: NodeId, msg: Msg, out: &mut Vec<Action>) {
+    /// Whether an honest member could have sent `msg` from `from` to this
+    /// node in its current state. Reads only; [`CellManager::handle`] calls
+    /// it first.
+    pub fn admit(&self, from: NodeId, msg: &Msg) -> Result<(), Refusal> {
+        if from == self.me {
+            return Err(Refusal::FromSelf);
+        }
+        let member = |n: NodeId| self.homes.nodes().contains(&n);
+        if !member(from) {
+            return Err(Refusal::NotMember);
+        }
+        let id = msg.cell();
+        if let Some(g) = &self.grid
+            && id.0 >= g.n_cells()
+        {
+            return Err(Refusal::NoSuchCell);
+        }
+        let shape = |c: &PreparedCell| match &self.grid {
+            Some(g) if c.side != g.block_side() || c.coords != g.coords(c.id) => {
+                Err(Refusal::WrongShape)
+            }
+            _ => Ok(()),
+        };
+        let home = self.homes.home(id);
+        let pending = |want: State| match self.cache.get(&id) {
+            Some(e) if e.tracked && e.state == want => Ok(()),
+            _ => Err(Refusal::NotPending),
+        };
+        match msg {
+            Msg::Rqst { requester, .. } => {
+                if home != self.me {
+                    Err(Refusal::NotHome)
+                } else if *requester != from {
+                    Err(Refusal::WrongRequester)
+                } else {
+                    Ok(())
+                }
+            }
+            Msg::Frwd { requester, .. } => {
+                if from != home {
+                    Err(Refusal::NotFromHome)
+                } else if *requester == self.me || !member(*requester) {
+                    Err(Refusal::WrongRequester)
+                } else if !self.cache.contains_key(&id) && self.requested.get(&id) != Some(&true) {
+                    Err(Refusal::Unrequested)
+                } else {
+                    Ok(())
+                }
+            }
+            Msg::Data { cell, tracked } => {
+                shape(cell)?;
+                match self.requested.get(&id) {
+                    None => Err(Refusal::Unrequested),
+                    Some(t) if t != tracked => Err(Refusal::TrackedMismatch),
+                    // The home never fetches a tracked copy of its own cell.
+                    Some(_) if *tracked && home == self.me => Err(Refusal::NotHome),
+                    Some(_) => Ok(()),
+                }
+            }
+            Msg::InvRqst { .. } if home != self.me => Err(Refusal::NotHome),
+            Msg::InvRqst { .. } | Msg::NbrRqst { .. } => Ok(()),
+            Msg::Inv { .. } | Msg::Dinv { .. } | Msg::ReturnAck { .. } if from != home => {
+                Err(Refusal::NotFromHome)
+            }
+            Msg::Inv { .. } | Msg::Dinv { .. } => pending(State::InvPending),
+            Msg::ReturnAck { .. } => pending(State::ReturnPending),
+            Msg::Return { cell } => {
+                shape(cell)?;
+                if home != self.me {
+                    Err(Refusal::NotHome)
+                } else if !self.holders(id).contains(&from) {
+                    Err(Refusal::NotHolder)
+                } else {
+                    Ok(())
+                }
+            }
+            Msg::Miss { .. } => match self.requested.get(&id) {
+                Some(false) => Ok(()),
+                _ => Err(Refusal::Unrequested),
+            },
+        }
+    }
+
+    /// Handles a message from `from`. A message [`CellManager::admit`]
+    /// refuses is dropped and counted, and changes nothing else.
+    pub fn handle(&mut self, from: NodeId, msg: Msg, out: &mut Vec<Action>) -> Result<(), Refusal> {
+        if let Err(r) = self.admit(from, &msg) {
+            self.stats.refused += 1;
+            if matches!(msg, Msg::Frwd { .. }) && r == Refusal::Unrequested {
+                // A forward from the home that found no copy: impossible
+                // among honest nodes on FIFO links.
+                self.stats.anomalies += 1;
+            }
+            return Err(r);
+        }
         match msg {
             Msg::Rqst {
                 cell,
@@ -286,23 +442,15 @@ impl CellManager {
                 if let Some(e) = self.cache.get(&cell) {
                     let c = Arc::clone(&e.cell);
                     self.send_data(requester, c, true, out);
-                } else if self.requested.contains_key(&cell) {
-                    // Our own copy is on its way (the home listed us when it
-                    // sent it): pass the cell on the moment it lands.
-                    self.deferred.entry(cell).or_default().push(requester);
                 } else {
-                    // Cannot happen with FIFO links; re-route so nothing is lost.
-                    self.stats.anomalies += 1;
-                    let home = self.homes.home(cell);
-                    send(
-                        out,
-                        home,
-                        Msg::Rqst {
-                            cell,
-                            requester,
-                            tracked: true,
-                        },
-                    );
+                    // Our own copy is on its way (the home listed us when it
+                    // sent it): pass the cell on the moment it lands. (A
+                    // forward for a cell neither held nor awaited is refused
+                    // by `admit`: with FIFO links it cannot happen.)
+                    let waiting = self.deferred.entry(cell).or_default();
+                    if !waiting.contains(&requester) {
+                        waiting.push(requester);
+                    }
                 }
             }
             Msg::Data { cell, tracked } => self.receive(cell, tracked, out),
@@ -379,6 +527,7 @@ impl CellManager {
                 }
             }
         }
+        Ok(())
     }
 
     /// A home cell finished loading from this node's store.
@@ -416,6 +565,15 @@ impl CellManager {
     /// The tracked holders of a home cell (for invariant checks).
     pub fn holders(&self, cell: CellId) -> &[NodeId] {
         self.directory.get(&cell).map_or(&[], |v| v.as_slice())
+    }
+
+    /// Nodes waiting for a tracked copy of a home cell that is loading (for
+    /// invariant checks: the directory lists them when it is loaded).
+    pub fn awaiting_load(&self, cell: CellId) -> Vec<NodeId> {
+        self.loading
+            .get(&cell)
+            .map(|w| w.iter().filter(|(_, t)| *t).map(|(n, _)| *n).collect())
+            .unwrap_or_default()
     }
 
     /// Cells held with a tracked copy (for invariant checks).
@@ -463,19 +621,20 @@ impl CellManager {
                 if !holders.contains(&requester) {
                     holders.push(requester);
                 }
-                if h == self.me {
-                    let c = Arc::clone(
-                        &self
-                            .cache
-                            .get(&cell)
-                            .expect("invariant: the directory lists the home only while it holds the cell")
-                            .cell,
-                    );
-                    self.send_data(requester, c, true, out);
-                } else {
+                if h != self.me {
                     send(out, h, Msg::Frwd { cell, requester });
+                    return;
                 }
-                return;
+                // The directory lists the home only while it holds the
+                // cell; should that ever fail, unlist the home and load.
+                if let Some(e) = self.cache.get(&cell) {
+                    let c = Arc::clone(&e.cell);
+                    self.send_data(requester, c, true, out);
+                    return;
+                }
+                self.stats.anomalies += 1;
+                holders.retain(|x| *x != self.me);
+                return self.home_request(cell, requester, tracked, out);
             }
         }
         // No tracked copy elsewhere: serve the copy held here, or load it.
@@ -492,7 +651,11 @@ impl CellManager {
         }
         let waiting = self.loading.entry(cell).or_default();
         let first = waiting.is_empty();
-        waiting.push((requester, tracked));
+        // One entry per (requester, tracking): a repeated request (a peer
+        // can send any number) does not grow the list.
+        if !waiting.contains(&(requester, tracked)) {
+            waiting.push((requester, tracked));
+        }
         if first {
             out.push(Action::LoadHome { cell });
         }
@@ -523,8 +686,10 @@ impl CellManager {
         }
         self.stats.received += 1;
         self.arrived.push(id);
-        if let Some(waiting) = self.deferred.remove(&id) {
-            let c = Arc::clone(&self.cache.get(&id).expect("invariant: just inserted").cell);
+        if let Some(waiting) = self.deferred.remove(&id)
+            && let Some(e) = self.cache.get(&id)
+        {
+            let c = Arc::clone(&e.cell);
             for requester in waiting {
                 self.send_data(requester, Arc::clone(&c), true, out);
             }
@@ -634,20 +799,14 @@ impl CellManager {
                 holders.retain(|h| *h != self.me);
                 self.remove(id);
                 self.stats.evicted += 1;
-            } else if self.bytes >= high {
-                let e = self
-                    .cache
-                    .get_mut(&id)
-                    .expect("invariant: candidates are held");
+            } else if let Some(e) = self.cache.get_mut(&id)
+                && self.bytes >= high
+            {
                 e.state = State::ReturnPending;
                 let cell = Arc::clone(&e.cell);
                 self.stats.sent += 1;
                 send(out, home, Msg::Return { cell });
-            } else {
-                let e = self
-                    .cache
-                    .get_mut(&id)
-                    .expect("invariant: candidates are held");
+            } else if let Some(e) = self.cache.get_mut(&id) {
                 e.state = State::InvPending;
                 send(out, home, Msg::InvRqst { cell: id });
             }

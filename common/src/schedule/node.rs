@@ -5,7 +5,9 @@
 //! Invariants:
 //! - a node never sleeps, spawns, reads a file or opens a socket: the same
 //!   code runs simulated and for real;
-//! - events are handled between work chunks, and handling never blocks.
+//! - events are handled between work chunks, and handling never blocks;
+//! - a peer message the cell layer refuses is logged with the peer's id and
+//!   counted (`NodeStats::cells.refused`); it never panics the node.
 
 use std::sync::Arc;
 
@@ -47,7 +49,9 @@ impl Node {
     /// Node `me` of `plan`; `traversal` is shared by all nodes of the job.
     pub fn new(me: NodeId, plan: Arc<JobPlan>, traversal: Arc<Traversal>) -> Node {
         let cell_bytes = prepared_cell_bytes(&plan.grid);
-        let cells = CellManager::new(me, plan.homes.clone(), plan.params.cache_bytes, cell_bytes);
+        let mut cells =
+            CellManager::new(me, plan.homes.clone(), plan.params.cache_bytes, cell_bytes);
+        cells.set_grid(plan.grid);
         Node {
             me,
             plan,
@@ -85,7 +89,26 @@ impl Node {
     /// Handles an event; never blocks.
     pub fn handle(&mut self, event: Event, out: &mut Vec<Action>) {
         match event {
-            Event::Message { from, msg } => self.cells.handle(from, msg, out),
+            Event::Message { from, msg } => {
+                let kind = msg.kind();
+                let cell = msg.cell();
+                if let Err(refusal) = self.cells.handle(from, msg, out) {
+                    let refused = self.cells.stats.refused;
+                    // Every refusal is counted; the first few and then one
+                    // in each power of two are logged, so a flood cannot
+                    // flood the log.
+                    if refused <= 16 || refused.is_power_of_two() {
+                        tracing::warn!(
+                            peer = %from,
+                            kind = ?kind,
+                            %cell,
+                            %refusal,
+                            refused,
+                            "refused a peer message: protocol error"
+                        );
+                    }
+                }
+            }
             Event::HomeLoaded { cell } => self.cells.home_loaded(cell, out),
         }
         let arrived = self.cells.take_arrived();
