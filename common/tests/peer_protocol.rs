@@ -230,6 +230,15 @@ fn forged_returns_and_control_messages_are_refused() {
     refused(&mut m, 2, Msg::NbrRqst { cell: out_of_range }, Refusal::NoSuchCell);
 }
 
+/// A message in a trace.
+fn show(msg: &Msg) -> String {
+    match msg {
+        Msg::Data { tracked, cell } => format!("Data(tracked={tracked}, side {})", cell.side),
+        Msg::Return { cell } => format!("Return(side {})", cell.side),
+        m => format!("{m:?}"),
+    }
+}
+
 /// Honest nodes 0..H and one hostile node, on FIFO links.
 struct Cluster {
     grid: CellGrid,
@@ -247,6 +256,8 @@ struct Cluster {
     honest_refusals: u64,
     /// Honest messages delivered, by kind (the harness must reach them all).
     kinds: BTreeMap<MsgKind, u64>,
+    /// What happened, for the report of a failure.
+    trace: Vec<(Option<CellId>, String)>,
 }
 
 impl Cluster {
@@ -282,6 +293,7 @@ impl Cluster {
             asking: HashMap::new(),
             honest_refusals: 0,
             kinds: BTreeMap::new(),
+            trace: Vec::new(),
         }
     }
 
@@ -319,6 +331,7 @@ impl Cluster {
         for a in out {
             match a {
                 Action::Send { to, msg } => {
+                    self.note(Some(msg.cell()), format!("  {me} sends {to} {}", show(&msg)));
                     assert_ne!(to, me, "a node sent itself a message");
                     self.count(&msg, to, 1);
                     self.links.entry((me, to)).or_default().push_back(msg);
@@ -383,6 +396,7 @@ impl Cluster {
                 let i = rng.below(h as u64) as usize;
                 let cell = CellId(rng.below(n) as u32);
                 let tracked = rng.below(2) == 0;
+                self.note(Some(cell), format!("{i} requests tracked={tracked}"));
                 self.nodes[i].request(cell, tracked, &mut out);
                 self.take(i, out);
             }
@@ -390,6 +404,7 @@ impl Cluster {
                 let i = rng.below(h as u64) as usize;
                 let cell = CellId(rng.below(n) as u32);
                 let nb = NodeId(rng.below(h as u64) as u32);
+                self.note(Some(cell), format!("{i} asks neighbour {nb}"));
                 self.nodes[i].request_from_neighbour(cell, nb, &mut out);
                 self.take(i, out);
             }
@@ -397,9 +412,11 @@ impl Cluster {
                 let i = rng.below(h as u64) as usize;
                 let cell = CellId(rng.below(n) as u32);
                 if rng.below(2) == 0 {
+                    self.note(Some(cell), format!("{i} drops"));
                     self.nodes[i].drop_cell(cell);
                 } else {
                     self.nodes[i].pin(cell);
+                    self.note(None, format!("{i} makes room"));
                     self.nodes[i].make_room(&mut out);
                     self.nodes[i].unpin(cell);
                 }
@@ -409,13 +426,17 @@ impl Cluster {
                 let k = rng.below(self.loads.len() as u64) as usize;
                 let (i, cell) = self.loads.swap_remove(k);
                 let c = cell_of(&self.grid, cell.0, 100);
+                self.note(Some(cell), format!("{i} loaded"));
                 self.nodes[i].home_loaded(c, &mut out);
                 self.take(i, out);
             }
             7 if hostile_active => {
                 let to = rng.below(h as u64) as usize;
                 let msg = self.forge(rng);
-                let _ = self.nodes[to].handle(self.hostile, msg, &mut out);
+                let what = format!("hostile -> {to}: {}", show(&msg));
+                let cell = msg.cell();
+                let r = self.nodes[to].handle(self.hostile, msg, &mut out);
+                self.note(Some(cell), format!("{what}: {r:?}"));
                 self.take(to, out);
             }
             _ => self.deliver_one(rng),
@@ -442,10 +463,28 @@ impl Cluster {
         *self.kinds.entry(msg.kind()).or_default() += 1;
         let i = to.0 as usize;
         let mut out = Vec::new();
-        if self.nodes[i].handle(from, msg, &mut out).is_err() {
+        let what = format!("{from} -> {to}: {}", show(&msg));
+        let cell = msg.cell();
+        let r = self.nodes[i].handle(from, msg, &mut out);
+        self.note(Some(cell), format!("{what}: {r:?}"));
+        if r.is_err() {
             self.honest_refusals += 1;
         }
         self.take(i, out);
+    }
+
+    fn note(&mut self, cell: Option<CellId>, what: String) {
+        self.trace.push((cell, what));
+    }
+
+    /// The trace of one cell (and the cell-less events).
+    fn story(&self, cell: CellId) -> String {
+        self.trace
+            .iter()
+            .filter(|(c, _)| c.is_none_or(|c| c == cell))
+            .map(|(_, w)| w.as_str())
+            .collect::<Vec<_>>()
+            .join("\n")
     }
 
     /// Every honest home's directory, the hostile node aside, lists exactly
@@ -474,7 +513,10 @@ impl Cluster {
             }
         }
         for &(c, n) in self.incoming.keys() {
-            if n != self.hostile && self.nodes[n.0 as usize].is_requested(c) {
+            // A tracked copy on its way counts while its node awaits one (a
+            // forged copy may have answered the request first; a FRWD the
+            // hostile node swallowed never arrives).
+            if n != self.hostile && self.nodes[n.0 as usize].request_of(c) == Some(true) {
                 add(c, n);
             }
         }
@@ -510,7 +552,8 @@ impl Cluster {
             held.sort_unstable();
             if listed != held {
                 return Err(format!(
-                    "{c}: home {home} lists {listed:?}, honest holders are {held:?}"
+                    "{c}: home {home} lists {listed:?}, honest holders are {held:?}\n{}",
+                    self.story(c)
                 ));
             }
         }

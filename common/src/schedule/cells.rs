@@ -239,6 +239,11 @@ impl CellManager {
         self.requested.contains_key(&cell)
     }
 
+    /// The outstanding request for the cell, if any: whether it is tracked.
+    pub fn request_of(&self, cell: CellId) -> Option<bool> {
+        self.requested.get(&cell).copied()
+    }
+
     /// The cell, if held (marks it recently used).
     pub fn get(&mut self, cell: CellId) -> Option<Arc<PreparedCell>> {
         self.tick += 1;
