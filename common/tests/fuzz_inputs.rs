@@ -14,7 +14,7 @@ use std::io::Write;
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use fuzz_support::{Rng, iterations, mutate, run_capped, seed};
+use fuzz_support::{Rng, iterations, mutate, run_capped, run_capped_status, seed};
 use glam::{UVec3, Vec3};
 use paravol_common::format::{decode_mrc, decode_nifti, decode_nrrd, decode_raw, encode_sidecar};
 use paravol_common::job::{JobSpec, ScenesOnly};
@@ -127,8 +127,9 @@ fn nrrd(v: &Volume, gz: bool) -> Vec<u8> {
     out
 }
 
-/// Decodes `bytes` as format `f`; a value must be a consistent volume.
-fn decode(f: u64, bytes: &[u8], sidecar: &[u8]) {
+/// Decodes `bytes` as format `f`; a value must be a consistent volume, no
+/// larger than the file when its length is known. True when it decoded.
+fn decode(f: u64, bytes: &[u8], sidecar: &[u8]) -> bool {
     let len = Some(bytes.len() as u64);
     let got = match f {
         0 => decode_nifti(bytes, "f.nii", len),
@@ -141,19 +142,53 @@ fn decode(f: u64, bytes: &[u8], sidecar: &[u8]) {
     match got {
         Ok(v) => {
             let d = v.dims();
-            assert_eq!(v.data().len() as u64, u64::from(d.x) * u64::from(d.y) * u64::from(d.z));
+            let n = v.data().len();
+            assert_eq!(n as u64, u64::from(d.x) * u64::from(d.y) * u64::from(d.z));
+            if matches!(f, 0 | 2 | 3 | 5) {
+                assert!(n <= bytes.len(), "{n} voxels from {} bytes", bytes.len());
+            }
+            true
         }
         Err(e) => {
             let m = e.to_string();
             assert!(m.starts_with("f."), "the error names no file: {m}");
+            false
         }
     }
+}
+
+/// Headers that claim the largest volume allowed (4096³ voxels, 64 GiB of
+/// u8) over a few bytes of data, read as streams of unknown length: each
+/// must fail without allocating the volume (the child is capped at 3 GiB).
+fn bombs() {
+    let tiny = Volume::new(UVec3::splat(2), Vec3::ONE, VoxelData::U8(vec![1; 8])).unwrap();
+    let mut nii = nifti(&tiny);
+    for (i, x) in [4096i16, 4096, 4096].iter().enumerate() {
+        nii[42 + 2 * i..44 + 2 * i].copy_from_slice(&x.to_le_bytes());
+    }
+    assert!(!decode(1, &gzip(&nii), b""));
+    let mut m = mrc(&tiny);
+    for w in 0..3 {
+        m[4 * w..4 * w + 4].copy_from_slice(&4096i32.to_le_bytes());
+    }
+    assert!(decode_mrc(&m[..], "f.mrc", None).is_err());
+    for gz in [false, true] {
+        let text = String::from_utf8_lossy(&nrrd(&tiny, gz)).into_owned();
+        let bomb = text.replacen("sizes: 2 2 2", "sizes: 4096 4096 4096", 1);
+        assert!(!decode(4, bomb.as_bytes(), b""));
+    }
+    let mut side: serde_json::Value = serde_json::from_str(&encode_sidecar(&tiny)).unwrap();
+    side["dims"] = serde_json::json!([4096, 4096, 4096]);
+    let side = side.to_string();
+    assert!(decode_raw(side.as_bytes(), "f.json", &[1u8; 8][..], "f.raw", None).is_err());
 }
 
 #[test]
 #[ignore = "run by fuzz_volume_readers in a memory-capped child"]
 fn fuzz_volume_readers_inner() {
-    for i in 0..iterations(1500) {
+    bombs();
+    let (mut decoded, mut refused) = (0, 0);
+    for i in 0..iterations(5000) {
         let mut rng = Rng::new(seed(0x70_1e, i));
         let f = rng.below(6);
         let kind = rng.below(3);
@@ -167,19 +202,48 @@ fn fuzz_volume_readers_inner() {
             4 => nrrd(&v, rng.below(2) == 0),
             _ => le_bytes(&v),
         };
-        match rng.below(8) {
+        let ok = match rng.below(8) {
             // Arbitrary bytes.
             0 => {
                 let n = rng.below(2048) as usize;
-                decode(f, &rng.bytes(n), &rng.bytes(64));
+                decode(f, &rng.bytes(n), &rng.bytes(64))
             }
             // A mutated sidecar of valid raw data.
             1 if f == 5 => decode(f, &valid, &mutate(&mut rng, &sidecar)),
             // A mutated gzip member's content, recompressed.
             2 if f == 1 => decode(f, &gzip(&mutate(&mut rng, &nifti(&v))), &sidecar),
+            // The valid file itself, now and then.
+            3 if i % 8 == 0 => {
+                assert!(decode(f, &valid, &sidecar), "a valid file of format {f} failed");
+                true
+            }
             _ => decode(f, &mutate(&mut rng, &valid), &sidecar),
+        };
+        if ok {
+            decoded += 1;
+        } else {
+            refused += 1;
         }
     }
+    // The mutations reach both sides of every check.
+    assert!(decoded > 0 && refused > 0, "{decoded} decoded, {refused} refused");
+}
+
+#[test]
+#[ignore = "run by the_memory_cap_catches_a_huge_allocation"]
+fn allocate_beyond_the_cap_inner() {
+    let v = std::hint::black_box(vec![1u8; (MEMORY_CAP_PROBE_GIB as usize) << 30]);
+    assert_eq!(std::hint::black_box(v[v.len() - 1]), 1);
+}
+
+/// Beyond the child's cap of 3 GiB.
+const MEMORY_CAP_PROBE_GIB: u64 = 4;
+
+#[test]
+fn the_memory_cap_catches_a_huge_allocation() {
+    let (ok, text) = run_capped_status("allocate_beyond_the_cap_inner");
+    assert!(!ok, "a 4 GiB allocation passed under the cap:\n{text}");
+    assert!(text.contains("memory allocation"), "{text}");
 }
 
 #[test]
@@ -209,7 +273,7 @@ fn fuzz_store_reader_inner() {
         valid.push(std::fs::read(&path).unwrap());
     }
     let path = dir.join("mutated.pvs");
-    for i in 0..iterations(600) {
+    for i in 0..iterations(1500) {
         let mut rng = Rng::new(seed(0x5707e ^ 0xff, i));
         let base = rng.pick(&valid).clone();
         let bytes = if rng.below(10) == 0 {
@@ -241,21 +305,45 @@ fn fuzz_store_reader() {
 fn job_texts() -> Vec<String> {
     let full = r#"
 name = "fuzz"
+
 [dataset]
 scene = "capsid"
-size = 64
+size = 32
+
 [transfer_function]
 preset = "bone"
+
 [image]
-width = 96
-height = 64
+width = 48
+height = 32
+
 [camera]
-path = { orbit = { frames = 3, elevation_deg = 20.0 } }
+projection = "perspective"
+zoom = 1.5
+
+[path]
+kind = "orbit"
+axis = "x"
+start_deg = 10.0
+step_deg = 3.0
+frames = 4
+distance = 2.5
+elevation_deg = 20.0
+
 [sampling]
+interp = "nearest"
 step = 0.5
+shading = false
+early_termination = 0.95
+
 [execution]
-algorithm = "rayfront"
-cell_size = 16
+algorithm = "activeray"
+tile_size = 8
+cell_size = 8
+cache_per_worker = "16MiB"
+frames_per_phase = 2
+prefetch_window = 4
+transport = "quic"
 "#;
     vec![JobSpec::demo_spec().to_toml(), full.to_string()]
 }
@@ -264,7 +352,11 @@ cell_size = 16
 #[ignore = "run by fuzz_job_specs in a memory-capped child"]
 fn fuzz_job_specs_inner() {
     let texts = job_texts();
-    for i in 0..iterations(400) {
+    for t in &texts {
+        JobSpec::from_toml(t).unwrap().resolve(&ScenesOnly).unwrap();
+    }
+    let (mut resolved, mut refused) = (0, 0);
+    for i in 0..iterations(1500) {
         let mut rng = Rng::new(seed(0x10b, i));
         let base = rng.pick(&texts).as_bytes().to_vec();
         let bytes = match rng.below(10) {
@@ -278,18 +370,24 @@ fn fuzz_job_specs_inner() {
             continue;
         };
         let Ok(spec) = JobSpec::from_toml(&text) else {
+            refused += 1;
             continue;
         };
         if spec.validate().is_err() {
+            refused += 1;
             continue;
         }
         // Resolving opens scenes only (no files) and plans nothing.
         if let Ok(job) = spec.resolve(&ScenesOnly) {
+            resolved += 1;
             assert!(job.frames() >= 1);
             let back = JobSpec::from_toml(&spec.to_toml());
             assert!(back.is_ok(), "a resolvable spec does not print back: {text}");
+        } else {
+            refused += 1;
         }
     }
+    assert!(resolved > 0 && refused > 0, "{resolved} resolved, {refused} refused");
 }
 
 #[test]

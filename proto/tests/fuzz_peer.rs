@@ -87,7 +87,7 @@ fn decode_all(bytes: &[u8], grid: &CellGrid, ty: VoxelType) {
 #[test]
 fn fuzz_peer_message_decoding() {
     let types = [VoxelType::U8, VoxelType::U16, VoxelType::F32];
-    for i in 0..iterations(3000) {
+    for i in 0..iterations(20_000) {
         let mut rng = Rng::new(seed(0x9ee7, i));
         let grid = CellGrid::new(UVec3::splat(4 + rng.below(9) as u32), 2 + rng.below(3) as u32)
             .unwrap();

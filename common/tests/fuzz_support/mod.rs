@@ -153,8 +153,17 @@ pub const MEMORY_LIMIT_KIB: u64 = 3 << 20;
 /// thread, and fails if the child does. The iteration count and seed pass
 /// through the environment.
 pub fn run_capped(inner: &str) {
+    let (ok, text) = run_capped_status(inner);
+    assert!(ok, "{inner} failed under a {MEMORY_LIMIT_KIB} KiB cap:\n{text}");
+    assert!(text.contains("1 passed"), "{inner} did not run:\n{text}");
+}
+
+/// [`run_capped`]'s child: whether it passed, and its output.
+pub fn run_capped_status(inner: &str) -> (bool, String) {
     let exe = std::env::current_exe().expect("the test binary has a path");
-    let script = format!("ulimit -v {MEMORY_LIMIT_KIB} && exec \"$0\" --exact {inner} --ignored --test-threads=1 --nocapture");
+    let script = format!(
+        "ulimit -v {MEMORY_LIMIT_KIB} && exec \"$0\" --exact {inner} --ignored --test-threads=1 --nocapture"
+    );
     let out = std::process::Command::new("sh")
         .arg("-c")
         .arg(script)
@@ -166,6 +175,5 @@ pub fn run_capped(inner: &str) {
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr)
     );
-    assert!(out.status.success(), "{inner} failed under a {MEMORY_LIMIT_KIB} KiB cap:\n{text}");
-    assert!(text.contains("1 passed"), "{inner} did not run:\n{text}");
+    (out.status.success(), text)
 }
