@@ -4,8 +4,9 @@
 #   fuzz/run.sh [ITERS] [SEED]
 #
 # ITERS: iterations per harness (default 200000); SEED shifts every seed,
-# so successive runs explore new inputs (default: the Unix time). Builds in
-# release. The reader, store and job-spec harnesses run in a child capped at
+# so successive runs explore new inputs (default: the Unix time). Builds with
+# the test profile (opt-level 2, the build CI already has); FUZZ_RELEASE=1
+# builds in release instead. The reader, store and job-spec harnesses run in a child capped at
 # 3 GiB of address space (ulimit -v), so an unbounded allocation aborts it.
 # A failure names its seed: rerun with that SEED to replay it. Record the
 # iteration counts and every crash in docs/reliability.md.
@@ -18,7 +19,7 @@ echo "fuzz: $iters iterations per harness, seed $seed"
 run() {
   local started=$SECONDS
   echo "== $*"
-  cargo test --release "$@"
+  cargo test ${FUZZ_RELEASE:+--release} "$@"
   echo "   $((SECONDS - started)) s"
 }
 run -p paravol-proto --test fuzz_peer -- fuzz_

@@ -55,8 +55,10 @@ fn gzip(bytes: &[u8]) -> Vec<u8> {
 /// A NIfTI-1 single file (`n+1`), little-endian.
 fn nifti(v: &Volume) -> Vec<u8> {
     let mut h = vec![0u8; 352];
-    let put_i16 = |h: &mut Vec<u8>, at: usize, x: i16| h[at..at + 2].copy_from_slice(&x.to_le_bytes());
-    let put_f32 = |h: &mut Vec<u8>, at: usize, x: f32| h[at..at + 4].copy_from_slice(&x.to_le_bytes());
+    let put_i16 =
+        |h: &mut Vec<u8>, at: usize, x: i16| h[at..at + 2].copy_from_slice(&x.to_le_bytes());
+    let put_f32 =
+        |h: &mut Vec<u8>, at: usize, x: f32| h[at..at + 4].copy_from_slice(&x.to_le_bytes());
     h[0..4].copy_from_slice(&348i32.to_le_bytes());
     let d = v.dims();
     for (i, x) in [3, d.x, d.y, d.z, 1, 1, 1, 1].iter().enumerate() {
@@ -82,14 +84,18 @@ fn nifti(v: &Volume) -> Vec<u8> {
 /// An MRC-2014 file, little-endian.
 fn mrc(v: &Volume) -> Vec<u8> {
     let mut h = vec![0u8; 1024];
-    let put = |h: &mut Vec<u8>, word: usize, x: [u8; 4]| h[4 * word..4 * word + 4].copy_from_slice(&x);
+    let put =
+        |h: &mut Vec<u8>, word: usize, x: [u8; 4]| h[4 * word..4 * word + 4].copy_from_slice(&x);
     let d = v.dims();
     let mode = match v.data() {
         VoxelData::U8(_) => 0,
         VoxelData::U16(_) => 6,
         VoxelData::F32(_) => 2,
     };
-    for (w, x) in [d.x, d.y, d.z, mode, 0, 0, 0, d.x, d.y, d.z].iter().enumerate() {
+    for (w, x) in [d.x, d.y, d.z, mode, 0, 0, 0, d.x, d.y, d.z]
+        .iter()
+        .enumerate()
+    {
         put(&mut h, w, (*x as i32).to_le_bytes());
     }
     for w in 10..13 {
@@ -214,7 +220,10 @@ fn fuzz_volume_readers_inner() {
             2 if f == 1 => decode(f, &gzip(&mutate(&mut rng, &nifti(&v))), &sidecar),
             // The valid file itself, now and then.
             3 if i % 8 == 0 => {
-                assert!(decode(f, &valid, &sidecar), "a valid file of format {f} failed");
+                assert!(
+                    decode(f, &valid, &sidecar),
+                    "a valid file of format {f} failed"
+                );
                 true
             }
             _ => decode(f, &mutate(&mut rng, &valid), &sidecar),
@@ -226,7 +235,10 @@ fn fuzz_volume_readers_inner() {
         }
     }
     // The mutations reach both sides of every check.
-    assert!(decoded > 0 && refused > 0, "{decoded} decoded, {refused} refused");
+    assert!(
+        decoded > 0 && refused > 0,
+        "{decoded} decoded, {refused} refused"
+    );
 }
 
 #[test]
@@ -382,12 +394,18 @@ fn fuzz_job_specs_inner() {
             resolved += 1;
             assert!(job.frames() >= 1);
             let back = JobSpec::from_toml(&spec.to_toml());
-            assert!(back.is_ok(), "a resolvable spec does not print back: {text}");
+            assert!(
+                back.is_ok(),
+                "a resolvable spec does not print back: {text}"
+            );
         } else {
             refused += 1;
         }
     }
-    assert!(resolved > 0 && refused > 0, "{resolved} resolved, {refused} refused");
+    assert!(
+        resolved > 0 && refused > 0,
+        "{resolved} resolved, {refused} refused"
+    );
 }
 
 #[test]

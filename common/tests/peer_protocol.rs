@@ -113,7 +113,13 @@ fn the_probe_that_panicked_a_worker_is_refused() {
     assert!(matches!(out[..], [Action::LoadHome { cell }] if cell == CellId(c)));
     out.clear();
     home.home_loaded(cell_of(&g, c, 9), &mut out);
-    assert!(matches!(&out[..], [Action::Send { to: NodeId(2), msg: Msg::Data { tracked: true, .. } }]));
+    assert!(matches!(
+        &out[..],
+        [Action::Send {
+            to: NodeId(2),
+            msg: Msg::Data { tracked: true, .. }
+        }]
+    ));
     assert_eq!(home.holders(CellId(c)), &[NodeId(2)]);
     assert_eq!(home.stats.anomalies, 0);
 }
@@ -145,10 +151,21 @@ fn a_real_return_then_a_forged_ack_cannot_unlist_the_home() {
     };
     refused(&mut home, 2, ret, Refusal::NotHolder);
     // Only the home acknowledges: the home never takes an ACK.
-    refused(&mut home, 3, Msg::ReturnAck { cell: CellId(c) }, Refusal::NotFromHome);
+    refused(
+        &mut home,
+        3,
+        Msg::ReturnAck { cell: CellId(c) },
+        Refusal::NotFromHome,
+    );
     out.clear();
     home.handle(NodeId(3), rqst(3), &mut out).unwrap();
-    assert!(matches!(&out[..], [Action::Send { to: NodeId(3), msg: Msg::Data { tracked: true, .. } }]));
+    assert!(matches!(
+        &out[..],
+        [Action::Send {
+            to: NodeId(3),
+            msg: Msg::Data { tracked: true, .. }
+        }]
+    ));
 }
 
 #[test]
@@ -159,17 +176,37 @@ fn forged_data_is_refused() {
     let c = homed_at(&m, 2);
     let data = |cell, tracked| Msg::Data { cell, tracked };
     // Nobody asked for it.
-    refused(&mut m, 2, data(cell_of(&g, c, 5), false), Refusal::Unrequested);
+    refused(
+        &mut m,
+        2,
+        data(cell_of(&g, c, 5), false),
+        Refusal::Unrequested,
+    );
     let mut out = Vec::new();
     m.request(CellId(c), false, &mut out);
     // Asked untracked, sent tracked.
-    refused(&mut m, 2, data(cell_of(&g, c, 5), true), Refusal::TrackedMismatch);
+    refused(
+        &mut m,
+        2,
+        data(cell_of(&g, c, 5), true),
+        Refusal::TrackedMismatch,
+    );
     // From outside the epoch, or claiming to be this node.
-    refused(&mut m, 77, data(cell_of(&g, c, 5), false), Refusal::NotMember);
+    refused(
+        &mut m,
+        77,
+        data(cell_of(&g, c, 5), false),
+        Refusal::NotMember,
+    );
     refused(&mut m, 1, data(cell_of(&g, c, 5), false), Refusal::FromSelf);
     // A block of another grid's shape under this id.
     let other = CellGrid::new(UVec3::splat(12), 3).unwrap();
-    refused(&mut m, 2, data(cell_of(&other, c, 5), false), Refusal::WrongShape);
+    refused(
+        &mut m,
+        2,
+        data(cell_of(&other, c, 5), false),
+        Refusal::WrongShape,
+    );
     // A cell id outside the grid.
     let big = CellGrid::new(UVec3::splat(64), 4).unwrap();
     let far = cell_of(&big, grid().n_cells() + 3, 5);
@@ -179,7 +216,12 @@ fn forged_data_is_refused() {
         .unwrap();
     assert!(m.has(CellId(c)));
     // ... once.
-    refused(&mut m, 2, data(cell_of(&g, c, 6), false), Refusal::Unrequested);
+    refused(
+        &mut m,
+        2,
+        data(cell_of(&g, c, 6), false),
+        Refusal::Unrequested,
+    );
 }
 
 #[test]
@@ -220,14 +262,14 @@ fn forged_returns_and_control_messages_are_refused() {
     refused(&mut m, 2, Msg::Dinv { cell: t }, Refusal::NotPending);
     refused(&mut m, 2, Msg::ReturnAck { cell: t }, Refusal::NotPending);
     refused(&mut m, 2, Msg::Miss { cell: t }, Refusal::Unrequested);
+    refused(&mut m, 3, Msg::InvRqst { cell: t }, Refusal::NotHome);
+    let out_of_range = CellId(grid().n_cells());
     refused(
         &mut m,
-        3,
-        Msg::InvRqst { cell: t },
-        Refusal::NotHome,
+        2,
+        Msg::NbrRqst { cell: out_of_range },
+        Refusal::NoSuchCell,
     );
-    let out_of_range = CellId(grid().n_cells());
-    refused(&mut m, 2, Msg::NbrRqst { cell: out_of_range }, Refusal::NoSuchCell);
 }
 
 /// A message in a trace.
@@ -299,7 +341,10 @@ impl Cluster {
 
     fn key(msg: &Msg, to: NodeId) -> Option<(u8, CellId, NodeId)> {
         match msg {
-            Msg::Data { cell, tracked: true } => Some((0, cell.id, to)),
+            Msg::Data {
+                cell,
+                tracked: true,
+            } => Some((0, cell.id, to)),
             Msg::Frwd { cell, requester } => Some((0, *cell, *requester)),
             Msg::Inv { cell } | Msg::ReturnAck { cell } => Some((1, *cell, to)),
             Msg::Rqst {
@@ -331,7 +376,10 @@ impl Cluster {
         for a in out {
             match a {
                 Action::Send { to, msg } => {
-                    self.note(Some(msg.cell()), format!("  {me} sends {to} {}", show(&msg)));
+                    self.note(
+                        Some(msg.cell()),
+                        format!("  {me} sends {to} {}", show(&msg)),
+                    );
                     assert_ne!(to, me, "a node sent itself a message");
                     self.count(&msg, to, 1);
                     self.links.entry((me, to)).or_default().push_back(msg);
@@ -366,7 +414,11 @@ impl Cluster {
         match rng.below(10) {
             0 => Msg::Rqst {
                 cell,
-                requester: if rng.below(4) == 0 { node } else { self.hostile },
+                requester: if rng.below(4) == 0 {
+                    node
+                } else {
+                    self.hostile
+                },
                 tracked,
             },
             1 => Msg::Frwd {
@@ -582,7 +634,8 @@ fn run(seed: u64, hostile: u8) -> Result<Cluster, String> {
             c.take(i, out);
         }
         c.deliver_one(&mut rng);
-        c.check().map_err(|e| format!("seed {seed:#x}, drain: {e}"))?;
+        c.check()
+            .map_err(|e| format!("seed {seed:#x}, drain: {e}"))?;
         guard += 1;
         assert!(guard < 100_000, "seed {seed:#x}: messages never settle");
     }
@@ -595,7 +648,10 @@ fn fuzz_honest_clusters_refuse_nothing_and_keep_the_directory() {
     for i in 0..iterations(2000) {
         let seed = seed(0xC0FFEE, i);
         let c = run(seed, 0).unwrap_or_else(|e| panic!("{e}"));
-        assert_eq!(c.honest_refusals, 0, "seed {seed:#x}: an honest message was refused");
+        assert_eq!(
+            c.honest_refusals, 0,
+            "seed {seed:#x}: an honest message was refused"
+        );
         for n in &c.nodes {
             assert_eq!(n.stats.anomalies, 0, "seed {seed:#x}");
             assert_eq!(n.stats.refused, 0, "seed {seed:#x}");
@@ -605,7 +661,10 @@ fn fuzz_honest_clusters_refuse_nothing_and_keep_the_directory() {
         }
     }
     for k in MSG_KINDS {
-        assert!(kinds.contains_key(&k), "no honest {k:?} was ever delivered: {kinds:?}");
+        assert!(
+            kinds.contains_key(&k),
+            "no honest {k:?} was ever delivered: {kinds:?}"
+        );
     }
 }
 
@@ -618,5 +677,8 @@ fn fuzz_a_hostile_peer_cannot_panic_nodes_or_break_honest_directories() {
         let c = run(seed, 1 + (i % 2) as u8).unwrap_or_else(|e| panic!("{e}"));
         refused += c.nodes.iter().map(|n| n.stats.refused).sum::<u64>();
     }
-    assert!(refused > 0, "the hostile node never sent anything refusable");
+    assert!(
+        refused > 0,
+        "the hostile node never sent anything refusable"
+    );
 }

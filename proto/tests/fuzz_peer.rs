@@ -89,11 +89,20 @@ fn fuzz_peer_message_decoding() {
     let types = [VoxelType::U8, VoxelType::U16, VoxelType::F32];
     for i in 0..iterations(20_000) {
         let mut rng = Rng::new(seed(0x9ee7, i));
-        let grid = CellGrid::new(UVec3::splat(4 + rng.below(9) as u32), 2 + rng.below(3) as u32)
-            .unwrap();
+        let grid = CellGrid::new(
+            UVec3::splat(4 + rng.below(9) as u32),
+            2 + rng.below(3) as u32,
+        )
+        .unwrap();
         let ty = *rng.pick(&types);
         let msg = message(&mut rng, &grid, ty);
-        let pm = encode_peer(rng.next(), rng.next(), NodeId(rng.below(9) as u32), &msg, ty);
+        let pm = encode_peer(
+            rng.next(),
+            rng.next(),
+            NodeId(rng.below(9) as u32),
+            &msg,
+            ty,
+        );
         let valid = pm.encode_to_vec();
         if i % 16 == 0 {
             // Valid messages round-trip.
@@ -113,8 +122,9 @@ fn fuzz_peer_message_decoding() {
             }
             1 => {
                 // A valid envelope around a mutated cell payload.
-                if let Some(pb::peer_message::Msg::Data(mut d) | pb::peer_message::Msg::Ret(mut d)) =
-                    pm.msg.clone()
+                if let Some(
+                    pb::peer_message::Msg::Data(mut d) | pb::peer_message::Msg::Ret(mut d),
+                ) = pm.msg.clone()
                 {
                     d.voxels_zstd = mutate(&mut rng, &d.voxels_zstd);
                     let raw = mutate(&mut rng, &d.voxels_zstd);
@@ -145,7 +155,13 @@ fn a_cell_of_another_size_or_outside_the_grid_is_refused() {
     let z = paravol_proto::encode_cell(&big, VoxelType::U16);
     // Twice the bytes of a u8 block: refused without decompressing it all.
     assert!(decode_cell(CellId(0), &z, &grid, VoxelType::U8).is_err());
-    let pm = encode_peer(1, 1, NodeId(0), &Msg::Inv { cell: CellId(8) }, VoxelType::U8);
+    let pm = encode_peer(
+        1,
+        1,
+        NodeId(0),
+        &Msg::Inv { cell: CellId(8) },
+        VoxelType::U8,
+    );
     let e = decode_peer(pm, grid.n_cells()).unwrap_err();
     assert!(e.to_string().contains("outside the grid"), "{e}");
 }

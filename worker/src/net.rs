@@ -97,7 +97,8 @@ pub fn max_peer_message_bytes(grid: &CellGrid, ty: VoxelType) -> usize {
 /// The largest legal peer message of any job: a block of the largest cell
 /// side in f32. The cell service's decoding limit.
 pub fn max_any_peer_message_bytes() -> usize {
-    let side = paravol_common::job::MAX_CELL_SIZE as usize + 2 * paravol_common::cell::APRON as usize;
+    let side =
+        paravol_common::job::MAX_CELL_SIZE as usize + 2 * paravol_common::cell::APRON as usize;
     zstd_bound(side * side * side * VoxelType::F32.size_bytes()) + PEER_MESSAGE_OVERHEAD
 }
 
@@ -570,10 +571,8 @@ mod tests {
 
     /// 16³ voxels in 8³ cells (built through serde: this crate has no glam).
     fn grid_16_in_8() -> CellGrid {
-        let grid: CellGrid = serde_json::from_str(
-            r#"{"dims":[16,16,16],"cell_size":8,"counts":[2,2,2]}"#,
-        )
-        .unwrap();
+        let grid: CellGrid =
+            serde_json::from_str(r#"{"dims":[16,16,16],"cell_size":8,"counts":[2,2,2]}"#).unwrap();
         assert_eq!(grid.n_cells(), 8);
         assert_eq!(grid.block_side(), 12);
         grid

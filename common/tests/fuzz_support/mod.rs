@@ -154,7 +154,10 @@ pub const MEMORY_LIMIT_KIB: u64 = 3 << 20;
 /// through the environment.
 pub fn run_capped(inner: &str) {
     let (ok, text) = run_capped_status(inner);
-    assert!(ok, "{inner} failed under a {MEMORY_LIMIT_KIB} KiB cap:\n{text}");
+    assert!(
+        ok,
+        "{inner} failed under a {MEMORY_LIMIT_KIB} KiB cap:\n{text}"
+    );
     assert!(text.contains("1 passed"), "{inner} did not run:\n{text}");
 }
 
