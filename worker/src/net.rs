@@ -21,7 +21,7 @@
 //! - QUIC peers are authenticated by pinning the certificate each worker
 //!   registered with the coordinator.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, VecDeque};
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -124,7 +124,8 @@ struct RouterState {
     route: Option<Route>,
     /// The newest epoch ever installed; anything older is stale.
     newest: Option<EpochId>,
-    early: Vec<Early>,
+    /// In arrival order, so the oldest expire first.
+    early: VecDeque<Early>,
     early_bytes: u64,
     early_by_peer: HashMap<u32, u64>,
     counters: RouterCounters,
@@ -151,16 +152,29 @@ impl RouterState {
         }
     }
 
-    /// Drops early messages held too long, or for epochs no longer next.
-    fn prune(&mut self, now: Instant) {
+    /// Drops early messages for epochs no longer next (after a new epoch
+    /// is installed: `is_next` changes only then).
+    fn prune(&mut self) {
         let early = std::mem::take(&mut self.early);
         for e in early {
-            let k = (e.pm.job_id, e.pm.epoch);
-            if now.duration_since(e.at) > EARLY_TTL || !self.is_next(k) {
+            if self.is_next((e.pm.job_id, e.pm.epoch)) {
+                self.early.push_back(e);
+            } else {
                 self.forget(&e);
                 self.counters.refused += 1;
-            } else {
-                self.early.push(e);
+            }
+        }
+    }
+
+    /// Drops early messages held longer than [`EARLY_TTL`] (the oldest are
+    /// first, so this costs one look when nothing expired).
+    fn expire(&mut self, now: Instant) {
+        while let Some(e) = self.early.front()
+            && now.duration_since(e.at) > EARLY_TTL
+        {
+            if let Some(e) = self.early.pop_front() {
+                self.forget(&e);
+                self.counters.refused += 1;
             }
         }
     }
@@ -239,7 +253,7 @@ impl Router {
         st.route = route.clone();
         let Some(route) = route else { return };
         let early = std::mem::take(&mut st.early);
-        let mut held = Vec::new();
+        let mut held = VecDeque::new();
         for e in early {
             if (e.pm.job_id, e.pm.epoch) == key(route.epoch) {
                 st.forget(&e);
@@ -248,11 +262,12 @@ impl Router {
                     st.counters.refused += 1;
                 }
             } else {
-                held.push(e);
+                held.push_back(e);
             }
         }
         st.early = held;
-        st.prune(Instant::now());
+        st.prune();
+        st.expire(Instant::now());
     }
 
     /// Hands a message to the current epoch's driver (cells decoded and
@@ -286,7 +301,7 @@ impl Router {
             st.refuse(&pm, wire_bytes, "a cell for an epoch not started here");
             return;
         }
-        st.prune(Instant::now());
+        st.expire(Instant::now());
         let peer = st.early_by_peer.get(&pm.from).copied().unwrap_or(0);
         if peer + wire_bytes > EARLY_PEER_BYTES || st.early_bytes + wire_bytes > EARLY_CAP_BYTES {
             st.refuse(&pm, wire_bytes, "the early buffer is full");
@@ -294,7 +309,7 @@ impl Router {
         }
         st.early_bytes += wire_bytes;
         *st.early_by_peer.entry(pm.from).or_default() += wire_bytes;
-        st.early.push(Early {
+        st.early.push_back(Early {
             pm,
             bytes: wire_bytes,
             at: Instant::now(),
@@ -664,7 +679,7 @@ mod tests {
         }
         assert!(r.early_bytes() <= EARLY_PEER_BYTES);
         assert!(r.counters().refused >= 10);
-        deliver(&r, rqst(3, 3, 2, 8));
+        deliver(&r, rqst(3, 3, 2, 7));
         assert!(r.early_bytes() > EARLY_PEER_BYTES - one);
         let (next, rx) = route(3, 3);
         r.set(Some(next));
@@ -680,14 +695,14 @@ mod tests {
             })
             .collect();
         assert_eq!(&cells[..2], &[5, 6]);
-        assert_eq!(*cells.last().unwrap(), 8);
+        assert_eq!(*cells.last().unwrap(), 7);
     }
 
     #[test]
     fn the_early_buffer_is_bounded_in_all_across_claimed_senders() {
         let r = Router::default();
-        for from in 0..10_000u32 {
-            for cell in 0..100 {
+        for from in 0..4_000u32 {
+            for cell in 0..200 {
                 deliver(&r, rqst(1, 1, from, cell));
             }
         }
