@@ -8,6 +8,9 @@
 //! `PARAVOL_FUZZ_ITERS` sets the iterations per test, `PARAVOL_FUZZ_SEED`
 //! shifts the seeds; `fuzz/run.sh` runs them long in release.
 
+// Helpers of tests: a failed unwrap is a failed test.
+#![allow(clippy::unwrap_used)]
+
 mod fuzz_support;
 
 use std::io::Write;

@@ -6,6 +6,9 @@
 //! `PARAVOL_FUZZ_ITERS` sets the number of fuzzed runs (default: a few
 //! seconds in a debug build); `fuzz/run.sh` runs many in release.
 
+// Helpers of tests: a failed unwrap is a failed test.
+#![allow(clippy::unwrap_used)]
+
 mod fuzz_support;
 
 use std::collections::{BTreeMap, HashMap, VecDeque};

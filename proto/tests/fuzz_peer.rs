@@ -6,6 +6,9 @@
 //! `PARAVOL_FUZZ_ITERS` sets the iterations, `PARAVOL_FUZZ_SEED` shifts the
 //! seeds; `fuzz/run.sh` runs it long in release.
 
+// Helpers of tests: a failed unwrap is a failed test.
+#![allow(clippy::unwrap_used)]
+
 #[path = "../../common/tests/fuzz_support/mod.rs"]
 mod fuzz_support;
 
