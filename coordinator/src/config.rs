@@ -7,7 +7,10 @@
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
+use paravol_common::units::ByteSize;
 use serde::Deserialize;
+
+use crate::service::Policy;
 
 /// The fields `PARAVOL_*` variables may set.
 const FIELDS: &[&str] = &[
@@ -18,6 +21,10 @@ const FIELDS: &[&str] = &[
     "lease_ms",
     "token",
     "read_token",
+    "progress_timeout_ms",
+    "max_failed_epochs",
+    "blocklist_after",
+    "assembly_memory",
 ];
 
 pub use paravol_daemon::config::ConfigError;
@@ -43,6 +50,18 @@ pub struct CoordinatorConfig {
     /// are open, as the read RPCs are); the submission token is accepted
     /// for reads too.
     pub read_token: Option<String>,
+    /// A member of an epoch that still owes tiles and delivers none for
+    /// this long (ms) is dropped from the epoch (the progress watchdog).
+    pub progress_timeout_ms: u64,
+    /// A job fails after this many failed epochs (a member dropped by the
+    /// watchdog or reporting that it cannot run the epoch).
+    pub max_failed_epochs: u32,
+    /// A worker that failed a job this many times gets no more epochs of
+    /// it (the blocklist).
+    pub blocklist_after: u32,
+    /// Memory for assembling frames ("1GiB"); a job whose frames in flight
+    /// need more is refused at submission.
+    pub assembly_memory: ByteSize,
 }
 
 impl Default for CoordinatorConfig {
@@ -55,6 +74,10 @@ impl Default for CoordinatorConfig {
             token: None,
             listen_http: None,
             read_token: None,
+            progress_timeout_ms: 60_000,
+            max_failed_epochs: 5,
+            blocklist_after: 2,
+            assembly_memory: ByteSize(1 << 30),
         }
     }
 }
@@ -76,6 +99,16 @@ impl Layered for CoordinatorConfig {
 }
 
 impl CoordinatorConfig {
+    /// The job-failure and memory policy these settings give the service.
+    pub fn policy(&self) -> Policy {
+        Policy {
+            progress_timeout_ms: self.progress_timeout_ms,
+            max_failed_epochs: self.max_failed_epochs,
+            blocklist_after: self.blocklist_after,
+            assembly_bytes: self.assembly_memory.0,
+        }
+    }
+
     /// Loads `file` (if any), then `PARAVOL_*` entries of `env`.
     pub fn load(file: Option<&Path>, env: &dyn Source) -> Result<Settings, ConfigError> {
         paravol_daemon::config::load::<CoordinatorConfig>(file, env)?.check()
@@ -107,6 +140,35 @@ impl CoordinatorConfig {
                 )
             })?),
         };
+        let ranges: [(&str, u64, u64, u64); 3] = [
+            (
+                "progress_timeout_ms",
+                self.progress_timeout_ms,
+                1_000,
+                86_400_000,
+            ),
+            (
+                "max_failed_epochs",
+                u64::from(self.max_failed_epochs),
+                1,
+                1_000,
+            ),
+            ("blocklist_after", u64::from(self.blocklist_after), 1, 1_000),
+        ];
+        for (field, value, lo, hi) in ranges {
+            if !(lo..=hi).contains(&value) {
+                return Err(ConfigError::field::<CoordinatorConfig>(
+                    field,
+                    format!("{value} must be between {lo} and {hi}"),
+                ));
+            }
+        }
+        if self.assembly_memory.0 < (1 << 20) {
+            return Err(ConfigError::field::<CoordinatorConfig>(
+                "assembly_memory",
+                format!("{} is below the minimum of 1MiB", self.assembly_memory),
+            ));
+        }
         for (field, token) in [("token", &self.token), ("read_token", &self.read_token)] {
             if token.as_ref().is_some_and(|t| t.len() < 8) {
                 return Err(ConfigError::field::<CoordinatorConfig>(
@@ -155,6 +217,33 @@ mod tests {
                 .to_string()
                 .contains("listen_http")
         );
+        let policy: HashMap<String, String> = [
+            ("PARAVOL_PROGRESS_TIMEOUT_MS".to_string(), "5000".to_string()),
+            ("PARAVOL_MAX_FAILED_EPOCHS".to_string(), "3".to_string()),
+            ("PARAVOL_BLOCKLIST_AFTER".to_string(), "1".to_string()),
+            ("PARAVOL_ASSEMBLY_MEMORY".to_string(), "64MiB".to_string()),
+        ]
+        .into();
+        let p = CoordinatorConfig::load(None, &policy).unwrap().config.policy();
+        assert_eq!(
+            (
+                p.progress_timeout_ms,
+                p.max_failed_epochs,
+                p.blocklist_after,
+                p.assembly_bytes
+            ),
+            (5000, 3, 1, 64 << 20)
+        );
+        for (key, value, field) in [
+            ("PARAVOL_PROGRESS_TIMEOUT_MS", "10", "progress_timeout_ms"),
+            ("PARAVOL_MAX_FAILED_EPOCHS", "0", "max_failed_epochs"),
+            ("PARAVOL_BLOCKLIST_AFTER", "0", "blocklist_after"),
+            ("PARAVOL_ASSEMBLY_MEMORY", "1KiB", "assembly_memory"),
+        ] {
+            let env: HashMap<String, String> = [(key.to_string(), value.to_string())].into();
+            let err = CoordinatorConfig::load(None, &env).unwrap_err().to_string();
+            assert!(err.contains(field), "{key}={value}: {err}");
+        }
         let bad: HashMap<String, String> =
             [("PARAVOL_LEASE_MS".to_string(), "5".to_string())].into();
         assert!(

@@ -10,8 +10,6 @@
 //! - the service lock is held only to copy state out; frame files are read
 //!   after it is released.
 
-use std::time::{SystemTime, UNIX_EPOCH};
-
 use paravol_common::job::{JobError, JobSpec};
 use paravol_dashboard::{ActionError, Backend, JobId, JobState, Snapshot, tokens_match};
 
@@ -22,7 +20,7 @@ use crate::service::{ServiceError, Shared};
 #[derive(Debug)]
 pub struct CoordinatorBackend {
     shared: Shared,
-    /// Unix ms at the service's time origin (`Shared::epoch`).
+    /// What to add to service times for Unix ms (0: they are Unix ms).
     wall_start_ms: u64,
     read_token: Option<String>,
     changes: tokio::sync::watch::Receiver<()>,
@@ -32,11 +30,8 @@ impl CoordinatorBackend {
     /// A backend over `shared`; reads need `read_token` (or the submission
     /// token) when it is set.
     pub fn new(shared: Shared, read_token: Option<String>) -> CoordinatorBackend {
-        let since_start = shared.epoch.elapsed();
-        let wall_now = SystemTime::now()
-            .duration_since(UNIX_EPOCH)
-            .unwrap_or_default();
-        let wall_start_ms = wall_now.saturating_sub(since_start).as_millis() as u64;
+        // Service times are already Unix ms (`Shared::now_ms`).
+        let wall_start_ms = 0;
         let changes = shared.lock().changes();
         CoordinatorBackend {
             shared,
@@ -95,7 +90,16 @@ impl Backend for CoordinatorBackend {
 
     fn submit(&self, toml: &str, token: &str) -> Result<JobId, ActionError> {
         let now = self.shared.now_ms();
-        let result = self.shared.lock().submit(toml, token, now);
+        // Check the spec (it opens the dataset) off the service's lock.
+        let result = (|| {
+            let (root, policy) = {
+                let s = self.shared.lock();
+                s.authorize(token)?;
+                (s.data_root().to_path_buf(), s.policy())
+            };
+            let checked = crate::service::check_submission(toml, &root, policy)?;
+            self.shared.lock().enqueue(checked, now)
+        })();
         match result {
             Ok(s) => Ok(s.job),
             Err(e @ ServiceError::BadSpec(_)) => {

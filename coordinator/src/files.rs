@@ -1,23 +1,61 @@
-//! The coordinator's file outputs: a completed frame's PNG (written to a
-//! temporary name, then renamed into place) and the job's animation,
-//! written on blocking threads and reported back to the service.
+//! The coordinator's file outputs and downloads: a completed frame's PNG
+//! (written to a temporary name, fsynced, renamed into place, and its
+//! directory fsynced), the job's animation, and files streamed to clients
+//! in chunks.
 //!
-//! Invariant: a frame is recorded in the job store only after its PNG is
-//! in place; file writes never run on the runtime's threads.
+//! Invariants:
+//! - a frame is recorded in the job store only after its PNG and the
+//!   directory entry that names it are on disk (fsync of the file, then of
+//!   the directory), so a crash never leaves a recorded frame without its
+//!   file;
+//! - file writes and reads never run on the runtime's threads;
+//! - the animation is built one frame at a time from the 8-bit PNGs (4
+//!   bytes a pixel at most), byte for byte what `GifWriter` writes;
+//! - a download is streamed in chunks of [`CHUNK_BYTES`], so a file of any
+//!   size travels within the message cap.
 
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use paravol_proto::pb;
 use sha2::{Digest, Sha256};
+use tokio_stream::Stream;
 
 use crate::service::{FrameTask, GifTask, Shared};
 
-/// Writes a frame's PNG atomically, then records it.
+/// Bytes per download chunk.
+pub const CHUNK_BYTES: usize = 1 << 20;
+
+/// Writes `data` to `path` durably: a temporary file, fsynced, renamed
+/// into place, then the directory fsynced.
+pub fn write_durably(path: &Path, data: &[u8]) -> Result<(), String> {
+    let tmp = path.with_extension(format!(
+        "{}.tmp",
+        path.extension().and_then(|e| e.to_str()).unwrap_or("out")
+    ));
+    let mut f = std::fs::File::create(&tmp).map_err(|e| format!("{}: {e}", tmp.display()))?;
+    f.write_all(data)
+        .and_then(|()| f.sync_all())
+        .map_err(|e| format!("{}: {e}", tmp.display()))?;
+    drop(f);
+    std::fs::rename(&tmp, path).map_err(|e| format!("{}: {e}", path.display()))?;
+    sync_dir(path)
+}
+
+/// Fsyncs the directory holding `path`, so its entry survives a crash.
+fn sync_dir(path: &Path) -> Result<(), String> {
+    let dir = path.parent().unwrap_or(Path::new("."));
+    std::fs::File::open(dir)
+        .and_then(|d| d.sync_all())
+        .map_err(|e| format!("syncing the directory {}: {e}", dir.display()))
+}
+
+/// Writes a frame's PNG durably, then records it.
 pub fn write_frame(shared: Shared, task: FrameTask) {
     tokio::task::spawn_blocking(move || {
         let result = (|| -> Result<String, String> {
-            let png = task.image.to_png().map_err(|e| e.to_string())?;
-            let tmp = task.path.with_extension("png.tmp");
-            std::fs::write(&tmp, &png).map_err(|e| format!("{}: {e}", tmp.display()))?;
-            std::fs::rename(&tmp, &task.path)
-                .map_err(|e| format!("{}: {e}", task.path.display()))?;
+            let png = task.image.to_png()?;
+            write_durably(&task.path, &png)?;
             Ok(paravol_common::volume::hex(&Sha256::digest(&png)))
         })();
         let now = shared.now_ms();
@@ -34,44 +72,53 @@ pub fn write_frame(shared: Shared, task: FrameTask) {
 }
 
 /// Writes the animation from the frame files, then finishes the job.
-fn write_gif(shared: Shared, task: GifTask) {
+pub fn write_gif(shared: Shared, task: GifTask) {
     tokio::task::spawn_blocking(move || {
-        let result = (|| -> Result<(), String> {
-            let tmp = task.path.with_extension("gif.tmp");
-            let file =
-                std::fs::File::create(&tmp).map_err(|e| format!("{}: {e}", tmp.display()))?;
-            let mut writer: Option<
-                paravol_common::image::GifWriter<std::io::BufWriter<std::fs::File>>,
-            > = None;
-            let mut out = Some(std::io::BufWriter::new(file));
-            for path in &task.frames {
-                let image = read_png(path)?;
-                if writer.is_none() {
-                    let w = paravol_common::image::GifWriter::new(
-                        out.take().ok_or("the animation writer was lost")?,
-                        image.width,
-                        image.height,
-                        4,
-                    )
-                    .map_err(|e| e.to_string())?;
-                    writer = Some(w);
-                }
-                if let Some(w) = writer.as_mut() {
-                    w.add(&image).map_err(|e| e.to_string())?;
-                }
-            }
-            drop(writer);
-            std::fs::rename(&tmp, &task.path)
-                .map_err(|e| format!("{}: {e}", task.path.display()))?;
-            Ok(())
-        })();
+        let result = gif_from_frames(&task.frames, &task.path);
         let now = shared.now_ms();
         shared.lock().job_finished(task.job, result, now);
     });
 }
 
-/// Reads an 8-bit RGB or RGBA PNG back into an image.
-fn read_png(path: &std::path::Path) -> Result<paravol_common::image::Image, String> {
+/// The animation of `frames` (PNG files) at `path`, durably.
+pub fn gif_from_frames(frames: &[PathBuf], path: &Path) -> Result<(), String> {
+    let tmp = path.with_extension("gif.tmp");
+    let file = std::fs::File::create(&tmp).map_err(|e| format!("{}: {e}", tmp.display()))?;
+    let mut out = std::io::BufWriter::new(file);
+    {
+        let mut encoder: Option<gif::Encoder<&mut std::io::BufWriter<std::fs::File>>> = None;
+        for frame in frames {
+            let (width, height, mut rgba) = read_png_rgba(frame)?;
+            let too_big = || format!("{width}x{height} is larger than a GIF allows");
+            let (gw, gh) = (
+                u16::try_from(width).map_err(|_| too_big())?,
+                u16::try_from(height).map_err(|_| too_big())?,
+            );
+            if encoder.is_none() {
+                let mut e = gif::Encoder::new(&mut out, gw, gh, &[]).map_err(|e| e.to_string())?;
+                e.set_repeat(gif::Repeat::Infinite)
+                    .map_err(|e| e.to_string())?;
+                encoder = Some(e);
+            }
+            let mut f = gif::Frame::from_rgba_speed(gw, gh, &mut rgba, 20);
+            f.delay = 4;
+            if let Some(e) = encoder.as_mut() {
+                e.write_frame(&f).map_err(|e| e.to_string())?;
+            }
+        }
+    }
+    let file = out
+        .into_inner()
+        .map_err(|e| format!("{}: {e}", tmp.display()))?;
+    file.sync_all()
+        .map_err(|e| format!("{}: {e}", tmp.display()))?;
+    drop(file);
+    std::fs::rename(&tmp, path).map_err(|e| format!("{}: {e}", path.display()))?;
+    sync_dir(path)
+}
+
+/// Reads an 8-bit RGB or RGBA PNG as opaque 8-bit RGBA.
+fn read_png_rgba(path: &Path) -> Result<(u32, u32, Vec<u8>), String> {
     let file = std::fs::File::open(path).map_err(|e| format!("{}: {e}", path.display()))?;
     let mut decoder = png::Decoder::new(std::io::BufReader::new(file));
     decoder.set_transformations(png::Transformations::EXPAND);
@@ -83,20 +130,110 @@ fn read_png(path: &std::path::Path) -> Result<paravol_common::image::Image, Stri
         .next_frame(&mut buf)
         .map_err(|e| format!("{}: {e}", path.display()))?;
     let channels = info.color_type.samples();
-    let pixels = buf[..info.buffer_size()]
+    let rgba = buf[..info.buffer_size()]
         .chunks_exact(channels)
-        .map(|p| {
-            [
-                f32::from(p[0]) / 255.0,
-                f32::from(p[1]) / 255.0,
-                f32::from(p[2]) / 255.0,
-                1.0,
-            ]
-        })
+        .flat_map(|p| [p[0], p[1], p[2], 255])
         .collect();
-    Ok(paravol_common::image::Image {
-        width: info.width,
-        height: info.height,
-        pixels,
-    })
+    Ok((info.width, info.height, rgba))
+}
+
+/// Streams the file at `path` in chunks of [`CHUNK_BYTES`] (read on a
+/// blocking thread); the first chunk carries the file's size.
+pub fn chunks(path: PathBuf) -> impl Stream<Item = Result<pb::FileChunk, tonic::Status>> + Send {
+    let (tx, rx) = tokio::sync::mpsc::channel::<Result<pb::FileChunk, tonic::Status>>(4);
+    tokio::task::spawn_blocking(move || {
+        use std::io::Read;
+        let fail = |e: std::io::Error| tonic::Status::internal(format!("{}: {e}", path.display()));
+        let mut file = match std::fs::File::open(&path) {
+            Ok(f) => f,
+            Err(e) => {
+                let _ = tx.blocking_send(Err(fail(e)));
+                return;
+            }
+        };
+        let mut total = file.metadata().map(|m| m.len()).unwrap_or(0);
+        loop {
+            let mut buf = vec![0u8; CHUNK_BYTES];
+            let mut n = 0;
+            while n < buf.len() {
+                match file.read(&mut buf[n..]) {
+                    Ok(0) => break,
+                    Ok(k) => n += k,
+                    Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                    Err(e) => {
+                        let _ = tx.blocking_send(Err(fail(e)));
+                        return;
+                    }
+                }
+            }
+            buf.truncate(n);
+            let last = n < CHUNK_BYTES;
+            let chunk = pb::FileChunk {
+                data: buf,
+                total_bytes: std::mem::take(&mut total),
+            };
+            if tx.blocking_send(Ok(chunk)).is_err() || last {
+                return;
+            }
+        }
+    });
+    tokio_stream::wrappers::ReceiverStream::new(rx)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use paravol_common::image::{GifWriter, Image};
+
+    #[test]
+    fn the_animation_is_byte_identical_to_gif_writer_and_writes_are_durable() {
+        let dir = std::env::temp_dir().join(format!("paravol-files-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let images: Vec<Image> = (0..3)
+            .map(|k| {
+                let mut img = Image::new(5, 4, [0.0; 4]);
+                for (i, p) in img.pixels.iter_mut().enumerate() {
+                    *p = [(i as f32) / 20.0, k as f32 / 3.0, 0.5, 1.0];
+                }
+                img
+            })
+            .collect();
+        let mut paths = Vec::new();
+        for (k, img) in images.iter().enumerate() {
+            let p = dir.join(format!("frame_{k:04}.png"));
+            write_durably(&p, &img.to_png().unwrap()).unwrap();
+            paths.push(p);
+        }
+        let gif = dir.join("animation.gif");
+        gif_from_frames(&paths, &gif).unwrap();
+        let mut want = Vec::new();
+        {
+            let mut w = GifWriter::new(&mut want, 5, 4, 4).unwrap();
+            for img in &images {
+                // What the PNG holds: the 8-bit values.
+                let back = Image {
+                    width: 5,
+                    height: 4,
+                    pixels: img
+                        .to_rgba8()
+                        .chunks_exact(4)
+                        .map(|p| {
+                            [
+                                f32::from(p[0]) / 255.0,
+                                f32::from(p[1]) / 255.0,
+                                f32::from(p[2]) / 255.0,
+                                1.0,
+                            ]
+                        })
+                        .collect(),
+                };
+                w.add(&back).unwrap();
+            }
+        }
+        assert_eq!(std::fs::read(&gif).unwrap(), want);
+        assert!(!dir.join("animation.gif.tmp").exists());
+        assert!(!dir.join("frame_0000.png.tmp").exists());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

@@ -30,7 +30,9 @@ pub fn status(e: ServiceError) -> Status {
         }
         ServiceError::NotRegistered(_) => Status::failed_precondition(e.to_string()),
         ServiceError::Ending(_) => Status::unavailable(e.to_string()),
-        ServiceError::Store(_) | ServiceError::OutDir { .. } => Status::internal(e.to_string()),
+        ServiceError::Store(_) | ServiceError::OutDir { .. } | ServiceError::Random(_) => {
+            Status::internal(e.to_string())
+        }
     }
 }
 
@@ -44,7 +46,7 @@ impl Coordinator for Shared {
     ) -> Result<Response<pb::RegisterReply>, Status> {
         let now = self.now_ms();
         let hello = convert::hello(request.get_ref());
-        let reply = self.lock().register(&hello, now);
+        let reply = self.lock().register(&hello, now).map_err(status)?;
         Ok(Response::new(convert::registered(reply)))
     }
 
@@ -55,9 +57,10 @@ impl Coordinator for Shared {
         let now = self.now_ms();
         let r = request.into_inner();
         let counters = r.counters.map(paravol_proto::counters_from_wire);
+        let incarnation = paravol_proto::incarnation_from_wire(r.incarnation, r.incarnation_hi);
         let ok = self
             .lock()
-            .heartbeat(r.worker_id, r.incarnation, counters, now);
+            .heartbeat(r.worker_id, incarnation, counters, now);
         Ok(Response::new(pb::HeartbeatReply {
             ok,
             reason: if ok {
@@ -74,7 +77,8 @@ impl Coordinator for Shared {
     ) -> Result<Response<pb::LeaveReply>, Status> {
         let now = self.now_ms();
         let r = request.into_inner();
-        let ok = self.lock().leave(r.worker_id, r.incarnation, now);
+        let incarnation = paravol_proto::incarnation_from_wire(r.incarnation, r.incarnation_hi);
+        let ok = self.lock().leave(r.worker_id, incarnation, now);
         Ok(Response::new(pb::LeaveReply { ok }))
     }
 
@@ -87,8 +91,9 @@ impl Coordinator for Shared {
         let r = request.into_inner();
         let (tx, rx) = mpsc::unbounded_channel();
         let now = self.now_ms();
+        let incarnation = paravol_proto::incarnation_from_wire(r.incarnation, r.incarnation_hi);
         self.lock()
-            .open_assignments(r.worker_id, r.incarnation, tx, now)
+            .open_assignments(r.worker_id, incarnation, tx, now)
             .map_err(status)?;
         let stream = UnboundedReceiverStream::new(rx)
             .map(|item| item.map(convert::assignment).map_err(|e| status(e.into())));
@@ -103,7 +108,8 @@ impl Coordinator for Shared {
         let (mut accepted, mut refused) = (0u64, 0u64);
         while let Some(tile) = stream.message().await? {
             let (job, frame) = (tile.job_id, tile.frame);
-            let result = self.lock().tile(convert::tile(tile));
+            let now = self.now_ms();
+            let result = self.lock().tile(convert::tile(tile), now);
             match result {
                 Ok(Some(task)) => {
                     accepted += 1;
@@ -126,11 +132,19 @@ impl Coordinator for Shared {
         let r = request.into_inner();
         let now = self.now_ms();
         let shared = self.clone();
-        // Resolving opens the dataset: keep it off the runtime threads.
-        let reply =
-            tokio::task::spawn_blocking(move || shared.lock().submit(&r.spec_toml, &r.token, now))
-                .await
-                .map_err(|e| Status::internal(e.to_string()))?;
+        // Resolving opens the dataset: keep it off the runtime threads and
+        // off the service's lock.
+        let reply = tokio::task::spawn_blocking(move || {
+            let (root, policy) = {
+                let s = shared.lock();
+                s.authorize(&r.token)?;
+                (s.data_root().to_path_buf(), s.policy())
+            };
+            let checked = crate::service::check_submission(&r.spec_toml, &root, policy)?;
+            shared.lock().enqueue(checked, now)
+        })
+        .await
+        .map_err(|e| Status::internal(e.to_string()))?;
         reply
             .map(|s| Response::new(convert::submitted(s)))
             .map_err(status)
@@ -190,5 +204,26 @@ impl Coordinator for Shared {
             .await
             .map_err(|e| Status::internal(format!("{}: {e}", path.display())))?;
         Ok(Response::new(pb::FetchFileReply { data }))
+    }
+
+    async fn report_epoch_failure(
+        &self,
+        request: Request<pb::EpochFailureReport>,
+    ) -> Result<Response<pb::EpochFailureReply>, Status> {
+        let now = self.now_ms();
+        let report = convert::epoch_failure(request.into_inner());
+        let accepted = self.lock().report_failure(report, now);
+        Ok(Response::new(pb::EpochFailureReply { accepted }))
+    }
+
+    type FetchFileChunksStream = Boxed<pb::FileChunk>;
+
+    async fn fetch_file_chunks(
+        &self,
+        request: Request<pb::FetchFileRequest>,
+    ) -> Result<Response<Self::FetchFileChunksStream>, Status> {
+        let r = request.into_inner();
+        let path = self.lock().file_path(r.job_id, &r.name).map_err(status)?;
+        Ok(Response::new(Box::pin(crate::files::chunks(path))))
     }
 }

@@ -3,8 +3,9 @@
 //!
 //! Tables: `jobs` (one row per submitted job), `frames` (one row per frame
 //! written, keyed by `(job_id, frame)`), `events` (a history: worker lost,
-//! epoch change, resumed, ...) and `schema_version` (one row; later versions
-//! migrate from it).
+//! epoch change, resumed, ...), `workers` (one row per registration: its
+//! never-reused id and its fencing token; see `workers`) and
+//! `schema_version` (one row; later versions migrate from it).
 //!
 //! Invariants:
 //! - a frame is recorded at most once: `record_frame` keeps the first row and
@@ -758,6 +759,15 @@ const MIGRATIONS: &[&str] = &[
          detail TEXT NOT NULL
      );
      CREATE INDEX events_by_job ON events (job_id, id);",
+    // Version 2: worker registrations, so ids are never reused across
+    // restarts (AUTOINCREMENT never hands out a rowid twice) and each
+    // registration's fencing token is on record.
+    "CREATE TABLE workers (
+         id INTEGER PRIMARY KEY AUTOINCREMENT,
+         name TEXT NOT NULL,
+         incarnation TEXT NOT NULL CHECK (length(incarnation) = 32),
+         registered_ms INTEGER NOT NULL
+     );",
 ];
 
 const JOB_COLUMNS: &str =
@@ -801,6 +811,8 @@ fn sqlite_error(file: &str, op: &str, e: rusqlite::Error) -> JobStoreError {
         source: e,
     }
 }
+
+mod workers;
 
 #[cfg(test)]
 mod tests;

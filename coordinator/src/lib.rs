@@ -13,7 +13,10 @@
 //! - `service`, `registry` and `job_store` see no `pb::` or `tonic` types
 //!   and take time as an argument; `grpc` is a thin adapter;
 //! - `run` takes its configuration as values and a shutdown future;
-//! - file writes run on blocking threads, never on the runtime's threads.
+//! - file writes run on blocking threads, never on the runtime's threads;
+//!   epochs are planned on the planner thread, never under the lock;
+//! - the API server sends HTTP/2 keepalives, so a peer that vanished is
+//!   found even on an idle stream.
 
 pub mod config;
 pub mod dashboard;
@@ -25,8 +28,8 @@ pub mod service;
 
 use std::future::Future;
 use std::net::SocketAddr;
-use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
+use std::sync::Arc;
+use std::time::Duration;
 
 use anyhow::{Context, Result};
 use paravol_proto::pb::coordinator_server::CoordinatorServer;
@@ -81,9 +84,11 @@ pub async fn serve(
         cfg.state_dir.clone(),
         cfg.lease_ms,
         cfg.token.clone(),
-    );
-    let start = Instant::now();
-    let resumed = service.resume(0).context("resuming unfinished jobs")?;
+    )
+    .with_policy(cfg.policy());
+    let resumed = service
+        .resume(service::unix_now_ms())
+        .context("resuming unfinished jobs")?;
     if resumed > 0 {
         tracing::info!(
             jobs = resumed,
@@ -91,10 +96,7 @@ pub async fn serve(
         );
     }
     let metrics = service.metrics();
-    let shared = Shared {
-        service: Arc::new(Mutex::new(service)),
-        epoch: start,
-    };
+    let shared = start_service(service)?;
     // Leases: check often enough that a lost worker is found within the
     // lease plus a quarter second.
     {
@@ -159,7 +161,7 @@ pub async fn serve(
     let service = CoordinatorServer::new(shared)
         .max_decoding_message_size(paravol_proto::MAX_MESSAGE_BYTES)
         .max_encoding_message_size(paravol_proto::MAX_MESSAGE_BYTES);
-    tonic::transport::Server::builder()
+    server_builder()
         .add_service(service)
         .serve_with_incoming_shutdown(
             tokio_stream::wrappers::TcpListenerStream::new(listener),
@@ -168,4 +170,31 @@ pub async fn serve(
         .await
         .context("serving the coordinator API")?;
     Ok(())
+}
+
+/// The service behind its lock, with its planner thread started and the
+/// animations a resume found due handed to the file writers.
+fn start_service(mut service: Service) -> Result<Shared> {
+    let due = service.take_due_gifs();
+    let shared = Shared::new(service);
+    service::planner::spawn(&shared).context("starting the planner thread")?;
+    for gif in due {
+        tracing::info!(job = gif.job, "every frame was written before the restart: writing the animation");
+        files::write_gif(shared.clone(), gif);
+    }
+    Ok(shared)
+}
+
+/// How long the API server waits for a keepalive answer, and how often it
+/// asks.
+const KEEPALIVE_INTERVAL: Duration = Duration::from_secs(10);
+const KEEPALIVE_TIMEOUT: Duration = Duration::from_secs(20);
+
+/// The API server's transport settings: HTTP/2 and TCP keepalive, so a
+/// worker or watcher that vanished is noticed on an idle stream too.
+fn server_builder() -> tonic::transport::Server {
+    tonic::transport::Server::builder()
+        .http2_keepalive_interval(Some(KEEPALIVE_INTERVAL))
+        .http2_keepalive_timeout(Some(KEEPALIVE_TIMEOUT))
+        .tcp_keepalive(Some(KEEPALIVE_INTERVAL))
 }

@@ -7,7 +7,11 @@
 //!   removes every worker whose lease lapsed and reports how long each was
 //!   silent (the detection time);
 //! - ids are never reused and every registration gets a fresh incarnation,
-//!   so results from a worker that was declared lost are refused (fencing).
+//!   so results from a worker that was declared lost are refused (fencing);
+//!   the caller allocates both (ids from the job store, so they are never
+//!   reused across coordinator restarts either; incarnations are random
+//!   128-bit tokens, see [`new_incarnation`]), and the registry refuses an
+//!   id it already holds.
 
 use std::collections::BTreeMap;
 
@@ -19,7 +23,7 @@ pub struct WorkerEntry {
     /// Worker id (the node id in job plans).
     pub id: u32,
     /// Fencing token of this registration.
-    pub incarnation: u64,
+    pub incarnation: u128,
     /// Display name.
     pub name: String,
     /// gRPC cell service address.
@@ -66,9 +70,15 @@ pub struct Lost {
 #[derive(Debug)]
 pub struct Registry {
     lease_ms: u64,
-    next_id: u32,
-    next_incarnation: u64,
     workers: BTreeMap<u32, WorkerEntry>,
+}
+
+/// A fresh fencing token: 128 random bits from the operating system, so
+/// no client can guess another worker's token from its own.
+pub fn new_incarnation() -> std::io::Result<u128> {
+    let mut bytes = [0u8; 16];
+    getrandom::getrandom(&mut bytes).map_err(std::io::Error::other)?;
+    Ok(u128::from_le_bytes(bytes))
 }
 
 impl Registry {
@@ -76,8 +86,6 @@ impl Registry {
     pub fn new(lease_ms: u64) -> Registry {
         Registry {
             lease_ms,
-            next_id: 0,
-            next_incarnation: 1,
             workers: BTreeMap::new(),
         }
     }
@@ -87,11 +95,22 @@ impl Registry {
         self.lease_ms
     }
 
-    /// Registers a worker; returns its entry.
-    pub fn register(&mut self, req: &WorkerHello, now_ms: u64) -> WorkerEntry {
+    /// Registers a worker under the fresh `id` and `incarnation` the
+    /// caller allocated; returns its entry, or `None` if `id` is taken
+    /// (ids are never reused).
+    pub fn register(
+        &mut self,
+        req: &WorkerHello,
+        id: u32,
+        incarnation: u128,
+        now_ms: u64,
+    ) -> Option<WorkerEntry> {
+        if self.workers.contains_key(&id) {
+            return None;
+        }
         let entry = WorkerEntry {
-            id: self.next_id,
-            incarnation: self.next_incarnation,
+            id,
+            incarnation,
             name: req.name.clone(),
             grpc_addr: req.grpc_addr.clone(),
             quic_addr: req.quic_addr.clone(),
@@ -101,10 +120,8 @@ impl Registry {
             since_ms: now_ms,
             counters: WorkerCounters::default(),
         };
-        self.next_id += 1;
-        self.next_incarnation += 1;
         self.workers.insert(entry.id, entry.clone());
-        entry
+        Some(entry)
     }
 
     /// Renews a lease; false when the worker is unknown or its
@@ -112,7 +129,7 @@ impl Registry {
     pub fn heartbeat(
         &mut self,
         id: u32,
-        incarnation: u64,
+        incarnation: u128,
         counters: Option<WorkerCounters>,
         now_ms: u64,
     ) -> bool {
@@ -129,7 +146,7 @@ impl Registry {
     }
 
     /// Whether `(id, incarnation)` is a live registration.
-    pub fn is_live(&self, id: u32, incarnation: u64) -> bool {
+    pub fn is_live(&self, id: u32, incarnation: u128) -> bool {
         self.workers
             .get(&id)
             .is_some_and(|w| w.incarnation == incarnation)
@@ -154,7 +171,7 @@ impl Registry {
     }
 
     /// Removes a live registration (a worker leaving); `None` if stale.
-    pub fn remove(&mut self, id: u32, incarnation: u64) -> Option<WorkerEntry> {
+    pub fn remove(&mut self, id: u32, incarnation: u128) -> Option<WorkerEntry> {
         if self.is_live(id, incarnation) {
             self.workers.remove(&id)
         } else {
@@ -188,8 +205,13 @@ mod tests {
     #[test]
     fn leases_lapse_and_incarnations_fence() {
         let mut r = Registry::new(1000);
-        let a = r.register(&req("a"), 0);
-        let b = r.register(&req("b"), 0);
+        let a = r.register(&req("a"), 1, new_incarnation().unwrap(), 0).unwrap();
+        let b = r.register(&req("b"), 2, new_incarnation().unwrap(), 0).unwrap();
+        assert_ne!(a.incarnation, b.incarnation, "tokens are random");
+        assert!(
+            r.register(&req("again"), 1, 5, 0).is_none(),
+            "an id is never given twice"
+        );
         assert!(r.heartbeat(a.id, a.incarnation, None, 900));
         assert!(!r.heartbeat(a.id, a.incarnation + 7, None, 900));
         // b is silent: lost at its lease, detection time reported.
@@ -201,9 +223,11 @@ mod tests {
         // A lost worker's results are refused; registering again gives a new
         // id and incarnation.
         assert!(!r.is_live(b.id, b.incarnation));
-        let b2 = r.register(&req("b"), 1100);
+        let b2 = r
+            .register(&req("b"), 3, new_incarnation().unwrap(), 1100)
+            .unwrap();
         assert_ne!(b2.id, b.id);
-        assert!(b2.incarnation > b.incarnation);
+        assert_ne!(b2.incarnation, b.incarnation);
         assert_eq!(
             r.live().iter().map(|w| w.id).collect::<Vec<_>>(),
             vec![a.id, b2.id]

@@ -35,6 +35,9 @@ pub enum Failure {
     Frame,
     /// A worker's lease lapsed.
     WorkerLost,
+    /// A worker was dropped from an epoch (it reported that it cannot run
+    /// it, or the progress watchdog found it idle).
+    Epoch,
 }
 
 impl Failure {
@@ -43,6 +46,7 @@ impl Failure {
             Failure::Job => "job",
             Failure::Frame => "frame",
             Failure::WorkerLost => "worker_lost",
+            Failure::Epoch => "epoch",
         }
     }
 }
@@ -59,6 +63,10 @@ pub enum Refusal {
     Invalid,
     /// Over a size cap.
     Oversized,
+    /// A tile of a region dealt to another worker.
+    NotDealt,
+    /// A tile of a job that is not running (cancelled, failed, unknown).
+    NotRunning,
 }
 
 impl Refusal {
@@ -68,6 +76,8 @@ impl Refusal {
             Refusal::Stale => "stale",
             Refusal::Invalid => "invalid",
             Refusal::Oversized => "oversized",
+            Refusal::NotDealt => "not_dealt",
+            Refusal::NotRunning => "not_running",
         }
     }
 }
@@ -134,6 +144,7 @@ pub struct Metrics {
     epochs: Counter,
     failures: Family<KindLabels, Counter>,
     messages_refused: Family<ReasonLabels, Counter>,
+    tiles_refused: Family<ReasonLabels, Counter>,
     last_reports: Mutex<HashMap<String, WorkerTotals>>,
 }
 
@@ -163,6 +174,7 @@ impl Metrics {
         let epochs = Counter::default();
         let failures = Family::default();
         let messages_refused = Family::default();
+        let tiles_refused = Family::default();
         let r = &mut registry;
         r.register(
             "frames_done",
@@ -235,8 +247,14 @@ impl Metrics {
             "Refused or invalid messages, by reason",
             messages_refused.clone(),
         );
+        r.register(
+            "tiles_refused",
+            "Tiles refused by the coordinator, by reason",
+            tiles_refused.clone(),
+        );
         Metrics {
             registry,
+            tiles_refused,
             frames_done,
             tiles_done,
             peer_cells_sent,
@@ -326,6 +344,15 @@ impl Metrics {
         self.failures
             .get_or_create(&KindLabels {
                 kind: kind.label().into(),
+            })
+            .inc();
+    }
+
+    /// A tile was refused.
+    pub fn tile_refused(&self, reason: Refusal) {
+        self.tiles_refused
+            .get_or_create(&ReasonLabels {
+                reason: reason.label().into(),
             })
             .inc();
     }

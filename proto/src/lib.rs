@@ -350,9 +350,29 @@ pub fn decode_pixels(bytes: &[u8], n_pixels: usize) -> Result<Vec<[f32; 4]>, Wir
         .collect())
 }
 
+/// A 128-bit fencing token as its two wire halves `(incarnation,
+/// incarnation_hi)`: the low and the high 64 bits.
+pub fn incarnation_to_wire(token: u128) -> (u64, u64) {
+    (token as u64, (token >> 64) as u64)
+}
+
+/// A 128-bit fencing token from its two wire halves (low, high).
+pub fn incarnation_from_wire(lo: u64, hi: u64) -> u128 {
+    (u128::from(hi) << 64) | u128::from(lo)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn incarnations_travel_as_two_halves() {
+        for t in [0u128, 1, u128::from(u64::MAX), u128::MAX, 0x0123_4567_89ab_cdef_fedc_ba98_7654_3210] {
+            let (lo, hi) = incarnation_to_wire(t);
+            assert_eq!(incarnation_from_wire(lo, hi), t);
+        }
+        assert_eq!(incarnation_to_wire(1u128 << 64), (0, 1));
+    }
     use paravol_common::scene::{SceneSource, make_scene};
     use paravol_common::source::CellSource;
 

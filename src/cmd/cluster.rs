@@ -311,17 +311,7 @@ pub async fn follow(
             && let Some(dir) = out
         {
             let name = format!("frame_{:04}.png", event.frame);
-            let data = client
-                .fetch_file(pb::FetchFileRequest {
-                    job_id: job,
-                    name: name.clone(),
-                })
-                .await
-                .map_err(rpc_error)?
-                .into_inner()
-                .data;
-            std::fs::write(dir.join(&name), data)
-                .with_context(|| format!("writing {}", dir.join(&name).display()))?;
+            fetch(client, job, &name, &dir.join(&name)).await?;
         }
         outcome.job_state = event.job_state();
         outcome.state = state_name(outcome.job_state).into();
@@ -352,30 +342,44 @@ pub async fn follow(
         for f in 0..total {
             let name = format!("frame_{f:04}.png");
             if !dir.join(&name).exists() {
-                let data = client
-                    .fetch_file(pb::FetchFileRequest {
-                        job_id: job,
-                        name: name.clone(),
-                    })
-                    .await
-                    .map_err(rpc_error)?
-                    .into_inner()
-                    .data;
-                std::fs::write(dir.join(&name), data)?;
+                fetch(client, job, &name, &dir.join(&name)).await?;
             }
         }
-        let gif = client
-            .fetch_file(pb::FetchFileRequest {
-                job_id: job,
-                name: "animation.gif".into(),
-            })
-            .await
-            .map_err(rpc_error)?
-            .into_inner()
-            .data;
-        std::fs::write(dir.join("animation.gif"), gif)?;
+        fetch(client, job, "animation.gif", &dir.join("animation.gif")).await?;
     }
     Ok(outcome)
+}
+
+/// Downloads file `name` of `job` to `dest`, streamed in chunks (any
+/// size), through a temporary file renamed into place.
+pub async fn fetch(
+    client: &mut CoordinatorClient<Channel>,
+    job: u64,
+    name: &str,
+    dest: &Path,
+) -> Result<()> {
+    use std::io::Write;
+    let mut stream = client
+        .fetch_file_chunks(pb::FetchFileRequest {
+            job_id: job,
+            name: name.into(),
+        })
+        .await
+        .map_err(rpc_error)?
+        .into_inner();
+    let tmp = dest.with_extension("part");
+    let mut file = std::io::BufWriter::new(
+        std::fs::File::create(&tmp).with_context(|| format!("writing {}", tmp.display()))?,
+    );
+    while let Some(chunk) = stream.message().await.map_err(rpc_error)? {
+        file.write_all(&chunk.data)
+            .with_context(|| format!("writing {}", tmp.display()))?;
+    }
+    file.flush()
+        .with_context(|| format!("writing {}", tmp.display()))?;
+    drop(file);
+    std::fs::rename(&tmp, dest).with_context(|| format!("writing {}", dest.display()))?;
+    Ok(())
 }
 
 /// Runs `paravol submit`.

@@ -19,7 +19,7 @@ use paravol_proto::{PlanSummary, pb};
 
 use crate::epoch::EpochId;
 use crate::net::{PeerAddr, resolve};
-use crate::runner::TileOut;
+use crate::runner::{EpochFailed, TileOut};
 
 /// An epoch to run.
 #[derive(Debug, Clone)]
@@ -116,21 +116,55 @@ pub fn register_request(h: &Hello) -> pb::RegisterRequest {
 }
 
 /// A heartbeat carrying the current counters.
-pub fn heartbeat(worker: u32, incarnation: u64, counters: WorkerCounters) -> pb::HeartbeatRequest {
+pub fn heartbeat(
+    worker: u32,
+    incarnation: u128,
+    counters: WorkerCounters,
+) -> pb::HeartbeatRequest {
+    let (incarnation, incarnation_hi) = paravol_proto::incarnation_to_wire(incarnation);
     pb::HeartbeatRequest {
         worker_id: worker,
         incarnation,
+        incarnation_hi,
         counters: Some(paravol_proto::counters_to_wire(counters)),
     }
 }
 
+/// Why this worker cannot run an epoch, for the coordinator.
+pub fn epoch_failure(f: EpochFailed, worker: u32, incarnation: u128) -> pb::EpochFailureReport {
+    let (incarnation, incarnation_hi) = paravol_proto::incarnation_to_wire(incarnation);
+    pb::EpochFailureReport {
+        worker_id: worker,
+        incarnation,
+        incarnation_hi,
+        job_id: f.epoch.job,
+        epoch: f.epoch.epoch,
+        causes: f.causes,
+    }
+}
+
+/// The job and epoch an assignment names, read before it is decoded (so a
+/// start that cannot be decoded, e.g. for a dataset this worker lacks, can
+/// still be reported as a failure of that epoch).
+pub fn assignment_epoch(a: &pb::Assignment) -> Option<EpochId> {
+    match &a.kind {
+        Some(pb::assignment::Kind::Start(s)) => Some(EpochId {
+            job: s.job_id,
+            epoch: s.epoch,
+        }),
+        _ => None,
+    }
+}
+
 /// A finished tile for the coordinator.
-pub fn tile(t: TileOut, worker: u32, incarnation: u64) -> pb::TileResult {
+pub fn tile(t: TileOut, worker: u32, incarnation: u128) -> pb::TileResult {
+    let (incarnation, incarnation_hi) = paravol_proto::incarnation_to_wire(incarnation);
     pb::TileResult {
         job_id: t.epoch.job,
         epoch: t.epoch.epoch,
         worker_id: worker,
         incarnation,
+        incarnation_hi,
         frame: t.frame,
         tile: t.tile,
         stripes: t.stripes,

@@ -46,7 +46,31 @@ use tonic::transport::Channel;
 use crate::config::Settings;
 use crate::grpc::{EpochStart, Order};
 use crate::net::{Route, Router};
-use crate::runner::{Outputs, Runner, TileOut};
+use crate::runner::{EpochFailed, Outputs, Runner, TileOut};
+
+/// The deadline of each unary call to the coordinator.
+const RPC_DEADLINE: Duration = Duration::from_secs(10);
+
+/// The channel to the coordinator: bounded connect time, and HTTP/2 and
+/// TCP keepalive so a coordinator that vanished is noticed on idle
+/// streams too.
+async fn coordinator_channel(url: String) -> Result<Channel, tonic::transport::Error> {
+    tonic::transport::Endpoint::from_shared(url)?
+        .connect_timeout(RPC_DEADLINE)
+        .http2_keep_alive_interval(Duration::from_secs(10))
+        .keep_alive_timeout(Duration::from_secs(20))
+        .keep_alive_while_idle(true)
+        .tcp_keepalive(Some(Duration::from_secs(10)))
+        .connect()
+        .await
+}
+
+/// `request` with the unary deadline.
+fn deadline<T>(request: T) -> tonic::Request<T> {
+    let mut r = tonic::Request::new(request);
+    r.set_timeout(RPC_DEADLINE);
+    r
+}
 
 /// Where a running worker can be reached (for tests and the demo).
 #[derive(Debug, Clone)]
@@ -185,30 +209,31 @@ struct Worker {
 #[derive(Debug, Clone, Copy)]
 struct Registration {
     id: u32,
-    incarnation: u64,
+    incarnation: u128,
 }
 
 impl Worker {
     async fn connect(&self) -> CoordinatorClient<Channel> {
         let url = self.settings.config.coordinator.clone();
         let policy = Backoff::new(Duration::from_millis(100), Duration::from_secs(2));
-        connect_forever("the coordinator", policy, || {
-            CoordinatorClient::connect(url.clone())
+        let channel = connect_forever("the coordinator", policy, || {
+            coordinator_channel(url.clone())
         })
-        .await
+        .await;
+        CoordinatorClient::new(channel)
         .max_decoding_message_size(paravol_proto::MAX_MESSAGE_BYTES)
         .max_encoding_message_size(paravol_proto::MAX_MESSAGE_BYTES)
     }
 
     async fn register(&self, client: &mut CoordinatorClient<Channel>) -> Result<Registration> {
         let reply = client
-            .register(grpc::register_request(&grpc::Hello {
+            .register(deadline(grpc::register_request(&grpc::Hello {
                 name: self.settings.config.name.clone(),
                 grpc_addr: self.advertise_grpc.clone(),
                 quic_addr: self.advertise_quic.clone(),
                 quic_cert: self.identity.cert_der.clone(),
                 threads: rayon::current_num_threads() as u32,
-            }))
+            })))
             .await
             .context("registering with the coordinator")?
             .into_inner();
@@ -219,7 +244,10 @@ impl Worker {
         );
         let reg = Registration {
             id: reply.worker_id,
-            incarnation: reply.incarnation,
+            incarnation: paravol_proto::incarnation_from_wire(
+                reply.incarnation,
+                reply.incarnation_hi,
+            ),
         };
         *self.registered.lock().unwrap_or_else(|e| e.into_inner()) = Some(reg);
         Ok(reg)
@@ -236,12 +264,14 @@ impl Worker {
         };
         let url = self.settings.config.coordinator.clone();
         let told = tokio::time::timeout(self.settings.drain, async {
-            let mut client = CoordinatorClient::connect(url).await.ok()?;
+            let mut client = CoordinatorClient::new(coordinator_channel(url).await.ok()?);
+            let (incarnation, incarnation_hi) = paravol_proto::incarnation_to_wire(reg.incarnation);
             client
-                .leave(pb::LeaveRequest {
+                .leave(deadline(pb::LeaveRequest {
                     worker_id: reg.id,
-                    incarnation: reg.incarnation,
-                })
+                    incarnation,
+                    incarnation_hi,
+                }))
                 .await
                 .ok()
                 .map(|r| r.into_inner().ok)
@@ -293,7 +323,7 @@ impl Worker {
                     let counters = current.counters();
                     metrics.worker_report(&name, &totals(&counters));
                     let request = grpc::heartbeat(reg.id, reg.incarnation, counters);
-                    match client.heartbeat(request).await {
+                    match client.heartbeat(deadline(request)).await {
                         Ok(r) if r.get_ref().ok => metrics.lease_renewal(),
                         Ok(r) => {
                             return format!(
@@ -319,11 +349,28 @@ impl Worker {
                 client.submit_tiles(stream).await.map(|r| r.into_inner())
             })
         };
+        // Failures of epochs, reported as they happen.
+        let (failures_tx, mut failures_rx) = mpsc::unbounded_channel::<EpochFailed>();
+        let reporter = {
+            let mut client = client.clone();
+            tokio::spawn(async move {
+                while let Some(f) = failures_rx.recv().await {
+                    let (epoch, causes) = (f.epoch, f.causes.join(": "));
+                    let request = grpc::epoch_failure(f, reg.id, reg.incarnation);
+                    match client.report_epoch_failure(deadline(request)).await {
+                        Ok(r) => tracing::info!(job = epoch.job, epoch = epoch.epoch, accepted = r.get_ref().accepted, %causes, "told the coordinator why the epoch failed here"),
+                        Err(e) => tracing::warn!(job = epoch.job, epoch = epoch.epoch, error = %e, %causes, "could not report the epoch's failure"),
+                    }
+                }
+            })
+        };
+        let (incarnation, incarnation_hi) = paravol_proto::incarnation_to_wire(reg.incarnation);
         let mut assignments = client
             .clone()
             .assignments(pb::AssignmentsRequest {
                 worker_id: reg.id,
-                incarnation: reg.incarnation,
+                incarnation,
+                incarnation_hi,
             })
             .await
             .context("opening the assignment stream")?
@@ -332,10 +379,21 @@ impl Worker {
         let result = loop {
             tokio::select! {
                 msg = assignments.message() => match msg {
-                    Ok(Some(a)) => match grpc::order(a, &data_root) {
-                        Ok(order) => self.follow(order, reg, &current, &tiles_tx),
-                        Err(e) => tracing::warn!(error = %e, "ignoring a malformed assignment"),
-                    },
+                    Ok(Some(a)) => {
+                        let named = grpc::assignment_epoch(&a);
+                        match grpc::order(a, &data_root) {
+                            Ok(order) => self.follow(order, reg, &current, &tiles_tx, &failures_tx),
+                            Err(e) => {
+                                tracing::error!(error = format!("{e:#}"), "cannot take the assignment");
+                                // A start this worker cannot run: say why.
+                                if let Some(epoch) = named {
+                                    self.stop_current(&current);
+                                    let causes = e.chain().map(ToString::to_string).collect();
+                                    let _ = failures_tx.send(EpochFailed { epoch, causes });
+                                }
+                            }
+                        }
+                    }
                     Ok(None) => break Ok(()),
                     Err(e) => break Err(anyhow::anyhow!("assignment stream: {e}")),
                 },
@@ -347,6 +405,7 @@ impl Worker {
         self.stop_current(&current);
         hb.abort();
         uplink.abort();
+        reporter.abort();
         result
     }
 
@@ -366,6 +425,7 @@ impl Worker {
         reg: Registration,
         current: &Current,
         tiles: &mpsc::UnboundedSender<TileOut>,
+        failures: &mpsc::UnboundedSender<EpochFailed>,
     ) {
         match order {
             Order::Start(start) => {
@@ -373,9 +433,16 @@ impl Worker {
                 // Resolving the job, opening its dataset and planning it
                 // are blocking work: keep them off the runtime's other tasks.
                 let report = Arc::clone(&current.report);
-                match tokio::task::block_in_place(|| self.start(start, reg, tiles, report)) {
+                let epoch = start.epoch;
+                match tokio::task::block_in_place(|| {
+                    self.start(start, reg, tiles, failures, report)
+                }) {
                     Ok(runner) => *current.lock() = Some(runner),
-                    Err(e) => tracing::error!(error = %e, "cannot start the job"),
+                    Err(e) => {
+                        tracing::error!(error = format!("{e:#}"), "cannot start the job");
+                        let causes = e.chain().map(ToString::to_string).collect();
+                        let _ = failures.send(EpochFailed { epoch, causes });
+                    }
                 }
             }
             Order::Abort(abort) => {
@@ -397,6 +464,7 @@ impl Worker {
         start: EpochStart,
         reg: Registration,
         tiles: &mpsc::UnboundedSender<TileOut>,
+        failures: &mpsc::UnboundedSender<EpochFailed>,
         report: Arc<Notify>,
     ) -> Result<Runner> {
         let epoch = start.epoch;
@@ -452,6 +520,7 @@ impl Worker {
             me,
             source.clone(),
             Outputs {
+                failures: failures.clone(),
                 sends: sends_tx,
                 tiles: tiles.clone(),
                 report,

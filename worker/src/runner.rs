@@ -11,7 +11,11 @@
 //!   control messages from one peer arrive in the order sent (transport
 //!   FIFO), so the protocol's guarantees hold as in the simulator;
 //! - after its last tile the node keeps serving cells until the epoch is
-//!   stopped: other nodes may still need its home cells.
+//!   stopped: other nodes may still need its home cells;
+//! - the driver never dies quietly: a home cell that cannot be loaded, or a
+//!   panic of the node thread, ends the epoch here and sends an
+//!   [`EpochFailed`] with the cause chain to `Outputs::failures`, which the
+//!   worker reports to the coordinator (so the job never hangs on it).
 
 use std::sync::mpsc;
 use std::sync::{Arc, Mutex};
@@ -59,9 +63,32 @@ pub struct Live {
     pub error: Option<String>,
 }
 
+/// Why this worker cannot start or continue an epoch: the cause chain,
+/// outermost first.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct EpochFailed {
+    /// The epoch.
+    pub epoch: EpochId,
+    /// Why, outermost first.
+    pub causes: Vec<String>,
+}
+
+/// The cause chain of an error: its message, then each source's.
+pub fn causes_of(e: &(dyn std::error::Error + 'static)) -> Vec<String> {
+    let mut out = vec![e.to_string()];
+    let mut next = e.source();
+    while let Some(s) = next {
+        out.push(s.to_string());
+        next = s.source();
+    }
+    out
+}
+
 /// Where the driver's actions go.
 #[derive(Debug, Clone)]
 pub struct Outputs {
+    /// Why the epoch failed, when it does (a load error, a panic).
+    pub failures: tokio::sync::mpsc::UnboundedSender<EpochFailed>,
     /// Messages to peers.
     pub sends: tokio::sync::mpsc::UnboundedSender<(NodeId, Msg)>,
     /// Finished tiles.
@@ -105,17 +132,37 @@ impl Runner {
         let join = std::thread::Builder::new()
             .name(format!("node-{}-{}", epoch.job, epoch.epoch))
             .spawn(move || {
-                drive(
-                    epoch,
-                    plan,
-                    frame_numbers,
-                    me,
-                    source,
-                    outputs,
-                    rx,
-                    loader,
-                    thread_live,
-                )
+                let failures = outputs.failures.clone();
+                let report = Arc::clone(&outputs.report);
+                let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                    drive(
+                        epoch,
+                        plan,
+                        frame_numbers,
+                        me,
+                        source,
+                        outputs,
+                        rx,
+                        loader,
+                        Arc::clone(&thread_live),
+                    )
+                }));
+                let causes = match run {
+                    Ok(Ok(())) => return,
+                    Ok(Err(causes)) => causes,
+                    Err(panic) => {
+                        let what = panic
+                            .downcast_ref::<&str>()
+                            .map(|s| (*s).to_string())
+                            .or_else(|| panic.downcast_ref::<String>().cloned())
+                            .unwrap_or_else(|| "a panic without a message".into());
+                        vec!["the node thread panicked".to_string(), what]
+                    }
+                };
+                tracing::error!(job = epoch.job, epoch = epoch.epoch, causes = ?causes, "the epoch failed on this worker");
+                lock(&thread_live).error = Some(causes.join(": "));
+                let _ = failures.send(EpochFailed { epoch, causes });
+                report.notify_one();
             })
             .expect("invariant: the OS can start a thread");
         Runner {
@@ -163,7 +210,7 @@ fn drive(
     rx: mpsc::Receiver<Inbound>,
     loader: mpsc::Sender<Inbound>,
     live: Arc<Mutex<Live>>,
-) {
+) -> Result<(), Vec<String>> {
     let span = tracing::info_span!("node", job = epoch.job, epoch = epoch.epoch, worker = me.0);
     let _enter = span.enter();
     let traversal = Arc::new(Traversal::new(plan.grid, plan.empty.as_ref().clone()));
@@ -229,7 +276,7 @@ fn drive(
                 }
                 ev
             }
-            Err(mpsc::TryRecvError::Disconnected) => return,
+            Err(mpsc::TryRecvError::Disconnected) => return Ok(()),
         };
         while let Some(ev) = next.take() {
             delivered = true;
@@ -238,14 +285,15 @@ fn drive(
                     lock(&live).stats = node.stats();
                     outputs.report.notify_one();
                     tracing::info!("epoch stopped");
-                    return;
+                    return Ok(());
                 }
                 Inbound::Peer { from, msg } => node.handle(Event::Message { from, msg }, &mut out),
                 Inbound::Loaded(Ok(cell)) => node.handle(Event::HomeLoaded { cell }, &mut out),
                 Inbound::Loaded(Err(e)) => {
                     tracing::error!(error = %e, "a home cell could not be loaded");
-                    lock(&live).error = Some(e.to_string());
-                    return;
+                    let mut causes = vec!["a home cell could not be loaded".to_string()];
+                    causes.extend(causes_of(&e));
+                    return Err(causes);
                 }
             }
             next = rx.try_recv().ok();
@@ -332,5 +380,37 @@ pub fn counters(epoch: EpochId, live: &Live, traffic: &Traffic) -> WorkerCounter
         samples: s.work.march.samples,
         cache_misses: s.cells.requested,
         cache_hits: s.work.march.segments.saturating_sub(s.cells.requested),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(Debug)]
+    struct Outer(std::io::Error);
+
+    impl std::fmt::Display for Outer {
+        fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+            f.write_str("opening the dataset")
+        }
+    }
+
+    impl std::error::Error for Outer {
+        fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+            Some(&self.0)
+        }
+    }
+
+    #[test]
+    fn the_cause_chain_lists_every_source_outermost_first() {
+        let e = Outer(std::io::Error::other("capsid512.pvs not found under /srv/volumes"));
+        assert_eq!(
+            causes_of(&e),
+            vec![
+                "opening the dataset".to_string(),
+                "capsid512.pvs not found under /srv/volumes".to_string()
+            ]
+        );
     }
 }

@@ -13,7 +13,7 @@ use crate::job_store::JobState;
 use crate::registry::WorkerHello;
 use crate::service::watch::{JobEvent, JobStats};
 use crate::service::{
-    Assignment, Cancelled, JobSummary, Registered, Submitted, TileResult, WorkerInfo,
+    Assignment, Cancelled, EpochFailure, JobSummary, Registered, Submitted, TileResult, WorkerInfo,
 };
 
 /// A registration request.
@@ -29,10 +29,23 @@ pub fn hello(r: &pb::RegisterRequest) -> WorkerHello {
 
 /// A registration reply.
 pub fn registered(r: Registered) -> pb::RegisterReply {
+    let (incarnation, incarnation_hi) = paravol_proto::incarnation_to_wire(r.incarnation);
     pb::RegisterReply {
         worker_id: r.worker,
         lease_ms: r.lease_ms,
-        incarnation: r.incarnation,
+        incarnation,
+        incarnation_hi,
+    }
+}
+
+/// A worker's failure report off the wire.
+pub fn epoch_failure(r: pb::EpochFailureReport) -> EpochFailure {
+    EpochFailure {
+        worker: r.worker_id,
+        incarnation: paravol_proto::incarnation_from_wire(r.incarnation, r.incarnation_hi),
+        job: r.job_id,
+        epoch: r.epoch,
+        causes: r.causes,
     }
 }
 
@@ -42,7 +55,7 @@ pub fn tile(t: pb::TileResult) -> TileResult {
         job: t.job_id,
         epoch: t.epoch,
         worker: t.worker_id,
-        incarnation: t.incarnation,
+        incarnation: paravol_proto::incarnation_from_wire(t.incarnation, t.incarnation_hi),
         frame: t.frame,
         tile: t.tile,
         stripes: t.stripes,

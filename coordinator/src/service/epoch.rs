@@ -5,20 +5,23 @@
 //! - every membership change (a worker lost or gone, a job resumed after a
 //!   coordinator restart) starts a new epoch over the live workers with
 //!   exactly the frames neither written nor being written;
-//! - a tile counts only if it is of the current epoch, from one of its
-//!   members, for a frame of the job not yet written or being written;
-//!   anything else (a stale tile of an old epoch, a frame already done) is
-//!   refused with the reason;
-//! - the epoch's screen layout and phase summary come from one plan over
-//!   its members, the plan each member makes too; the members are told its
-//!   summary and the job as resolved, its dataset named relative to the
-//!   data root.
+//! - a tile counts only if it is of the current epoch, from the member its
+//!   region was dealt to, of the kind (tile or stripe) its frame's phase
+//!   renders, for a frame of the job not yet written or being written;
+//!   anything else (a stale tile of an old epoch, a frame already done, a
+//!   region dealt to another worker) is refused with the reason;
+//! - the epoch's screen layout, owners and phase summary come from one plan
+//!   over its members and its frames, the very plan each member makes; the
+//!   members are told its summary and the job as resolved, its dataset
+//!   named relative to the data root;
+//! - each member's progress (its last accepted tile) and the tiles it still
+//!   owes are tracked from the moment the epoch is sent, for the watchdog.
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
 
 use paravol_common::job::{DatasetRef, ResolvedJob};
-use paravol_common::schedule::{JobPlan, NodeId};
+use paravol_common::schedule::{JobPlan, NodeId, SchedulerKind};
 use paravol_proto::PlanSummary;
 
 use crate::service::TileResult;
@@ -41,6 +44,19 @@ pub enum Refused {
     /// The frame is out of range, written or being written.
     #[error("frame {0} is not wanted")]
     UnwantedFrame(u32),
+    /// The region was dealt to another worker (or to none: the epoch is
+    /// still being planned, or the number is out of range).
+    #[error("{kind} {tile} of frame {frame} was not dealt to worker {worker}")]
+    NotDealt {
+        /// The sender.
+        worker: u32,
+        /// The frame.
+        frame: u32,
+        /// The region number.
+        tile: u32,
+        /// "tile" or "stripe".
+        kind: &'static str,
+    },
 }
 
 /// The epoch state of one job.
@@ -56,6 +72,33 @@ pub struct Epochs {
     pub done: BTreeSet<u32>,
     /// Frames assembled and being written.
     pub writing: BTreeSet<u32>,
+    /// The frames the current epoch renders, as planned.
+    pub frames: Vec<u32>,
+    /// The epoch's plan, once made (none while it is being planned).
+    pub plan: Option<EpochPlan>,
+    /// Per member: when it last made progress (the epoch was sent, or a
+    /// tile of it was accepted), ms.
+    pub last_progress: HashMap<u32, u64>,
+    /// Per member: regions accepted from it in this epoch.
+    pub received: HashMap<u32, u64>,
+}
+
+/// The coordinator's plan of one epoch: the layout for assembly, who owns
+/// each region, which frames render as stripes, and the phase lines.
+#[derive(Debug, Clone, Default)]
+pub struct EpochPlan {
+    /// Screen regions.
+    pub layout: Layout,
+    /// Owner (worker id) of each square tile.
+    pub tile_owners: Vec<u32>,
+    /// Owner of each stripe.
+    pub stripe_owners: Vec<u32>,
+    /// Job frames whose phase renders stripes (CellFlow).
+    pub stripe_frames: BTreeSet<u32>,
+    /// Per member: the regions it must deliver in this epoch.
+    pub owed: HashMap<u32, u64>,
+    /// Runs of phases, for progress reports.
+    pub phases: Vec<PhaseRun>,
 }
 
 impl Epochs {
@@ -74,10 +117,47 @@ impl Epochs {
     }
 
     /// Starts epoch `epoch` over `nodes`; returns the frames it renders.
+    /// It has no plan yet ([`Epochs::planned`] installs it).
     pub fn begin(&mut self, epoch: u64, nodes: Vec<u32>) -> Vec<u32> {
         self.epoch = epoch;
         self.nodes = nodes;
-        self.remaining()
+        self.plan = None;
+        self.last_progress.clear();
+        self.received.clear();
+        self.frames = self.remaining();
+        self.frames.clone()
+    }
+
+    /// The epoch's plan is made and the epoch is sent at `now_ms`: every
+    /// member's progress clock starts.
+    pub fn planned(&mut self, plan: EpochPlan, now_ms: u64) {
+        self.last_progress = self.nodes.iter().map(|n| (*n, now_ms)).collect();
+        self.received.clear();
+        self.plan = Some(plan);
+    }
+
+    /// A region from `worker` was accepted at `now_ms`.
+    pub fn progress(&mut self, worker: u32, now_ms: u64) {
+        self.last_progress.insert(worker, now_ms);
+        *self.received.entry(worker).or_default() += 1;
+    }
+
+    /// Members that still owe regions and made no progress for
+    /// `timeout_ms` at `now_ms` (none before the plan is sent).
+    pub fn stalled(&self, now_ms: u64, timeout_ms: u64) -> Vec<u32> {
+        let Some(plan) = &self.plan else {
+            return Vec::new();
+        };
+        self.nodes
+            .iter()
+            .copied()
+            .filter(|n| {
+                let owed = plan.owed.get(n).copied().unwrap_or(0);
+                let got = self.received.get(n).copied().unwrap_or(0);
+                let since = self.last_progress.get(n).copied().unwrap_or(now_ms);
+                got < owed && now_ms.saturating_sub(since) >= timeout_ms
+            })
+            .collect()
     }
 
     /// Frames neither written nor being written.
@@ -107,7 +187,28 @@ impl Epochs {
         {
             return Err(Refused::UnwantedFrame(tile.frame));
         }
-        Ok(())
+        let kind = if tile.stripes { "stripe" } else { "tile" };
+        let not_dealt = Refused::NotDealt {
+            worker: tile.worker,
+            frame: tile.frame,
+            tile: tile.tile,
+            kind,
+        };
+        let Some(plan) = &self.plan else {
+            return Err(not_dealt);
+        };
+        if plan.stripe_frames.contains(&tile.frame) != tile.stripes {
+            return Err(not_dealt);
+        }
+        let owners = if tile.stripes {
+            &plan.stripe_owners
+        } else {
+            &plan.tile_owners
+        };
+        match owners.get(tile.tile as usize) {
+            Some(owner) if *owner == tile.worker => Ok(()),
+            _ => Err(not_dealt),
+        }
     }
 
     /// Every frame is written.
@@ -147,30 +248,69 @@ impl PhaseRun {
     }
 }
 
-/// The one plan of an epoch over `nodes` (the plan every worker of the
-/// epoch makes): its screen layout for assembly, and each run of phases'
-/// algorithm and reason for progress reports. Empty when it cannot be
-/// planned (the workers then fail the same way and no tile arrives).
-pub fn plan_epoch(resolved: &ResolvedJob, nodes: &[u32]) -> (Layout, Vec<PhaseRun>) {
+/// The one plan of an epoch over `nodes` rendering job frames `frames`
+/// (the plan every worker of the epoch makes from the same frames): its
+/// screen layout and owners for assembly, and each run of phases'
+/// algorithm and reason for progress reports. Slow for large grids: call
+/// it off the service's lock and off the runtime's threads.
+pub fn plan_epoch(
+    resolved: &ResolvedJob,
+    frames: &[u32],
+    nodes: &[u32],
+) -> Result<EpochPlan, String> {
     let node_ids: Vec<NodeId> = nodes.iter().map(|n| NodeId(*n)).collect();
-    let plan = resolved
-        .open_source()
-        .map_err(|e| e.to_string())
-        .and_then(|source| {
-            JobPlan::for_job(resolved, source.as_ref(), &node_ids).map_err(|e| e.to_string())
-        });
-    let plan = match plan {
-        Ok(p) => p,
-        Err(e) => {
-            tracing::warn!(error = %e, "cannot plan the epoch");
-            return (Layout::default(), Vec::new());
-        }
+    let mut cameras = Vec::with_capacity(frames.len());
+    for &f in frames {
+        let cam = resolved.cameras.get(f as usize).ok_or_else(|| {
+            format!(
+                "frame {f} is beyond the job's {} frames",
+                resolved.cameras.len()
+            )
+        })?;
+        cameras.push(*cam);
+    }
+    let epoch_job = ResolvedJob {
+        cameras,
+        ..resolved.clone()
     };
+    let source = epoch_job
+        .open_source()
+        .map_err(|e| format!("opening the dataset: {e}"))?;
+    let plan = JobPlan::for_job(&epoch_job, source.as_ref(), &node_ids)
+        .map_err(|e| format!("planning: {e}"))?;
     let layout = Layout {
         tiles: plan.tiles.tiles.clone(),
         stripes: plan.stripes.tiles.clone(),
     };
-    (layout, phase_runs(&plan))
+    let ids = |a: &paravol_common::schedule::plan::TileAssignment| -> Vec<u32> {
+        a.owners.iter().map(|o| o.0).collect()
+    };
+    let (tile_owners, stripe_owners) = (ids(&plan.tiles), ids(&plan.stripes));
+    let mut stripe_frames = BTreeSet::new();
+    let mut owed: HashMap<u32, u64> = nodes.iter().map(|n| (*n, 0)).collect();
+    for phase in &plan.phases {
+        let stripes = phase.algorithm == SchedulerKind::CellFlow;
+        let owners = if stripes { &stripe_owners } else { &tile_owners };
+        for &local in &phase.frames {
+            let Some(&job_frame) = frames.get(local as usize) else {
+                return Err(format!("the plan renders frame {local} of {}", frames.len()));
+            };
+            if stripes {
+                stripe_frames.insert(job_frame);
+            }
+            for o in owners {
+                *owed.entry(*o).or_default() += 1;
+            }
+        }
+    }
+    Ok(EpochPlan {
+        phases: phase_runs(&plan),
+        layout,
+        tile_owners,
+        stripe_owners,
+        stripe_frames,
+        owed,
+    })
 }
 
 /// What the workers are told of the epoch's plan (each checks its own
@@ -276,13 +416,47 @@ mod tests {
         assert!(e.remaining().is_empty());
     }
 
+    /// A plan whose one square tile is dealt to `owner` and whose frame 3
+    /// renders as stripes (one stripe, also `owner`'s).
+    fn owned_by(owner: u32) -> EpochPlan {
+        EpochPlan {
+            tile_owners: vec![owner],
+            stripe_owners: vec![owner],
+            stripe_frames: BTreeSet::from([3]),
+            owed: HashMap::from([(owner, 2)]),
+            ..EpochPlan::default()
+        }
+    }
+
     #[test]
     fn stale_tiles_and_unwanted_frames_are_refused() {
         let mut e = Epochs::new(4, BTreeSet::new());
         e.begin(1, vec![0, 1]);
+        // Nothing is dealt before the plan is installed.
+        assert!(matches!(
+            e.check(&tile(1, 1, 2)),
+            Err(Refused::NotDealt { .. })
+        ));
+        e.planned(owned_by(1), 0);
         assert_eq!(e.check(&tile(1, 1, 2)), Ok(()));
+        // A member sending a region dealt to another member, and a square
+        // tile of a frame its phase renders as stripes.
+        assert_eq!(
+            e.check(&tile(1, 0, 2)),
+            Err(Refused::NotDealt {
+                worker: 0,
+                frame: 2,
+                tile: 0,
+                kind: "tile"
+            })
+        );
+        assert!(matches!(e.check(&tile(1, 1, 3)), Err(Refused::NotDealt { .. })));
+        let mut stripe = tile(1, 1, 3);
+        stripe.stripes = true;
+        assert_eq!(e.check(&stripe), Ok(()));
         e.end();
         e.begin(2, vec![0]);
+        e.planned(owned_by(0), 0);
         // A tile of the old epoch, and one from a worker outside the new one.
         assert_eq!(
             e.check(&tile(1, 0, 2)),
@@ -302,5 +476,23 @@ mod tests {
             assert_eq!(e.check(&tile(2, 0, f)), Err(Refused::UnwantedFrame(f)));
         }
         assert_eq!(e.check(&tile(2, 0, 0)), Ok(()));
+    }
+
+    #[test]
+    fn the_watchdog_finds_members_that_owe_tiles_and_went_quiet() {
+        let mut e = Epochs::new(4, BTreeSet::new());
+        e.begin(1, vec![0, 1]);
+        assert!(e.stalled(10_000, 100).is_empty(), "not sent yet");
+        let mut plan = owned_by(0);
+        plan.owed = HashMap::from([(0, 2), (1, 1)]);
+        e.planned(plan, 1000);
+        assert!(e.stalled(1099, 100).is_empty());
+        assert_eq!(e.stalled(1100, 100), vec![0, 1]);
+        // Worker 1 delivers what it owes: it is done, not stalled; worker 0
+        // delivers one of two and its clock restarts.
+        e.progress(1, 1050);
+        e.progress(0, 1080);
+        assert!(e.stalled(1179, 100).is_empty());
+        assert_eq!(e.stalled(5000, 100), vec![0]);
     }
 }

@@ -13,8 +13,21 @@
 //!   resumed after a coordinator restart) starts a new epoch over the live
 //!   workers with exactly the frames not yet written, and partial frames of
 //!   the old epoch are discarded (they are rendered again, bit-identical);
-//! - a tile is accepted only from a live registration (id and
-//!   incarnation), of the job's current epoch, for a frame not yet written;
+//! - a tile is accepted only from a live registration (id and 128-bit
+//!   incarnation), of a running job, of its current epoch, from the member
+//!   the region was dealt to, for a frame not yet written; every refusal is
+//!   counted (`paravol_tiles_refused_total`); a job that ended (cancelled,
+//!   failed) takes no tile and writes no frame or animation after it ended;
+//! - planning never runs under the service's lock: an epoch is planned on
+//!   the planner thread ([`planner`]) and sent once its plan is installed;
+//! - jobs fail loudly ([`failures`]): a member that reports it cannot run
+//!   an epoch, or that the progress watchdog finds idle while it owes
+//!   tiles, is dropped from the epoch and counted against the job; a worker
+//!   that failed a job `blocklist_after` times gets no more of its epochs,
+//!   and after `max_failed_epochs` failed epochs the job fails with the
+//!   causes;
+//! - workers that register during a job join it at its next frame (a new
+//!   epoch);
 //! - the tile and stripe layout comes from the one plan made per epoch (the
 //!   plan every worker of the epoch makes too), never recomputed apart;
 //! - a frame is recorded in the job store only after its PNG is in place,
@@ -24,17 +37,23 @@
 
 pub mod assembly;
 pub mod epoch;
+pub mod failures;
+pub mod planner;
 pub mod queue;
+mod listing;
+mod submission;
 pub mod snapshot;
 mod types;
 pub mod watch;
 
+use listing::frame_name;
+pub use submission::{CheckedJob, check_submission};
 pub use types::*;
 
 use std::collections::{BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
-use std::time::Instant;
+use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
 use paravol_common::job::{JobSpec, ResolvedJob};
 use paravol_daemon::counters::WorkerCounters;
@@ -43,13 +62,14 @@ use paravol_dashboard::{Failure, Metrics, Refusal};
 use crate::job_store::{JobId, JobState, JobStore};
 use crate::registry::{Registry, WorkerHello};
 use assembly::{Added, Assembly};
-use epoch::{Epochs, PhaseRun, Refused, plan_epoch};
+use epoch::{EpochPlan, Epochs, PhaseRun, Refused};
+use failures::JobFailures;
 use queue::Queue;
 use watch::{EventTx, JobEvent, JobStats, Reports, StreamEnd, Watchers};
 
 #[derive(Debug)]
 struct LiveJob {
-    resolved: ResolvedJob,
+    resolved: Arc<ResolvedJob>,
     out_dir: PathBuf,
     state: JobState,
     epochs: Epochs,
@@ -59,6 +79,10 @@ struct LiveJob {
     phases: Vec<PhaseRun>,
     reports: Reports,
     times: snapshot::JobTimes,
+    failures: JobFailures,
+    /// A worker registered during the job: start a new epoch (with it) at
+    /// the next frame.
+    join_pending: bool,
 }
 
 /// The coordinator's state.
@@ -76,6 +100,10 @@ pub struct Service {
     shutting_down: bool,
     metrics: Arc<Metrics>,
     changes: tokio::sync::watch::Sender<()>,
+    policy: Policy,
+    plans: std::sync::mpsc::Sender<PlanRequest>,
+    plans_rx: Option<std::sync::mpsc::Receiver<PlanRequest>>,
+    due_gifs: Vec<GifTask>,
 }
 
 /// The service behind its lock, with the clock the adapters read.
@@ -83,24 +111,39 @@ pub struct Service {
 pub struct Shared {
     /// The service.
     pub service: Arc<Mutex<Service>>,
-    /// Time origin.
+    /// Time origin (monotonic).
     pub epoch: Instant,
+    /// Unix milliseconds at `epoch`.
+    pub wall_start_ms: u64,
+}
+
+/// Milliseconds since the Unix epoch, now.
+pub fn unix_now_ms() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64)
 }
 
 impl Shared {
-    /// Milliseconds since start.
+    /// The service behind a lock, its clock starting now.
+    pub fn new(service: Service) -> Shared {
+        Shared {
+            service: Arc::new(Mutex::new(service)),
+            epoch: Instant::now(),
+            wall_start_ms: unix_now_ms(),
+        }
+    }
+
+    /// Unix milliseconds, advancing monotonically from the start (a wall
+    /// clock step does not make leases lapse).
     pub fn now_ms(&self) -> u64 {
-        self.epoch.elapsed().as_millis() as u64
+        self.wall_start_ms + self.epoch.elapsed().as_millis() as u64
     }
 
     /// Locks the service.
     pub fn lock(&self) -> std::sync::MutexGuard<'_, Service> {
         self.service.lock().unwrap_or_else(|e| e.into_inner())
     }
-}
-
-fn frame_name(frame: u32) -> String {
-    format!("frame_{frame:04}.png")
 }
 
 impl Service {
@@ -113,6 +156,7 @@ impl Service {
         lease_ms: u64,
         token: Option<String>,
     ) -> Service {
+        let (plans, plans_rx) = std::sync::mpsc::channel();
         Service {
             data_root,
             state_dir,
@@ -126,7 +170,23 @@ impl Service {
             shutting_down: false,
             metrics: Arc::new(Metrics::new()),
             changes: tokio::sync::watch::Sender::new(()),
+            policy: Policy::default(),
+            plans,
+            plans_rx: Some(plans_rx),
+            due_gifs: Vec::new(),
         }
+    }
+
+    /// The same service with `policy` for failing jobs and memory.
+    pub fn with_policy(mut self, policy: Policy) -> Service {
+        self.policy = policy;
+        self
+    }
+
+    /// Animations due now (a resumed job whose every frame was already
+    /// written before the restart): the caller writes them.
+    pub fn take_due_gifs(&mut self) -> Vec<GifTask> {
+        std::mem::take(&mut self.due_gifs)
     }
 
     /// Loads unfinished jobs from the store (after a restart): they resume
@@ -163,24 +223,49 @@ impl Service {
                 &format!("{} frames already written", done.len()),
                 now_ms,
             );
-            let live = live_job(resolved, self.out_dir(id), done);
-            self.jobs.insert(id, live);
-            self.queue.push(id);
+            let all_done = done.len() as u32 >= row.frames_total;
+            let live = live_job(resolved, self.out_dir(id), done, &self.policy);
+            if all_done {
+                // Every frame was recorded before the restart, the
+                // animation perhaps not: write it now rather than wait for
+                // a worker, so the job ends and the queue moves on.
+                let gif = gif_task(id, &live);
+                self.jobs.insert(id, live);
+                if let Some(j) = self.jobs.get_mut(&id) {
+                    j.state = JobState::Running;
+                }
+                self.due_gifs.push(gif);
+            } else {
+                self.jobs.insert(id, live);
+                self.queue.push(id);
+            }
             n += 1;
         }
         Ok(n)
     }
 
-    /// A worker registers.
-    pub fn register(&mut self, hello: &WorkerHello, now_ms: u64) -> Registered {
-        let w = self.registry.register(hello, now_ms);
+    /// A worker registers: it gets an id never given before (recorded in
+    /// the job store, so also across restarts) and a random 128-bit
+    /// fencing token.
+    pub fn register(
+        &mut self,
+        hello: &WorkerHello,
+        now_ms: u64,
+    ) -> Result<Registered, ServiceError> {
+        let incarnation =
+            crate::registry::new_incarnation().map_err(|e| ServiceError::Random(e.to_string()))?;
+        let id = self.store.register_worker(&hello.name, incarnation, now_ms)?;
+        let w = self
+            .registry
+            .register(hello, id, incarnation, now_ms)
+            .ok_or_else(|| ServiceError::Random(format!("worker id {id} is already live")))?;
         tracing::info!(worker = w.id, name = %w.name, grpc = %w.grpc_addr, quic = %w.quic_addr, "worker registered");
         self.changes.send_replace(());
-        Registered {
+        Ok(Registered {
             worker: w.id,
             lease_ms: self.registry.lease_ms(),
             incarnation: w.incarnation,
-        }
+        })
     }
 
     /// A worker renews its lease, with its counters; false when the
@@ -188,7 +273,7 @@ impl Service {
     pub fn heartbeat(
         &mut self,
         worker: u32,
-        incarnation: u64,
+        incarnation: u128,
         counters: Option<WorkerCounters>,
         now_ms: u64,
     ) -> bool {
@@ -214,23 +299,35 @@ impl Service {
     pub fn open_assignments(
         &mut self,
         worker: u32,
-        incarnation: u64,
+        incarnation: u128,
         tx: AssignmentTx,
         now_ms: u64,
     ) -> Result<(), ServiceError> {
         if !self.registry.is_live(worker, incarnation) {
+            self.metrics.message_refused(Refusal::Stale);
             return Err(ServiceError::NotRegistered(worker));
         }
         self.streams.insert(worker, (incarnation, tx));
         self.changes.send_replace(());
+        // A worker that arrives during a job joins it at its next frame.
+        if let Some(id) = self.queue.active()
+            && let Some(job) = self.jobs.get_mut(&id)
+            && job.state == JobState::Running
+            && !job.epochs.involves(worker)
+            && !job.failures.blocked(worker)
+            && !job.epochs.nodes.is_empty()
+        {
+            job.join_pending = true;
+        }
         self.schedule(now_ms);
         Ok(())
     }
 
     /// A worker leaves on purpose (it is shutting down): its work moves to
     /// the others now rather than when its lease would lapse.
-    pub fn leave(&mut self, worker: u32, incarnation: u64, now_ms: u64) -> bool {
+    pub fn leave(&mut self, worker: u32, incarnation: u128, now_ms: u64) -> bool {
         let Some(w) = self.registry.remove(worker, incarnation) else {
+            self.metrics.message_refused(Refusal::Stale);
             return false;
         };
         self.streams.remove(&worker);
@@ -307,6 +404,7 @@ impl Service {
                 self.start_epoch(id, now_ms);
             }
         }
+        self.watchdog(now_ms);
         self.schedule(now_ms);
     }
 
@@ -343,22 +441,24 @@ impl Service {
         }
     }
 
-    fn send(&self, worker: u32, a: Assignment) {
+    pub(crate) fn send(&self, worker: u32, a: Assignment) {
         if let Some((_, tx)) = self.streams.get(&worker) {
             let _ = tx.send(Ok(a));
         }
     }
 
-    /// A new epoch of job `id` over the live workers with the frames not yet
-    /// written.
+    /// A new epoch of job `id` over the live workers it may use, with the
+    /// frames not yet written; it is planned off the lock ([`planner`]) and
+    /// sent once planned ([`Service::epoch_planned`]).
     fn start_epoch(&mut self, id: u64, now_ms: u64) {
-        let mut nodes: Vec<u32> = self.streams.keys().copied().collect();
-        nodes.sort_unstable();
+        let mut ready: Vec<u32> = self.streams.keys().copied().collect();
+        ready.sort_unstable();
         let Some(job) = self.jobs.get_mut(&id) else {
             return;
         };
         let (old_epoch, old_nodes) = job.epochs.end();
         job.assembly.clear();
+        job.join_pending = false;
         // End the previous epoch everywhere it ran.
         for n in old_nodes {
             if let Some((_, tx)) = self.streams.get(&n) {
@@ -368,7 +468,21 @@ impl Service {
                 }));
             }
         }
+        if job.state.is_terminal() {
+            return;
+        }
+        let nodes: Vec<u32> = ready
+            .iter()
+            .copied()
+            .filter(|n| !job.failures.blocked(*n))
+            .collect();
         if nodes.is_empty() {
+            if !ready.is_empty() {
+                // Every worker there is failed this job too often.
+                let why = job.failures.blocked_reason(self.policy.blocklist_after);
+                self.fail(id, &why, now_ms);
+                return;
+            }
             tracing::warn!(
                 job = id,
                 "no live worker: the job waits for one to register"
@@ -382,23 +496,7 @@ impl Service {
                 return;
             }
         };
-        let (layout, phases) = plan_epoch(&job.resolved, &nodes);
-        let plan = epoch::plan_summary(&layout, &phases);
-        job.assembly.start_epoch(layout);
-        job.phases = phases;
-        job.times.epoch_started(now_ms);
-        self.metrics.epoch_started();
         let remaining = job.epochs.begin(epoch, nodes.clone());
-        let peers: Vec<Peer> = nodes
-            .iter()
-            .filter_map(|n| self.registry.get(*n))
-            .map(|w| Peer {
-                worker: w.id,
-                grpc_addr: w.grpc_addr.clone(),
-                quic_addr: w.quic_addr.clone(),
-                quic_cert: w.quic_cert.clone(),
-            })
-            .collect();
         tracing::info!(
             job = id,
             epoch,
@@ -419,26 +517,86 @@ impl Service {
         if remaining.is_empty() {
             return;
         }
+        let _ = self.plans.send(PlanRequest {
+            job: id,
+            epoch,
+            nodes,
+            frames: remaining,
+            resolved: Arc::clone(&job.resolved),
+        });
+        self.notify(id, None);
+    }
+
+    /// Whether epoch `epoch` of `job` still waits for its plan (a plan
+    /// request superseded by a newer epoch is skipped).
+    pub fn plan_wanted(&self, job: u64, epoch: u64) -> bool {
+        self.jobs.get(&job).is_some_and(|j| {
+            j.state == JobState::Running && j.epochs.epoch == epoch && j.epochs.plan.is_none()
+        })
+    }
+
+    /// The plan of epoch `epoch` of `job` is made (or failed): install it
+    /// and send the epoch to its members. A plan of an epoch that is over
+    /// is dropped; a job that cannot be planned fails with the reason.
+    pub fn epoch_planned(
+        &mut self,
+        job_id: u64,
+        epoch: u64,
+        plan: Result<EpochPlan, String>,
+        now_ms: u64,
+    ) {
+        if !self.plan_wanted(job_id, epoch) {
+            return;
+        }
+        let plan = match plan {
+            Ok(p) => p,
+            Err(e) => {
+                tracing::error!(job = job_id, epoch, error = %e, "cannot plan the epoch");
+                self.fail(job_id, &format!("planning epoch {epoch}: {e}"), now_ms);
+                return;
+            }
+        };
+        let Some(job) = self.jobs.get_mut(&job_id) else {
+            return;
+        };
+        let summary = epoch::plan_summary(&plan.layout, &plan.phases);
+        job.assembly.start_epoch(plan.layout.clone());
+        job.phases = plan.phases.clone();
+        job.times.epoch_started(now_ms);
+        job.epochs.planned(plan, now_ms);
+        self.metrics.epoch_started();
+        let nodes = job.epochs.nodes.clone();
+        let peers: Vec<Peer> = nodes
+            .iter()
+            .filter_map(|n| self.registry.get(*n))
+            .map(|w| Peer {
+                worker: w.id,
+                grpc_addr: w.grpc_addr.clone(),
+                quic_addr: w.quic_addr.clone(),
+                quic_cert: w.quic_cert.clone(),
+            })
+            .collect();
         let resolved = match epoch::portable(&job.resolved, &self.data_root) {
             Ok(r) => Arc::new(r),
             Err(e) => {
-                tracing::error!(job = id, error = %e, "cannot send the job to the workers");
+                tracing::error!(job = job_id, error = %e, "cannot send the job to the workers");
+                self.fail(job_id, &format!("sending the job: {e}"), now_ms);
                 return;
             }
         };
         let start = StartJob {
-            job: id,
+            job: job_id,
             epoch,
             resolved,
-            plan,
+            plan: summary,
             peers,
-            frames: remaining,
+            frames: job.epochs.frames.clone(),
             transport: job.resolved.transport,
         };
         for n in &nodes {
             self.send(*n, Assignment::Start(start.clone()));
         }
-        self.notify(id, None);
+        self.notify(job_id, None);
     }
 
     /// The CLI submits a job.
@@ -449,15 +607,17 @@ impl Service {
         now_ms: u64,
     ) -> Result<Submitted, ServiceError> {
         self.authorize(token)?;
-        let spec =
-            JobSpec::from_toml(spec_toml).map_err(|e| ServiceError::BadSpec(e.to_string()))?;
-        let resolved = spec
-            .resolve(&paravol_daemon::DataRoot::new(&self.data_root))
-            .map_err(|e| ServiceError::BadSpec(e.to_string()))?;
-        // Open the dataset now so a missing or corrupt store fails here.
-        resolved
-            .open_source()
-            .map_err(|e| ServiceError::BadSpec(e.to_string()))?;
+        let checked = check_submission(spec_toml, &self.data_root, self.policy)?;
+        self.enqueue(checked, now_ms)
+    }
+
+    /// What [`check_submission`] accepted: queue it.
+    pub fn enqueue(
+        &mut self,
+        checked: CheckedJob,
+        now_ms: u64,
+    ) -> Result<Submitted, ServiceError> {
+        let CheckedJob { spec, resolved } = checked;
         let frames = resolved.cameras.len() as u32;
         let name = resolved.name.clone();
         let canonical = spec.to_toml();
@@ -477,7 +637,7 @@ impl Service {
             resolved.transport.name()
         );
         tracing::info!(job = id.0, %summary, "job submitted");
-        let live = live_job(resolved, out_dir, BTreeSet::new());
+        let live = live_job(resolved, out_dir, BTreeSet::new(), &self.policy);
         self.jobs.insert(id.0, live);
         self.queue.push(id.0);
         self.schedule(now_ms);
@@ -488,7 +648,9 @@ impl Service {
         })
     }
 
-    fn authorize(&self, token: &str) -> Result<(), ServiceError> {
+    /// Checks the submission token (for callers that check the spec off
+    /// the lock with [`check_submission`]).
+    pub fn authorize(&self, token: &str) -> Result<(), ServiceError> {
         match &self.token {
             Some(t) if t != token => {
                 self.metrics.message_refused(Refusal::Unauthorized);
@@ -498,21 +660,39 @@ impl Service {
         }
     }
 
-    /// A tile arrives; returns a frame to write when it completes one.
-    /// Accepted and refused tiles are counted in the metrics.
-    pub fn tile(&mut self, t: TileResult) -> Result<Option<FrameTask>, TileRefused> {
-        let result = self.accept_tile(t);
+    /// A tile arrives at `now_ms`; returns a frame to write when it
+    /// completes one. Accepted and refused tiles are counted in the
+    /// metrics (refusals by reason in `paravol_tiles_refused_total`).
+    pub fn tile(&mut self, t: TileResult, now_ms: u64) -> Result<Option<FrameTask>, TileRefused> {
+        let result = self.accept_tile(t, now_ms);
         match &result {
             Ok(_) => self.metrics.tile_done(),
-            Err(TileRefused::NotLive(_) | TileRefused::Epoch(Refused::StaleEpoch { .. })) => {
-                self.metrics.message_refused(Refusal::Stale);
+            Err(why) => {
+                let reason = match why {
+                    TileRefused::NotLive(_) | TileRefused::Epoch(Refused::StaleEpoch { .. }) => {
+                        Refusal::Stale
+                    }
+                    TileRefused::Epoch(Refused::NotDealt { .. }) => Refusal::NotDealt,
+                    TileRefused::NotRunning { .. } | TileRefused::NoSuchJob(_) => {
+                        Refusal::NotRunning
+                    }
+                    TileRefused::Assembly(assembly::AssemblyError::OverBudget { .. }) => {
+                        Refusal::Oversized
+                    }
+                    _ => Refusal::Invalid,
+                };
+                self.metrics.message_refused(reason);
+                self.metrics.tile_refused(reason);
             }
-            Err(_) => self.metrics.message_refused(Refusal::Invalid),
         }
         result
     }
 
-    fn accept_tile(&mut self, t: TileResult) -> Result<Option<FrameTask>, TileRefused> {
+    fn accept_tile(
+        &mut self,
+        t: TileResult,
+        now_ms: u64,
+    ) -> Result<Option<FrameTask>, TileRefused> {
         if !self.registry.is_live(t.worker, t.incarnation) {
             return Err(TileRefused::NotLive(t.worker));
         }
@@ -520,11 +700,20 @@ impl Service {
             .jobs
             .get_mut(&t.job)
             .ok_or(TileRefused::NoSuchJob(t.job))?;
+        if job.state != JobState::Running {
+            return Err(TileRefused::NotRunning {
+                job: t.job,
+                state: job.state,
+            });
+        }
         job.epochs.check(&t)?;
-        match job
+        let added = job
             .assembly
-            .add(t.frame, t.tile, t.stripes, &t.pixels_zstd)?
-        {
+            .add(t.frame, t.tile, t.stripes, &t.pixels_zstd)?;
+        if !matches!(added, Added::Duplicate) {
+            job.epochs.progress(t.worker, now_ms);
+        }
+        match added {
             Added::Partial | Added::Duplicate => Ok(None),
             Added::Complete(image) => {
                 job.epochs.writing.insert(t.frame);
@@ -550,6 +739,13 @@ impl Service {
         let job = self.jobs.get_mut(&job_id)?;
         job.epochs.writing.remove(&frame);
         let path = job.out_dir.join(frame_name(frame));
+        if job.state != JobState::Running {
+            // The job ended (cancelled, failed) while the frame was being
+            // written: it writes nothing more.
+            tracing::info!(job = job_id, frame, state = %job.state, "dropping a frame of an ended job");
+            let _ = std::fs::remove_file(&path);
+            return None;
+        }
         match self.store.record_frame(
             JobId(job_id),
             frame,
@@ -566,14 +762,16 @@ impl Service {
         }
         job.epochs.done.insert(frame);
         self.metrics.frame_done(job.times.frame_done(now_ms));
-        let gif = job.epochs.all_done().then(|| GifTask {
-            job: job_id,
-            frames: (0..job.epochs.frames_total)
-                .map(|f| job.out_dir.join(frame_name(f)))
-                .collect(),
-            path: job.out_dir.join("animation.gif"),
-        });
+        let gif = job.epochs.all_done().then(|| gif_task(job_id, job));
+        let join = job.join_pending && gif.is_none();
         self.notify(job_id, Some(frame));
+        if join {
+            tracing::info!(
+                job = job_id,
+                "workers joined during the job: a new epoch takes them in"
+            );
+            self.start_epoch(job_id, now_ms);
+        }
         gif
     }
 
@@ -586,13 +784,20 @@ impl Service {
 
     /// The animation is written: the job is finished.
     pub fn job_finished(&mut self, job_id: u64, result: Result<(), String>, now_ms: u64) {
+        if let Some(job) = self.jobs.get(&job_id)
+            && job.state != JobState::Running
+        {
+            // Cancelled or failed while the animation was being written.
+            let _ = std::fs::remove_file(job.out_dir.join("animation.gif"));
+            return;
+        }
         match result {
             Ok(()) => self.end_job(job_id, JobState::Finished, None, now_ms),
             Err(e) => self.fail(job_id, &format!("writing the animation: {e}"), now_ms),
         }
     }
 
-    fn fail(&mut self, job_id: u64, error: &str, now_ms: u64) {
+    pub(crate) fn fail(&mut self, job_id: u64, error: &str, now_ms: u64) {
         self.metrics.failure(Failure::Job);
         self.end_job(job_id, JobState::Failed, Some(error), now_ms);
     }
@@ -607,7 +812,7 @@ impl Service {
             job.state = state;
             job.times.ended_ms = Some(now_ms);
             job.assembly.clear();
-            let (epoch, nodes) = (job.epochs.epoch, job.epochs.nodes.clone());
+            let (epoch, nodes) = job.epochs.end();
             for n in nodes {
                 self.send(n, Assignment::Abort { job: job_id, epoch });
             }
@@ -714,92 +919,38 @@ impl Service {
             Err(e) => tracing::warn!(job = job_id, error = %e, "cannot tell the watchers"),
         }
     }
+}
 
-    /// Jobs, newest first.
-    pub fn list(&self) -> Result<Vec<JobSummary>, ServiceError> {
-        let rows = self.store.list_jobs()?;
-        let mut jobs = Vec::with_capacity(rows.len());
-        for r in rows {
-            let done = match self.jobs.get(&r.id.0) {
-                Some(j) => j.epochs.done.len() as u32,
-                None => self.store.frames_done(r.id)?.len() as u32,
-            };
-            jobs.push(JobSummary {
-                job: r.id.0,
-                name: r.name,
-                state: r.state,
-                frames_done: done,
-                frames_total: r.frames_total,
-                out_dir: self.out_dir(r.id.0),
-                error: r.error.unwrap_or_default(),
-            });
-        }
-        Ok(jobs)
-    }
 
-    /// A job's output file: `frame_NNNN.png` or `animation.gif`.
-    pub fn file_path(&self, job_id: u64, name: &str) -> Result<PathBuf, ServiceError> {
-        let valid = name == "animation.gif"
-            || (name.len() == 14
-                && name.starts_with("frame_")
-                && name.ends_with(".png")
-                && name[6..10].bytes().all(|b| b.is_ascii_digit()));
-        let no_file = || ServiceError::NoSuchFile {
-            job: job_id,
-            name: name.into(),
-        };
-        if !valid {
-            return Err(no_file());
-        }
-        if self.store.get_job(JobId(job_id))?.is_none() {
-            return Err(ServiceError::NoSuchJob(job_id));
-        }
-        let path = self.out_dir(job_id).join(name);
-        if path.is_file() {
-            Ok(path)
-        } else {
-            Err(no_file())
-        }
-    }
-
-    /// Where a job's frames go: `state_dir/jobs/<id>`.
-    pub fn out_dir(&self, job_id: u64) -> PathBuf {
-        self.state_dir.join("jobs").join(job_id.to_string())
-    }
-
-    /// Live workers with their counters.
-    pub fn list_workers(&self, now_ms: u64) -> Vec<WorkerInfo> {
-        self.registry
-            .live()
-            .into_iter()
-            .map(|w| WorkerInfo {
-                worker: w.id,
-                ready: self.streams.contains_key(&w.id),
-                name: w.name,
-                grpc_addr: w.grpc_addr,
-                quic_addr: w.quic_addr,
-                threads: w.threads,
-                last_seen_ms_ago: now_ms.saturating_sub(w.last_seen_ms),
-                counters: w.counters,
-            })
-            .collect()
-    }
-
-    /// The data root.
-    pub fn data_root(&self) -> &Path {
-        &self.data_root
+/// The animation of a job whose frames are all written.
+fn gif_task(job_id: u64, job: &LiveJob) -> GifTask {
+    GifTask {
+        job: job_id,
+        frames: (0..job.epochs.frames_total)
+            .map(|f| job.out_dir.join(frame_name(f)))
+            .collect(),
+        path: job.out_dir.join("animation.gif"),
     }
 }
 
-fn live_job(resolved: ResolvedJob, out_dir: PathBuf, done: BTreeSet<u32>) -> LiveJob {
+fn live_job(
+    resolved: ResolvedJob,
+    out_dir: PathBuf,
+    done: BTreeSet<u32>,
+    policy: &Policy,
+) -> LiveJob {
     let frames_total = resolved.cameras.len() as u32;
+    // A resumed job was checked at submission; a smaller budget since then
+    // still leaves it room for one frame.
+    let max_frames = submission::in_flight_frames(&resolved, policy.assembly_bytes).unwrap_or(1);
     let assembly = Assembly::new(
         resolved.width,
         resolved.height,
         resolved.settings.background,
+        max_frames,
     );
     LiveJob {
-        resolved,
+        resolved: Arc::new(resolved),
         out_dir,
         state: JobState::Queued,
         epochs: Epochs::new(frames_total, done),
@@ -809,6 +960,8 @@ fn live_job(resolved: ResolvedJob, out_dir: PathBuf, done: BTreeSet<u32>) -> Liv
         phases: Vec::new(),
         reports: Reports::default(),
         times: snapshot::JobTimes::default(),
+        failures: JobFailures::default(),
+        join_pending: false,
     }
 }
 

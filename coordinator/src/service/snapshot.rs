@@ -6,10 +6,10 @@
 //! Invariants:
 //! - reading never changes the service: a snapshot is a pure function of
 //!   its state, the coordinator's start in wall time and `now_ms`;
-//! - every time in a snapshot is wall time (Unix ms): service times (ms
-//!   since this coordinator started) are shifted by `wall_start_ms`; jobs
-//!   of an earlier run of the coordinator have no start or end time here,
-//!   because their stored times count from that run's start;
+//! - every time in a snapshot is wall time (Unix ms): service times are
+//!   Unix ms already (`Shared::now_ms`), shifted by `wall_start_ms` (0 for
+//!   the daemon) for callers with another clock; jobs of an earlier run of
+//!   the coordinator have no start or end time here (they are not live);
 //! - the traffic matrix is the latest counters of each member of the
 //!   latest epoch to start (so it stays after its job ends), cumulative
 //!   bytes, never rates.

@@ -73,7 +73,7 @@ fn join(s: &mut Service, name: &str, now_ms: u64) -> (Registered, Rx) {
             ..Default::default()
         },
         now_ms,
-    );
+    ).unwrap();
     let (tx, rx) = mpsc::unbounded_channel();
     s.open_assignments(reg.worker, reg.incarnation, tx, now_ms)
         .unwrap();
@@ -120,7 +120,7 @@ fn tiles(job: u64, epoch: u64, reg: Registered, frame: u32) -> Vec<TileResult> {
 fn render_frame(s: &mut Service, job: u64, epoch: u64, reg: Registered, frame: u32) {
     let mut task = None;
     for t in tiles(job, epoch, reg, frame) {
-        if let Some(done) = s.tile(t).unwrap() {
+        if let Some(done) = s.tile(t, 5).unwrap() {
             task = Some(done);
         }
     }
@@ -136,6 +136,7 @@ fn a_lost_worker_starts_a_new_epoch_with_exactly_the_unwritten_frames() {
     let (a, mut rx_a) = join(&mut s, "a", 0);
     let (b, mut rx_b) = join(&mut s, "b", 0);
     let job = s.submit(&spec(4), "", 0).unwrap().job;
+    s.plan_queued(0);
     let first = started(&mut rx_a);
     assert_eq!(first, started(&mut rx_b));
     assert_eq!(first.frames, vec![0, 1, 2, 3]);
@@ -146,6 +147,7 @@ fn a_lost_worker_starts_a_new_epoch_with_exactly_the_unwritten_frames() {
     s.tick(999);
     assert!(drain(&mut rx_a).is_empty());
     s.tick(1000);
+    s.plan_queued(1000);
     let got = drain(&mut rx_a);
     assert_eq!(
         got[0],
@@ -166,15 +168,15 @@ fn a_lost_worker_starts_a_new_epoch_with_exactly_the_unwritten_frames() {
     // b's late tiles are refused: it is no longer registered; a's tiles of
     // the old epoch are refused as stale.
     let late = tiles(job, first.epoch, b, 0).remove(0);
-    assert!(matches!(s.tile(late), Err(TileRefused::NotLive(_))));
+    assert!(matches!(s.tile(late, 1001), Err(TileRefused::NotLive(_))));
     let stale = tiles(job, first.epoch, a, 0).remove(0);
     assert!(matches!(
-        s.tile(stale),
+        s.tile(stale, 1001),
         Err(TileRefused::Epoch(Refused::StaleEpoch { .. }))
     ));
     let again = tiles(job, second.epoch, a, 2).remove(0);
     assert!(matches!(
-        s.tile(again),
+        s.tile(again, 1001),
         Err(TileRefused::Epoch(Refused::UnwantedFrame(2)))
     ));
     // The loss shows in the job's statistics.
@@ -190,7 +192,7 @@ fn a_lost_worker_starts_a_new_epoch_with_exactly_the_unwritten_frames() {
     }
     let mut gif = None;
     for t in tiles(job, second.epoch, a, 3) {
-        if let Some(task) = s.tile(t).unwrap() {
+        if let Some(task) = s.tile(t, 1002).unwrap() {
             gif = s.frame_written(job, task.frame, &"b".repeat(64), 20);
         }
     }
@@ -218,13 +220,14 @@ fn a_restarted_service_resumes_from_the_store_with_the_frames_not_written() {
         let mut s = service(&dir);
         let (w, mut rx) = join(&mut s, "w", 0);
         let job = s.submit(&spec(3), "", 0).unwrap().job;
+        s.plan_queued(0);
         let start = started(&mut rx);
         render_frame(&mut s, job, start.epoch, w, 1);
         // A frame assembled but not yet recorded is lost with the process.
         let mut pending = tiles(job, start.epoch, w, 0);
         pending.pop();
         for t in pending {
-            assert!(s.tile(t).unwrap().is_none());
+            assert!(s.tile(t, 5).unwrap().is_none());
         }
         (job, start.epoch)
         // The service is dropped here as if the process were killed.
@@ -237,6 +240,7 @@ fn a_restarted_service_resumes_from_the_store_with_the_frames_not_written() {
         (job, JobState::Running, 1)
     );
     let (w, mut rx) = join(&mut s, "w", 200);
+    s.plan_queued(200);
     let start = started(&mut rx);
     assert_eq!(start.job, job);
     assert_eq!(start.frames, vec![0, 2]);
@@ -245,7 +249,7 @@ fn a_restarted_service_resumes_from_the_store_with_the_frames_not_written() {
     // registration is gone too).
     let old = tiles(job, first_epoch, w, 0).remove(0);
     assert!(matches!(
-        s.tile(old),
+        s.tile(old, 201),
         Err(TileRefused::Epoch(Refused::StaleEpoch { .. }))
     ));
     for f in [0, 2] {
@@ -296,4 +300,333 @@ fn bad_specs_tokens_and_unknown_jobs_are_clear_errors() {
         s.open_assignments(5, 9, tx, 0),
         Err(ServiceError::NotRegistered(5))
     ));
+}
+
+/// Tiles of `frame` that `reg` was dealt in `start`'s epoch (all tiles of
+/// the frame when `all`).
+fn dealt_tiles(s: &Service, job: u64, reg: Registered, frame: u32, all: bool) -> Vec<TileResult> {
+    let j = &s.jobs[&job];
+    let plan = j.epochs.plan.as_ref().unwrap();
+    tiles(job, j.epochs.epoch, reg, frame)
+        .into_iter()
+        .filter(|t| all || plan.tile_owners[t.tile as usize] == reg.worker)
+        .collect()
+}
+
+#[test]
+fn a_rogue_client_cannot_have_forged_tiles_recorded_and_each_refusal_is_counted() {
+    let dir = TempDir::new("rogue");
+    let mut s = service(&dir);
+    let (a, _rx_a) = join(&mut s, "a", 0);
+    let (b, _rx_b) = join(&mut s, "b", 0);
+    let job = s.submit(&spec(2), "", 0).unwrap().job;
+    s.plan_queued(0);
+    // A rogue registers after the job started (it is no member) and sends
+    // every tile of frame 0, 128 times over.
+    let rogue = s
+        .register(
+            &WorkerHello {
+                name: "rogue".into(),
+                ..Default::default()
+            },
+            1,
+        )
+        .unwrap();
+    let mut stale = 0;
+    for _ in 0..128 {
+        for t in dealt_tiles(&s, job, rogue, 0, true) {
+            assert!(matches!(
+                s.tile(t, 2),
+                Err(TileRefused::Epoch(Refused::StaleEpoch { .. }))
+            ));
+            stale += 1;
+        }
+    }
+    // A member sending the regions dealt to the other member.
+    let theirs: Vec<TileResult> = dealt_tiles(&s, job, a, 0, true)
+        .into_iter()
+        .filter(|t| !dealt_tiles(&s, job, a, 0, false).contains(t))
+        .collect();
+    assert!(!theirs.is_empty(), "both members own tiles");
+    for t in theirs {
+        assert!(matches!(
+            s.tile(t, 3),
+            Err(TileRefused::Epoch(Refused::NotDealt { .. }))
+        ));
+    }
+    assert_eq!(s.jobs[&job].assembly.partial_frames(), 0, "nothing was assembled");
+    let metrics = s.metrics().encode();
+    assert!(
+        metrics.contains(&format!(
+            "paravol_tiles_refused_total{{reason=\"stale\"}} {stale}"
+        )),
+        "{metrics}"
+    );
+    assert!(metrics.contains("paravol_tiles_refused_total{reason=\"not_dealt\"}"), "{metrics}");
+    // The members' own tiles make the frame.
+    let mut task = None;
+    for reg in [a, b] {
+        for t in dealt_tiles(&s, job, reg, 0, false) {
+            task = s.tile(t, 4).unwrap().or(task);
+        }
+    }
+    assert_eq!(task.expect("frame 0 complete").frame, 0);
+}
+
+#[test]
+fn a_cancelled_job_refuses_tiles_and_writes_no_frame_or_animation() {
+    let dir = TempDir::new("cancel");
+    let mut s = service(&dir);
+    let (w, _rx) = join(&mut s, "w", 0);
+    let job = s.submit(&spec(2), "", 0).unwrap().job;
+    s.plan_queued(0);
+    let epoch = s.jobs[&job].epochs.epoch;
+    // Frame 0 is complete and on its way to disk when the job is cancelled.
+    let mut task = None;
+    for t in tiles(job, epoch, w, 0) {
+        task = s.tile(t, 1).unwrap().or(task);
+    }
+    let task = task.unwrap();
+    std::fs::write(&task.path, task.image.to_png().unwrap()).unwrap();
+    s.cancel(job, "", 2).unwrap();
+    assert!(s.frame_written(job, 0, &"c".repeat(64), 3).is_none());
+    assert!(!task.path.exists(), "the frame written after the cancel is removed");
+    assert!(s.store.frames_done(JobId(job)).unwrap().is_empty());
+    for t in tiles(job, epoch, w, 1) {
+        assert!(matches!(
+            s.tile(t, 4),
+            Err(TileRefused::NotRunning {
+                state: JobState::Cancelled,
+                ..
+            })
+        ));
+    }
+    // An animation that finishes after the cancel is removed too.
+    let gif = s.out_dir(job).join("animation.gif");
+    std::fs::write(&gif, b"GIF89a").unwrap();
+    s.job_finished(job, Ok(()), 5);
+    assert!(!gif.exists());
+    assert_eq!(s.list().unwrap()[0].state, JobState::Cancelled);
+}
+
+#[test]
+fn forged_leave_and_assignments_with_a_wrong_incarnation_are_refused_and_ids_are_never_reused() {
+    let dir = TempDir::new("forged");
+    let first = {
+        let mut s = service(&dir);
+        let (a, mut rx_a) = join(&mut s, "a", 0);
+        // A forger knows a's id but not its 128-bit token.
+        for wrong in [a.incarnation ^ 1, a.incarnation + 1, 0] {
+            assert!(!s.leave(a.worker, wrong, 1));
+            let (tx, _rx) = mpsc::unbounded_channel();
+            assert!(matches!(
+                s.open_assignments(a.worker, wrong, tx, 1),
+                Err(ServiceError::NotRegistered(_))
+            ));
+        }
+        assert!(s.heartbeat(a.worker, a.incarnation, None, 2), "a is still live");
+        // a's own stream still gets its work.
+        s.submit(&spec(1), "", 3).unwrap();
+        s.plan_queued(3);
+        assert_eq!(started(&mut rx_a).peers[0].worker, a.worker);
+        let b = s
+            .register(&WorkerHello::default(), 4)
+            .unwrap();
+        assert!(b.worker > a.worker);
+        assert_ne!(b.incarnation, a.incarnation);
+        assert!(s.leave(a.worker, a.incarnation, 5), "the real token leaves");
+        b.worker
+    };
+    // A restarted coordinator never hands out an id again.
+    let mut s = service(&dir);
+    let c = s.register(&WorkerHello::default(), 6).unwrap();
+    assert!(c.worker > first, "{} after {first}", c.worker);
+    assert_eq!(
+        s.store.worker_incarnation(c.worker).unwrap(),
+        Some(c.incarnation),
+        "the token is persisted"
+    );
+}
+
+fn failure(reg: Registered, job: u64, epoch: u64, why: &str) -> EpochFailure {
+    EpochFailure {
+        worker: reg.worker,
+        incarnation: reg.incarnation,
+        job,
+        epoch,
+        causes: vec!["the epoch's job".into(), why.into()],
+    }
+}
+
+#[test]
+fn a_worker_that_cannot_run_the_epoch_is_dropped_counted_then_blocklisted() {
+    let dir = TempDir::new("report");
+    let mut s = service(&dir);
+    let (a, _rx_a) = join(&mut s, "a", 0);
+    let (b, _rx_b) = join(&mut s, "b", 0);
+    let job = s.submit(&spec(2), "", 0).unwrap().job;
+    s.plan_queued(0);
+    let e1 = s.jobs[&job].epochs.epoch;
+    let why = "dataset.store: capsid512.pvs not found under /srv/volumes";
+    // A stale report (wrong epoch, wrong token) is refused.
+    assert!(!s.report_failure(failure(a, job, e1 + 5, why), 1));
+    let mut forged = failure(a, job, e1, why);
+    forged.incarnation ^= 1;
+    assert!(!s.report_failure(forged, 1));
+    assert!(s.report_failure(failure(a, job, e1, why), 2));
+    s.plan_queued(2);
+    let e2 = s.jobs[&job].epochs.epoch;
+    assert!(e2 > e1);
+    assert_eq!(s.jobs[&job].epochs.nodes, vec![a.worker, b.worker], "one failure: a may try again");
+    assert!(s.report_failure(failure(a, job, e2, why), 3));
+    s.plan_queued(3);
+    assert_eq!(s.jobs[&job].epochs.nodes, vec![b.worker], "a is blocklisted");
+    let events = s.store.events(JobId(job)).unwrap();
+    let failed: Vec<&str> = events
+        .iter()
+        .filter(|e| e.kind == "worker_failed")
+        .map(|e| e.detail.as_str())
+        .collect();
+    assert_eq!(failed.len(), 2);
+    assert!(failed[1].contains("now blocklisted") && failed[1].contains(why), "{failed:?}");
+    assert_eq!(s.list().unwrap()[0].state, JobState::Running);
+}
+
+#[test]
+fn a_job_fails_loudly_after_its_failed_epochs_with_the_cause_chain() {
+    let dir = TempDir::new("fails");
+    let store = JobStore::open(dir.0.join("jobs.sqlite")).unwrap();
+    let mut s = Service::new(store, dir.0.clone(), dir.0.clone(), 1000, None).with_policy(Policy {
+        max_failed_epochs: 2,
+        blocklist_after: 5,
+        ..Policy::default()
+    });
+    let (w, _rx) = join(&mut s, "w2", 0);
+    let job = s.submit(&spec(2), "", 0).unwrap().job;
+    let (tx, mut events) = mpsc::unbounded_channel();
+    s.watch(job, tx).unwrap();
+    let why = "dataset.store: capsid512.pvs not found under /srv/volumes";
+    for now in [1, 2] {
+        s.plan_queued(now);
+        let epoch = s.jobs[&job].epochs.epoch;
+        assert!(s.report_failure(failure(w, job, epoch, why), now));
+    }
+    let listed = &s.list().unwrap()[0];
+    assert_eq!(listed.state, JobState::Failed);
+    let want = format!("w2: the epoch's job: {why}");
+    assert!(listed.error.contains(&want), "{}", listed.error);
+    assert!(listed.error.contains("2 epochs failed"), "{}", listed.error);
+    let last = std::iter::from_fn(|| events.try_recv().ok()).last().unwrap().unwrap();
+    assert_eq!(last.state, JobState::Failed);
+    assert!(last.message.contains(&want), "{}", last.message);
+}
+
+#[test]
+fn the_watchdog_drops_a_member_that_owes_tiles_and_delivers_none() {
+    let dir = TempDir::new("watchdog");
+    let store = JobStore::open(dir.0.join("jobs.sqlite")).unwrap();
+    let mut s = Service::new(store, dir.0.clone(), dir.0.clone(), 100_000, None).with_policy(Policy {
+        progress_timeout_ms: 500,
+        ..Policy::default()
+    });
+    let (a, _rx_a) = join(&mut s, "a", 0);
+    let (b, _rx_b) = join(&mut s, "b", 0);
+    let job = s.submit(&spec(2), "", 0).unwrap().job;
+    s.plan_queued(0);
+    let e1 = s.jobs[&job].epochs.epoch;
+    // b delivers a tile at 300; a heartbeats but never renders.
+    let t = dealt_tiles(&s, job, b, 0, false).remove(0);
+    s.tile(t, 300).unwrap();
+    s.heartbeat(a.worker, a.incarnation, None, 400);
+    s.tick(499);
+    assert_eq!(s.jobs[&job].epochs.epoch, e1);
+    s.tick(500);
+    assert!(s.jobs[&job].epochs.epoch > e1, "a new epoch");
+    assert_eq!(s.jobs[&job].failures.per_worker.get(&a.worker), Some(&1));
+    assert_eq!(s.jobs[&job].failures.per_worker.get(&b.worker), None);
+    let events = s.store.events(JobId(job)).unwrap();
+    assert!(
+        events
+            .iter()
+            .any(|e| e.kind == "worker_failed" && e.detail.contains("progress_timeout_ms")),
+        "{events:?}"
+    );
+}
+
+#[test]
+fn a_worker_registering_mid_job_joins_at_the_next_frame() {
+    let dir = TempDir::new("join");
+    let mut s = service(&dir);
+    let (a, _rx_a) = join(&mut s, "a", 0);
+    let job = s.submit(&spec(3), "", 0).unwrap().job;
+    s.plan_queued(0);
+    let e1 = s.jobs[&job].epochs.epoch;
+    let (c, mut rx_c) = join(&mut s, "c", 10);
+    assert!(drain(&mut rx_c).is_empty(), "no work until the next frame");
+    render_frame(&mut s, job, e1, a, 0);
+    s.plan_queued(20);
+    let start = started(&mut rx_c);
+    assert!(start.epoch > e1);
+    assert_eq!(
+        start.peers.iter().map(|p| p.worker).collect::<Vec<_>>(),
+        vec![a.worker, c.worker]
+    );
+    assert_eq!(start.frames, vec![1, 2]);
+}
+
+#[test]
+fn a_resumed_job_whose_frames_are_all_written_gets_its_animation_without_workers() {
+    let dir = TempDir::new("resume-gif");
+    let job = {
+        let mut s = service(&dir);
+        let (w, _rx) = join(&mut s, "w", 0);
+        let job = s.submit(&spec(2), "", 0).unwrap().job;
+        s.plan_queued(0);
+        let epoch = s.jobs[&job].epochs.epoch;
+        render_frame(&mut s, job, epoch, w, 0);
+        let mut last = None;
+        for t in tiles(job, epoch, w, 1) {
+            last = s.tile(t, 5).unwrap().or(last);
+        }
+        // The last frame is recorded; the process dies before the GIF.
+        let gif = s.frame_written(job, last.unwrap().frame, &"d".repeat(64), 6);
+        assert!(gif.is_some());
+        job
+    };
+    let mut s = service(&dir);
+    assert_eq!(s.resume(100).unwrap(), 1);
+    let due = s.take_due_gifs();
+    assert_eq!(due.len(), 1);
+    assert_eq!((due[0].job, due[0].frames.len()), (job, 2));
+    assert!(s.queue.active().is_none() && s.queue.waiting().next().is_none(), "the queue is free");
+    s.job_finished(job, Ok(()), 200);
+    assert_eq!(s.list().unwrap()[0].state, JobState::Finished);
+}
+
+#[test]
+fn a_frame_too_large_for_the_assembly_budget_is_refused_naming_field_and_budget() {
+    let dir = TempDir::new("budget");
+    let mut s = service(&dir);
+    let big = spec(2)
+        .replace(&format!("width = {SIZE}"), "width = 16384")
+        .replace(&format!("height = {SIZE}"), "height = 16384");
+    let err = s.submit(&big, "", 0).unwrap_err().to_string();
+    assert!(err.contains("image.width"), "{err}");
+    assert!(err.contains("assembly budget of 1024 MiB (assembly_memory)"), "{err}");
+}
+
+#[test]
+fn frame_files_of_any_number_are_served_and_only_those() {
+    assert_eq!(listing::frame_name(12345), "frame_12345.png");
+    for (name, want) in [
+        ("frame_0007.png", Some(7)),
+        ("frame_10000.png", Some(10000)),
+        ("frame_007.png", None),
+        ("frame_00007.png", None),
+        ("frame_+007.png", None),
+        ("frame_.png", None),
+        ("frame_0007.png.tmp", None),
+    ] {
+        assert_eq!(listing::frame_of_name(name), want, "{name}");
+    }
 }

@@ -7,7 +7,6 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use paravol_common::image::Image;
 use paravol_common::job::{ResolvedJob, Transport};
 use paravol_daemon::counters::WorkerCounters;
 use paravol_proto::PlanSummary;
@@ -16,7 +15,7 @@ use tokio::sync::mpsc;
 use crate::job_store::{JobState, JobStoreError};
 #[cfg(doc)]
 use crate::service::Service;
-use crate::service::assembly::AssemblyError;
+use crate::service::assembly::{AssemblyError, Rgb8Frame};
 use crate::service::epoch::Refused;
 use crate::service::watch::StreamEnd;
 
@@ -48,6 +47,9 @@ pub enum ServiceError {
     /// The job store failed.
     #[error(transparent)]
     Store(#[from] JobStoreError),
+    /// The operating system gave no random fencing token.
+    #[error("cannot draw a fencing token: {0}")]
+    Random(String),
     /// The coordinator is ending the stream.
     #[error("the coordinator is shutting down; jobs resume when it restarts (paravol watch JOB)")]
     Ending(StreamEnd),
@@ -77,6 +79,14 @@ pub enum TileRefused {
     /// No such job is running here.
     #[error("no job {0}")]
     NoSuchJob(u64),
+    /// The job is not running (cancelled, failed, finished or queued).
+    #[error("job {job} is {state}, not running")]
+    NotRunning {
+        /// The job.
+        job: u64,
+        /// Its state.
+        state: JobState,
+    },
     /// The epoch or frame does not want it.
     #[error(transparent)]
     Epoch(#[from] Refused),
@@ -94,8 +104,8 @@ pub struct TileResult {
     pub epoch: u64,
     /// The sender.
     pub worker: u32,
-    /// The sender's registration.
-    pub incarnation: u64,
+    /// The sender's registration (its 128-bit fencing token).
+    pub incarnation: u128,
     /// Job frame number.
     pub frame: u32,
     /// Region number (of the stripes or the tiles).
@@ -163,8 +173,65 @@ pub struct Registered {
     pub worker: u32,
     /// Lease length, ms.
     pub lease_ms: u64,
-    /// Fencing token.
-    pub incarnation: u64,
+    /// Fencing token (128 random bits).
+    pub incarnation: u128,
+}
+
+/// How the coordinator treats failing jobs, and its memory budget.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Policy {
+    /// A member owing tiles that delivers none for this long is dropped
+    /// from the epoch (ms).
+    pub progress_timeout_ms: u64,
+    /// Failed epochs after which the job fails.
+    pub max_failed_epochs: u32,
+    /// Failures of one worker in one job after which it gets no more
+    /// epochs of that job.
+    pub blocklist_after: u32,
+    /// Bytes for assembling frames.
+    pub assembly_bytes: u64,
+}
+
+impl Default for Policy {
+    fn default() -> Policy {
+        Policy {
+            progress_timeout_ms: 60_000,
+            max_failed_epochs: 5,
+            blocklist_after: 2,
+            assembly_bytes: 1 << 30,
+        }
+    }
+}
+
+/// A worker's report that it cannot start or continue an epoch.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct EpochFailure {
+    /// The reporter.
+    pub worker: u32,
+    /// Its registration.
+    pub incarnation: u128,
+    /// The job.
+    pub job: u64,
+    /// The epoch.
+    pub epoch: u64,
+    /// Why, outermost first.
+    pub causes: Vec<String>,
+}
+
+/// An epoch to plan off the service's lock: the frames it renders over
+/// its members.
+#[derive(Debug, Clone)]
+pub struct PlanRequest {
+    /// The job.
+    pub job: u64,
+    /// The epoch.
+    pub epoch: u64,
+    /// Its members, in node order.
+    pub nodes: Vec<u32>,
+    /// The job frames it renders.
+    pub frames: Vec<u32>,
+    /// The job as resolved.
+    pub resolved: Arc<ResolvedJob>,
 }
 
 /// An accepted job.
@@ -234,8 +301,8 @@ pub struct FrameTask {
     pub job: u64,
     /// Frame number.
     pub frame: u32,
-    /// Its pixels.
-    pub image: Image,
+    /// Its pixels, as the PNG holds them.
+    pub image: Rgb8Frame,
     /// Where to write it.
     pub path: PathBuf,
 }
