@@ -218,13 +218,19 @@ mod tests {
                 .contains("listen_http")
         );
         let policy: HashMap<String, String> = [
-            ("PARAVOL_PROGRESS_TIMEOUT_MS".to_string(), "5000".to_string()),
+            (
+                "PARAVOL_PROGRESS_TIMEOUT_MS".to_string(),
+                "5000".to_string(),
+            ),
             ("PARAVOL_MAX_FAILED_EPOCHS".to_string(), "3".to_string()),
             ("PARAVOL_BLOCKLIST_AFTER".to_string(), "1".to_string()),
             ("PARAVOL_ASSEMBLY_MEMORY".to_string(), "64MiB".to_string()),
         ]
         .into();
-        let p = CoordinatorConfig::load(None, &policy).unwrap().config.policy();
+        let p = CoordinatorConfig::load(None, &policy)
+            .unwrap()
+            .config
+            .policy();
         assert_eq!(
             (
                 p.progress_timeout_ms,

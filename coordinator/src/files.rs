@@ -84,30 +84,32 @@ pub fn write_gif(shared: Shared, task: GifTask) {
 pub fn gif_from_frames(frames: &[PathBuf], path: &Path) -> Result<(), String> {
     let tmp = path.with_extension("gif.tmp");
     let file = std::fs::File::create(&tmp).map_err(|e| format!("{}: {e}", tmp.display()))?;
-    let mut out = std::io::BufWriter::new(file);
-    {
-        let mut encoder: Option<gif::Encoder<&mut std::io::BufWriter<std::fs::File>>> = None;
-        for frame in frames {
-            let (width, height, mut rgba) = read_png_rgba(frame)?;
-            let too_big = || format!("{width}x{height} is larger than a GIF allows");
-            let (gw, gh) = (
-                u16::try_from(width).map_err(|_| too_big())?,
-                u16::try_from(height).map_err(|_| too_big())?,
-            );
-            if encoder.is_none() {
-                let mut e = gif::Encoder::new(&mut out, gw, gh, &[]).map_err(|e| e.to_string())?;
-                e.set_repeat(gif::Repeat::Infinite)
-                    .map_err(|e| e.to_string())?;
-                encoder = Some(e);
-            }
-            let mut f = gif::Frame::from_rgba_speed(gw, gh, &mut rgba, 20);
-            f.delay = 4;
-            if let Some(e) = encoder.as_mut() {
-                e.write_frame(&f).map_err(|e| e.to_string())?;
-            }
+    let mut out = Some(std::io::BufWriter::new(file));
+    let mut encoder: Option<gif::Encoder<std::io::BufWriter<std::fs::File>>> = None;
+    for frame in frames {
+        let (width, height, mut rgba) = read_png_rgba(frame)?;
+        let too_big = || format!("{width}x{height} is larger than a GIF allows");
+        let (gw, gh) = (
+            u16::try_from(width).map_err(|_| too_big())?,
+            u16::try_from(height).map_err(|_| too_big())?,
+        );
+        if let Some(w) = out.take() {
+            let mut e = gif::Encoder::new(w, gw, gh, &[]).map_err(|e| e.to_string())?;
+            e.set_repeat(gif::Repeat::Infinite)
+                .map_err(|e| e.to_string())?;
+            encoder = Some(e);
+        }
+        let mut f = gif::Frame::from_rgba_speed(gw, gh, &mut rgba, 20);
+        f.delay = 4;
+        if let Some(e) = encoder.as_mut() {
+            e.write_frame(&f).map_err(|e| e.to_string())?;
         }
     }
-    let file = out
+    let writer = match encoder {
+        Some(e) => e.into_inner().map_err(|e| e.to_string())?,
+        None => return Err("an animation needs at least one frame".into()),
+    };
+    let file = writer
         .into_inner()
         .map_err(|e| format!("{}: {e}", tmp.display()))?;
     file.sync_all()

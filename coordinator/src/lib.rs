@@ -179,7 +179,10 @@ fn start_service(mut service: Service) -> Result<Shared> {
     let shared = Shared::new(service);
     service::planner::spawn(&shared).context("starting the planner thread")?;
     for gif in due {
-        tracing::info!(job = gif.job, "every frame was written before the restart: writing the animation");
+        tracing::info!(
+            job = gif.job,
+            "every frame was written before the restart: writing the animation"
+        );
         files::write_gif(shared.clone(), gif);
     }
     Ok(shared)

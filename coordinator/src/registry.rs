@@ -77,7 +77,7 @@ pub struct Registry {
 /// no client can guess another worker's token from its own.
 pub fn new_incarnation() -> std::io::Result<u128> {
     let mut bytes = [0u8; 16];
-    getrandom::getrandom(&mut bytes).map_err(std::io::Error::other)?;
+    getrandom::getrandom(&mut bytes).map_err(|e| std::io::Error::other(e.to_string()))?;
     Ok(u128::from_le_bytes(bytes))
 }
 
@@ -205,8 +205,12 @@ mod tests {
     #[test]
     fn leases_lapse_and_incarnations_fence() {
         let mut r = Registry::new(1000);
-        let a = r.register(&req("a"), 1, new_incarnation().unwrap(), 0).unwrap();
-        let b = r.register(&req("b"), 2, new_incarnation().unwrap(), 0).unwrap();
+        let a = r
+            .register(&req("a"), 1, new_incarnation().unwrap(), 0)
+            .unwrap();
+        let b = r
+            .register(&req("b"), 2, new_incarnation().unwrap(), 0)
+            .unwrap();
         assert_ne!(a.incarnation, b.incarnation, "tokens are random");
         assert!(
             r.register(&req("again"), 1, 5, 0).is_none(),

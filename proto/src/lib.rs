@@ -367,7 +367,13 @@ mod tests {
 
     #[test]
     fn incarnations_travel_as_two_halves() {
-        for t in [0u128, 1, u128::from(u64::MAX), u128::MAX, 0x0123_4567_89ab_cdef_fedc_ba98_7654_3210] {
+        for t in [
+            0u128,
+            1,
+            u128::from(u64::MAX),
+            u128::MAX,
+            0x0123_4567_89ab_cdef_fedc_ba98_7654_3210,
+        ] {
             let (lo, hi) = incarnation_to_wire(t);
             assert_eq!(incarnation_from_wire(lo, hi), t);
         }

@@ -116,11 +116,7 @@ pub fn register_request(h: &Hello) -> pb::RegisterRequest {
 }
 
 /// A heartbeat carrying the current counters.
-pub fn heartbeat(
-    worker: u32,
-    incarnation: u128,
-    counters: WorkerCounters,
-) -> pb::HeartbeatRequest {
+pub fn heartbeat(worker: u32, incarnation: u128, counters: WorkerCounters) -> pb::HeartbeatRequest {
     let (incarnation, incarnation_hi) = paravol_proto::incarnation_to_wire(incarnation);
     pb::HeartbeatRequest {
         worker_id: worker,

@@ -221,8 +221,8 @@ impl Worker {
         })
         .await;
         CoordinatorClient::new(channel)
-        .max_decoding_message_size(paravol_proto::MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(paravol_proto::MAX_MESSAGE_BYTES)
+            .max_decoding_message_size(paravol_proto::MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(paravol_proto::MAX_MESSAGE_BYTES)
     }
 
     async fn register(&self, client: &mut CoordinatorClient<Channel>) -> Result<Registration> {
@@ -358,8 +358,12 @@ impl Worker {
                     let (epoch, causes) = (f.epoch, f.causes.join(": "));
                     let request = grpc::epoch_failure(f, reg.id, reg.incarnation);
                     match client.report_epoch_failure(deadline(request)).await {
-                        Ok(r) => tracing::info!(job = epoch.job, epoch = epoch.epoch, accepted = r.get_ref().accepted, %causes, "told the coordinator why the epoch failed here"),
-                        Err(e) => tracing::warn!(job = epoch.job, epoch = epoch.epoch, error = %e, %causes, "could not report the epoch's failure"),
+                        Ok(r) => {
+                            tracing::info!(job = epoch.job, epoch = epoch.epoch, accepted = r.get_ref().accepted, %causes, "told the coordinator why the epoch failed here")
+                        }
+                        Err(e) => {
+                            tracing::warn!(job = epoch.job, epoch = epoch.epoch, error = %e, %causes, "could not report the epoch's failure")
+                        }
                     }
                 }
             })

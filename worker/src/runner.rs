@@ -404,7 +404,9 @@ mod tests {
 
     #[test]
     fn the_cause_chain_lists_every_source_outermost_first() {
-        let e = Outer(std::io::Error::other("capsid512.pvs not found under /srv/volumes"));
+        let e = Outer(std::io::Error::other(
+            "capsid512.pvs not found under /srv/volumes",
+        ));
         assert_eq!(
             causes_of(&e),
             vec![

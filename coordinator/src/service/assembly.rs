@@ -421,8 +421,14 @@ mod tests {
         ));
         // 16384² frames are 768 MiB each: four in flight exceed 1 GiB.
         let err = check_budget(16384, 16384, 4, 1 << 30).unwrap_err();
-        assert!(err.contains("image.width") && err.contains("assembly_memory"), "{err}");
+        assert!(
+            err.contains("image.width") && err.contains("assembly_memory"),
+            "{err}"
+        );
         assert!(err.contains("1024 MiB"), "{err}");
-        assert_eq!(check_budget(64, 64, 4, 1 << 20).unwrap(), (1 << 20) / (64 * 64 * 3));
+        assert_eq!(
+            check_budget(64, 64, 4, 1 << 20).unwrap(),
+            (1 << 20) / (64 * 64 * 3)
+        );
     }
 }

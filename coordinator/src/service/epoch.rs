@@ -290,10 +290,17 @@ pub fn plan_epoch(
     let mut owed: HashMap<u32, u64> = nodes.iter().map(|n| (*n, 0)).collect();
     for phase in &plan.phases {
         let stripes = phase.algorithm == SchedulerKind::CellFlow;
-        let owners = if stripes { &stripe_owners } else { &tile_owners };
+        let owners = if stripes {
+            &stripe_owners
+        } else {
+            &tile_owners
+        };
         for &local in &phase.frames {
             let Some(&job_frame) = frames.get(local as usize) else {
-                return Err(format!("the plan renders frame {local} of {}", frames.len()));
+                return Err(format!(
+                    "the plan renders frame {local} of {}",
+                    frames.len()
+                ));
             };
             if stripes {
                 stripe_frames.insert(job_frame);
@@ -450,7 +457,10 @@ mod tests {
                 kind: "tile"
             })
         );
-        assert!(matches!(e.check(&tile(1, 1, 3)), Err(Refused::NotDealt { .. })));
+        assert!(matches!(
+            e.check(&tile(1, 1, 3)),
+            Err(Refused::NotDealt { .. })
+        ));
         let mut stripe = tile(1, 1, 3);
         stripe.stripes = true;
         assert_eq!(e.check(&stripe), Ok(()));

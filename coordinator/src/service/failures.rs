@@ -80,7 +80,12 @@ impl Service {
             });
         if !member {
             self.metrics.message_refused(Refusal::Stale);
-            tracing::info!(worker = f.worker, job = f.job, epoch = f.epoch, "refused a failure report of a stale registration or epoch");
+            tracing::info!(
+                worker = f.worker,
+                job = f.job,
+                epoch = f.epoch,
+                "refused a failure report of a stale registration or epoch"
+            );
             return false;
         }
         let cause = if f.causes.is_empty() {
@@ -134,7 +139,9 @@ impl Service {
                 .registry
                 .get(*worker)
                 .map_or_else(|| format!("worker {worker}"), |w| w.name.clone());
-            let blocked = job.failures.count(*worker, format!("{name}: {cause}"), after);
+            let blocked = job
+                .failures
+                .count(*worker, format!("{name}: {cause}"), after);
             let n = job.failures.per_worker.get(worker).copied().unwrap_or(0);
             events.push(format!(
                 "{name} (worker {worker}) failed ({n} of {after}{}): {cause}",
@@ -151,7 +158,9 @@ impl Service {
         if failed_epochs >= max_epochs {
             self.fail(
                 id,
-                &format!("{failed_epochs} epochs failed (max_failed_epochs {max_epochs}): {summary}"),
+                &format!(
+                    "{failed_epochs} epochs failed (max_failed_epochs {max_epochs}): {summary}"
+                ),
                 now_ms,
             );
             return;

@@ -38,11 +38,11 @@
 pub mod assembly;
 pub mod epoch;
 pub mod failures;
+mod listing;
 pub mod planner;
 pub mod queue;
-mod listing;
-mod submission;
 pub mod snapshot;
+mod submission;
 mod types;
 pub mod watch;
 
@@ -51,7 +51,7 @@ pub use submission::{CheckedJob, check_submission};
 pub use types::*;
 
 use std::collections::{BTreeSet, HashMap};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
@@ -93,7 +93,7 @@ pub struct Service {
     token: Option<String>,
     store: JobStore,
     registry: Registry,
-    streams: HashMap<u32, (u64, AssignmentTx)>,
+    streams: HashMap<u32, (u128, AssignmentTx)>,
     jobs: HashMap<u64, LiveJob>,
     queue: Queue,
     watchers: Watchers,
@@ -254,7 +254,9 @@ impl Service {
     ) -> Result<Registered, ServiceError> {
         let incarnation =
             crate::registry::new_incarnation().map_err(|e| ServiceError::Random(e.to_string()))?;
-        let id = self.store.register_worker(&hello.name, incarnation, now_ms)?;
+        let id = self
+            .store
+            .register_worker(&hello.name, incarnation, now_ms)?;
         let w = self
             .registry
             .register(hello, id, incarnation, now_ms)
@@ -612,11 +614,7 @@ impl Service {
     }
 
     /// What [`check_submission`] accepted: queue it.
-    pub fn enqueue(
-        &mut self,
-        checked: CheckedJob,
-        now_ms: u64,
-    ) -> Result<Submitted, ServiceError> {
+    pub fn enqueue(&mut self, checked: CheckedJob, now_ms: u64) -> Result<Submitted, ServiceError> {
         let CheckedJob { spec, resolved } = checked;
         let frames = resolved.cameras.len() as u32;
         let name = resolved.name.clone();
@@ -920,7 +918,6 @@ impl Service {
         }
     }
 }
-
 
 /// The animation of a job whose frames are all written.
 fn gif_task(job_id: u64, job: &LiveJob) -> GifTask {

@@ -198,7 +198,7 @@ impl Service {
 
     /// Turns a live worker's heartbeat counters (cumulative for its epoch)
     /// into metric increments, with workers labelled by name.
-    pub(super) fn report_metrics(&self, worker: u32, incarnation: u64, c: &WorkerCounters) {
+    pub(super) fn report_metrics(&self, worker: u32, incarnation: u128, c: &WorkerCounters) {
         if !self.registry.is_live(worker, incarnation) {
             return;
         }

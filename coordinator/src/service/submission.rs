@@ -53,4 +53,3 @@ pub(super) fn in_flight_frames(resolved: &ResolvedJob, budget: u64) -> Result<us
         budget,
     )
 }
-

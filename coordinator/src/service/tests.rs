@@ -66,14 +66,16 @@ type Rx = mpsc::UnboundedReceiver<Result<Assignment, StreamEnd>>;
 
 /// Registers a worker and opens its assignment stream.
 fn join(s: &mut Service, name: &str, now_ms: u64) -> (Registered, Rx) {
-    let reg = s.register(
-        &WorkerHello {
-            name: name.into(),
-            grpc_addr: "127.0.0.1:1".into(),
-            ..Default::default()
-        },
-        now_ms,
-    ).unwrap();
+    let reg = s
+        .register(
+            &WorkerHello {
+                name: name.into(),
+                grpc_addr: "127.0.0.1:1".into(),
+                ..Default::default()
+            },
+            now_ms,
+        )
+        .unwrap();
     let (tx, rx) = mpsc::unbounded_channel();
     s.open_assignments(reg.worker, reg.incarnation, tx, now_ms)
         .unwrap();
@@ -116,12 +118,16 @@ fn tiles(job: u64, epoch: u64, reg: Registered, frame: u32) -> Vec<TileResult> {
         .collect()
 }
 
-/// Sends a frame's tiles and records it as written.
-fn render_frame(s: &mut Service, job: u64, epoch: u64, reg: Registered, frame: u32) {
+/// Sends a frame's tiles, each from the member of `regs` it was dealt
+/// to, and records the frame as written.
+fn render_frame(s: &mut Service, job: u64, epoch: u64, regs: &[Registered], frame: u32) {
     let mut task = None;
-    for t in tiles(job, epoch, reg, frame) {
-        if let Some(done) = s.tile(t, 5).unwrap() {
-            task = Some(done);
+    for reg in regs {
+        for t in dealt_tiles(s, job, *reg, frame, false) {
+            assert_eq!(t.epoch, epoch);
+            if let Some(done) = s.tile(t, 5).unwrap() {
+                task = Some(done);
+            }
         }
     }
     let task = task.expect("the last tile completes the frame");
@@ -141,7 +147,7 @@ fn a_lost_worker_starts_a_new_epoch_with_exactly_the_unwritten_frames() {
     assert_eq!(first, started(&mut rx_b));
     assert_eq!(first.frames, vec![0, 1, 2, 3]);
     assert_eq!(first.peers.len(), 2);
-    render_frame(&mut s, job, first.epoch, b, 2);
+    render_frame(&mut s, job, first.epoch, &[a, b], 2);
     // Only a renews its lease; b is lost when its lease lapses.
     assert!(s.heartbeat(a.worker, a.incarnation, None, 900));
     s.tick(999);
@@ -188,7 +194,7 @@ fn a_lost_worker_starts_a_new_epoch_with_exactly_the_unwritten_frames() {
     assert_eq!((e.state, e.frames_done), (JobState::Running, 1));
     // The rest of the frames finish the job's frames; the animation is due.
     for f in [0, 1] {
-        render_frame(&mut s, job, second.epoch, a, f);
+        render_frame(&mut s, job, second.epoch, &[a], f);
     }
     let mut gif = None;
     for t in tiles(job, second.epoch, a, 3) {
@@ -222,7 +228,7 @@ fn a_restarted_service_resumes_from_the_store_with_the_frames_not_written() {
         let job = s.submit(&spec(3), "", 0).unwrap().job;
         s.plan_queued(0);
         let start = started(&mut rx);
-        render_frame(&mut s, job, start.epoch, w, 1);
+        render_frame(&mut s, job, start.epoch, &[w], 1);
         // A frame assembled but not yet recorded is lost with the process.
         let mut pending = tiles(job, start.epoch, w, 0);
         pending.pop();
@@ -253,7 +259,7 @@ fn a_restarted_service_resumes_from_the_store_with_the_frames_not_written() {
         Err(TileRefused::Epoch(Refused::StaleEpoch { .. }))
     ));
     for f in [0, 2] {
-        render_frame(&mut s, job, start.epoch, w, f);
+        render_frame(&mut s, job, start.epoch, &[w], f);
     }
     s.job_finished(job, Ok(()), 300);
     let mut again = service(&dir);
@@ -354,7 +360,11 @@ fn a_rogue_client_cannot_have_forged_tiles_recorded_and_each_refusal_is_counted(
             Err(TileRefused::Epoch(Refused::NotDealt { .. }))
         ));
     }
-    assert_eq!(s.jobs[&job].assembly.partial_frames(), 0, "nothing was assembled");
+    assert_eq!(
+        s.jobs[&job].assembly.partial_frames(),
+        0,
+        "nothing was assembled"
+    );
     let metrics = s.metrics().encode();
     assert!(
         metrics.contains(&format!(
@@ -362,7 +372,10 @@ fn a_rogue_client_cannot_have_forged_tiles_recorded_and_each_refusal_is_counted(
         )),
         "{metrics}"
     );
-    assert!(metrics.contains("paravol_tiles_refused_total{reason=\"not_dealt\"}"), "{metrics}");
+    assert!(
+        metrics.contains("paravol_tiles_refused_total{reason=\"not_dealt\"}"),
+        "{metrics}"
+    );
     // The members' own tiles make the frame.
     let mut task = None;
     for reg in [a, b] {
@@ -390,7 +403,10 @@ fn a_cancelled_job_refuses_tiles_and_writes_no_frame_or_animation() {
     std::fs::write(&task.path, task.image.to_png().unwrap()).unwrap();
     s.cancel(job, "", 2).unwrap();
     assert!(s.frame_written(job, 0, &"c".repeat(64), 3).is_none());
-    assert!(!task.path.exists(), "the frame written after the cancel is removed");
+    assert!(
+        !task.path.exists(),
+        "the frame written after the cancel is removed"
+    );
     assert!(s.store.frames_done(JobId(job)).unwrap().is_empty());
     for t in tiles(job, epoch, w, 1) {
         assert!(matches!(
@@ -424,14 +440,15 @@ fn forged_leave_and_assignments_with_a_wrong_incarnation_are_refused_and_ids_are
                 Err(ServiceError::NotRegistered(_))
             ));
         }
-        assert!(s.heartbeat(a.worker, a.incarnation, None, 2), "a is still live");
+        assert!(
+            s.heartbeat(a.worker, a.incarnation, None, 2),
+            "a is still live"
+        );
         // a's own stream still gets its work.
         s.submit(&spec(1), "", 3).unwrap();
         s.plan_queued(3);
         assert_eq!(started(&mut rx_a).peers[0].worker, a.worker);
-        let b = s
-            .register(&WorkerHello::default(), 4)
-            .unwrap();
+        let b = s.register(&WorkerHello::default(), 4).unwrap();
         assert!(b.worker > a.worker);
         assert_ne!(b.incarnation, a.incarnation);
         assert!(s.leave(a.worker, a.incarnation, 5), "the real token leaves");
@@ -477,10 +494,18 @@ fn a_worker_that_cannot_run_the_epoch_is_dropped_counted_then_blocklisted() {
     s.plan_queued(2);
     let e2 = s.jobs[&job].epochs.epoch;
     assert!(e2 > e1);
-    assert_eq!(s.jobs[&job].epochs.nodes, vec![a.worker, b.worker], "one failure: a may try again");
+    assert_eq!(
+        s.jobs[&job].epochs.nodes,
+        vec![a.worker, b.worker],
+        "one failure: a may try again"
+    );
     assert!(s.report_failure(failure(a, job, e2, why), 3));
     s.plan_queued(3);
-    assert_eq!(s.jobs[&job].epochs.nodes, vec![b.worker], "a is blocklisted");
+    assert_eq!(
+        s.jobs[&job].epochs.nodes,
+        vec![b.worker],
+        "a is blocklisted"
+    );
     let events = s.store.events(JobId(job)).unwrap();
     let failed: Vec<&str> = events
         .iter()
@@ -488,7 +513,10 @@ fn a_worker_that_cannot_run_the_epoch_is_dropped_counted_then_blocklisted() {
         .map(|e| e.detail.as_str())
         .collect();
     assert_eq!(failed.len(), 2);
-    assert!(failed[1].contains("now blocklisted") && failed[1].contains(why), "{failed:?}");
+    assert!(
+        failed[1].contains("now blocklisted") && failed[1].contains(why),
+        "{failed:?}"
+    );
     assert_eq!(s.list().unwrap()[0].state, JobState::Running);
 }
 
@@ -516,7 +544,10 @@ fn a_job_fails_loudly_after_its_failed_epochs_with_the_cause_chain() {
     let want = format!("w2: the epoch's job: {why}");
     assert!(listed.error.contains(&want), "{}", listed.error);
     assert!(listed.error.contains("2 epochs failed"), "{}", listed.error);
-    let last = std::iter::from_fn(|| events.try_recv().ok()).last().unwrap().unwrap();
+    let last = std::iter::from_fn(|| events.try_recv().ok())
+        .last()
+        .unwrap()
+        .unwrap();
     assert_eq!(last.state, JobState::Failed);
     assert!(last.message.contains(&want), "{}", last.message);
 }
@@ -525,10 +556,11 @@ fn a_job_fails_loudly_after_its_failed_epochs_with_the_cause_chain() {
 fn the_watchdog_drops_a_member_that_owes_tiles_and_delivers_none() {
     let dir = TempDir::new("watchdog");
     let store = JobStore::open(dir.0.join("jobs.sqlite")).unwrap();
-    let mut s = Service::new(store, dir.0.clone(), dir.0.clone(), 100_000, None).with_policy(Policy {
-        progress_timeout_ms: 500,
-        ..Policy::default()
-    });
+    let mut s =
+        Service::new(store, dir.0.clone(), dir.0.clone(), 100_000, None).with_policy(Policy {
+            progress_timeout_ms: 500,
+            ..Policy::default()
+        });
     let (a, _rx_a) = join(&mut s, "a", 0);
     let (b, _rx_b) = join(&mut s, "b", 0);
     let job = s.submit(&spec(2), "", 0).unwrap().job;
@@ -563,7 +595,7 @@ fn a_worker_registering_mid_job_joins_at_the_next_frame() {
     let e1 = s.jobs[&job].epochs.epoch;
     let (c, mut rx_c) = join(&mut s, "c", 10);
     assert!(drain(&mut rx_c).is_empty(), "no work until the next frame");
-    render_frame(&mut s, job, e1, a, 0);
+    render_frame(&mut s, job, e1, &[a], 0);
     s.plan_queued(20);
     let start = started(&mut rx_c);
     assert!(start.epoch > e1);
@@ -583,7 +615,7 @@ fn a_resumed_job_whose_frames_are_all_written_gets_its_animation_without_workers
         let job = s.submit(&spec(2), "", 0).unwrap().job;
         s.plan_queued(0);
         let epoch = s.jobs[&job].epochs.epoch;
-        render_frame(&mut s, job, epoch, w, 0);
+        render_frame(&mut s, job, epoch, &[w], 0);
         let mut last = None;
         for t in tiles(job, epoch, w, 1) {
             last = s.tile(t, 5).unwrap().or(last);
@@ -598,7 +630,10 @@ fn a_resumed_job_whose_frames_are_all_written_gets_its_animation_without_workers
     let due = s.take_due_gifs();
     assert_eq!(due.len(), 1);
     assert_eq!((due[0].job, due[0].frames.len()), (job, 2));
-    assert!(s.queue.active().is_none() && s.queue.waiting().next().is_none(), "the queue is free");
+    assert!(
+        s.queue.active().is_none() && s.queue.waiting().next().is_none(),
+        "the queue is free"
+    );
     s.job_finished(job, Ok(()), 200);
     assert_eq!(s.list().unwrap()[0].state, JobState::Finished);
 }
@@ -612,7 +647,10 @@ fn a_frame_too_large_for_the_assembly_budget_is_refused_naming_field_and_budget(
         .replace(&format!("height = {SIZE}"), "height = 16384");
     let err = s.submit(&big, "", 0).unwrap_err().to_string();
     assert!(err.contains("image.width"), "{err}");
-    assert!(err.contains("assembly budget of 1024 MiB (assembly_memory)"), "{err}");
+    assert!(
+        err.contains("assembly budget of 1024 MiB (assembly_memory)"),
+        "{err}"
+    );
 }
 
 #[test]
