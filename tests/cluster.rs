@@ -596,3 +596,147 @@ fn bench_cluster_reports_every_row_with_identical_frames() {
     }
     assert!(report["psnr_db"].as_f64().unwrap() > 30.0);
 }
+
+/// Workers whose data root lacks the job's store say why: the worker that
+/// has it renders the job alone (the other is dropped and, after two
+/// failures, blocklisted), and a job no worker can run fails with the
+/// cause chain instead of hanging.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_worker_without_the_dataset_is_reported_blocklisted_and_a_job_none_can_run_fails() {
+    let mut cluster = Cluster::start("missing-dataset", 1);
+    let store = cluster.dir.join("capsid32.pvs");
+    let out = Command::new(exe())
+        .args([
+            "convert", "--scene", "capsid", "--size", "32", "--cell", "8",
+        ])
+        .arg(&store)
+        .env("PARAVOL_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // A second worker with an empty data root of its own.
+    let empty = cluster.dir.join("empty-root");
+    std::fs::create_dir_all(&empty).unwrap();
+    let log = std::fs::File::create(cluster.dir.join("worker-1.log")).unwrap();
+    let lacking = Command::new(exe())
+        .args([
+            "worker",
+            "--listen-grpc",
+            "127.0.0.1:0",
+            "--listen-quic",
+            "127.0.0.1:0",
+        ])
+        .args([
+            "--threads",
+            "1",
+            "--coordinator",
+            &cluster.url,
+            "--name",
+            "w1",
+        ])
+        .arg("--data-root")
+        .arg(&empty)
+        .env("PARAVOL_LOG", "info")
+        .env("PARAVOL_HEARTBEAT_MS", "200")
+        .stdout(Stdio::null())
+        .stderr(log)
+        .spawn()
+        .unwrap();
+    cluster.workers.push(Some(lacking));
+    let mut client = cluster.client().await;
+    cluster.wait_workers(&mut client, 2).await;
+    let text = spec("rayfront", "grpc", 3, 32)
+        .replace("scene = \"capsid\"\nsize = 32", "store = \"capsid32.pvs\"");
+    let (_, end) = run_job(&mut client, &text).await;
+    assert_eq!(end.state, "finished", "{}", end.message);
+    let log = cluster.log("coordinator-0.log");
+    assert!(log.contains("a worker cannot run its epoch"), "{log}");
+    assert!(log.contains("capsid32.pvs"), "{log}");
+    // Only w1 is left: it is blocklisted for a new job after two failures,
+    // and the job fails with the cause.
+    let mut w0 = cluster.workers[0].take().unwrap();
+    w0.kill().unwrap();
+    let _ = w0.wait();
+    tokio::time::sleep(Duration::from_millis(2500)).await;
+    let (job, end) = run_job(&mut client, &text).await;
+    assert_eq!(end.state, "failed", "{}", end.message);
+    assert!(end.message.contains("w1: "), "{}", end.message);
+    assert!(end.message.contains("capsid32.pvs"), "{}", end.message);
+    // `paravol jobs` shows it.
+    let out = Command::new(exe())
+        .args(["jobs", "--coordinator", &cluster.url])
+        .env("PARAVOL_LOG", "warn")
+        .output()
+        .unwrap();
+    let listing = String::from_utf8_lossy(&out.stdout);
+    let row = listing
+        .lines()
+        .find(|l| l.trim_start().starts_with(&job.to_string()))
+        .unwrap_or_default();
+    assert!(
+        row.contains("failed") && row.contains("capsid32.pvs"),
+        "{listing}"
+    );
+}
+
+/// A client that registers during a job and sends every tile of a frame
+/// (all white) gets them refused; the frames are the single-process ones,
+/// and a worker that registers mid-job is taken in at the next frame.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn forged_tiles_from_a_registered_client_are_refused_and_a_late_worker_joins() {
+    let mut cluster = Cluster::start("rogue", 1);
+    let mut client = cluster.client().await;
+    cluster.wait_workers(&mut client, 1).await;
+    let frames = 24;
+    let text = spec("activeray", "grpc", frames, 96);
+    let job = submit_and_wait_for_frames(&mut client, &text, 1).await;
+    let rogue = client
+        .register(pb::RegisterRequest {
+            name: "rogue".into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let white = paravol_proto::encode_pixels(&vec![[1.0, 1.0, 1.0, 1.0]; 64]);
+    let forged: Vec<pb::TileResult> = (0..128u32)
+        .map(|i| pb::TileResult {
+            job_id: job,
+            epoch: 1,
+            worker_id: rogue.worker_id,
+            incarnation: rogue.incarnation,
+            incarnation_hi: rogue.incarnation_hi,
+            frame: frames - 1,
+            tile: i % 144,
+            stripes: false,
+            pixels_zstd: white.clone(),
+        })
+        .collect();
+    let reply = client
+        .submit_tiles(tonic::codegen::tokio_stream::iter(forged))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!((reply.accepted, reply.refused), (0, 128));
+    // A real worker joins now.
+    cluster
+        .workers
+        .push(Some(start_worker(&cluster.dir, &cluster.url, 1)));
+    let end = wait_job(&mut client, job).await;
+    assert_eq!(end.state, "finished", "{}", end.message);
+    let want = expected_pngs(&text, &cluster.dir);
+    let got = frames_of(&mut client, job, frames as usize).await;
+    for (f, (a, b)) in got.iter().zip(&want).enumerate() {
+        assert!(a == b, "frame {f} differs");
+    }
+    let log = cluster.log("coordinator-0.log");
+    assert!(log.contains("workers joined during the job"), "{log}");
+    assert!(
+        cluster.log("worker-1.log").contains("job epoch assigned"),
+        "the late worker got no work"
+    );
+}
