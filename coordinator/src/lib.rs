@@ -19,6 +19,7 @@ pub mod config;
 pub mod dashboard;
 pub mod files;
 pub mod grpc;
+pub mod health;
 pub mod job_store;
 pub mod registry;
 pub mod service;
@@ -137,6 +138,7 @@ pub async fn serve(
         }
         None => None,
     };
+    let (health, health_service) = health::service().await;
     if let Some(tx) = ready {
         let _ = tx.send(Bound { grpc: addr, http });
     }
@@ -145,8 +147,10 @@ pub async fn serve(
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     {
         let shared = shared.clone();
+        let health = health.clone();
         tokio::spawn(async move {
             shutdown.await;
+            health.stopping().await;
             tracing::info!("shutting down: closing worker and watcher streams");
             shared.lock().shut_down();
             let _ = http_stop_tx.send(());
@@ -159,7 +163,9 @@ pub async fn serve(
     let service = CoordinatorServer::new(shared)
         .max_decoding_message_size(paravol_proto::MAX_MESSAGE_BYTES)
         .max_encoding_message_size(paravol_proto::MAX_MESSAGE_BYTES);
+    health.serving(addr).await;
     tonic::transport::Server::builder()
+        .add_service(health_service)
         .add_service(service)
         .serve_with_incoming_shutdown(
             tokio_stream::wrappers::TcpListenerStream::new(listener),

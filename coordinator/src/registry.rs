@@ -6,6 +6,8 @@
 //! - a worker is live while `now - last_heartbeat < lease`; `expire`
 //!   removes every worker whose lease lapsed and reports how long each was
 //!   silent (the detection time);
+//! - only a worker of the coordinator's own version is admitted
+//!   ([`check_version`], called before [`Registry::register`]);
 //! - ids are never reused and every registration gets a fresh incarnation,
 //!   so results from a worker that was declared lost are refused (fencing).
 
@@ -30,6 +32,8 @@ pub struct WorkerEntry {
     pub quic_cert: Vec<u8>,
     /// Rendering threads.
     pub threads: u32,
+    /// The paravol version it runs.
+    pub version: String,
     /// Last heartbeat, ms.
     pub last_seen_ms: u64,
     /// Registered at, ms.
@@ -51,6 +55,26 @@ pub struct WorkerHello {
     pub quic_cert: Vec<u8>,
     /// Rendering threads.
     pub threads: u32,
+    /// The paravol version it runs (see [`check_version`]).
+    pub version: String,
+}
+
+/// Whether a worker of `version` may join a coordinator of `ours`: only
+/// the same version may, because plans, cell layouts and wire messages
+/// must agree byte for byte (determinism). The error says both versions.
+pub fn check_version(version: &str, ours: &str) -> Result<(), String> {
+    if version == ours {
+        Ok(())
+    } else {
+        let theirs = if version.is_empty() {
+            "an unknown version"
+        } else {
+            version
+        };
+        Err(format!(
+            "version mismatch: this coordinator runs paravol {ours}, the worker {theirs}; run the same version on every host"
+        ))
+    }
 }
 
 /// A worker whose lease lapsed.
@@ -97,6 +121,7 @@ impl Registry {
             quic_addr: req.quic_addr.clone(),
             quic_cert: req.quic_cert.clone(),
             threads: req.threads,
+            version: req.version.clone(),
             last_seen_ms: now_ms,
             since_ms: now_ms,
             counters: WorkerCounters::default(),
@@ -183,6 +208,15 @@ mod tests {
             grpc_addr: "127.0.0.1:1".into(),
             ..Default::default()
         }
+    }
+
+    #[test]
+    fn only_the_same_version_is_admitted() {
+        assert_eq!(check_version("0.1.0", "0.1.0"), Ok(()));
+        let e = check_version("0.2.0", "0.1.0").unwrap_err();
+        assert!(e.contains("0.1.0") && e.contains("0.2.0"), "{e}");
+        let e = check_version("", "0.1.0").unwrap_err();
+        assert!(e.contains("unknown version"), "{e}");
     }
 
     #[test]

@@ -3,8 +3,8 @@
 //! [`DataRoot`] that confines the files a job names, the layered
 //! configuration loader (TOML file, then the daemon's own `PARAVOL_*`
 //! variables through a [`config::Source`]), connect-with-backoff, the
-//! shutdown signal future, and the workers' counters (domain type of the
-//! heartbeat).
+//! shutdown signal future, systemd readiness notifications, and the
+//! workers' counters (domain type of the heartbeat).
 //!
 //! Invariants:
 //! - this crate knows no wire types (no `pb::`, `tonic` or `prost`) and no
@@ -18,5 +18,6 @@ pub mod config;
 pub mod counters;
 pub mod data_root;
 pub mod signal;
+pub mod systemd;
 
 pub use data_root::DataRoot;

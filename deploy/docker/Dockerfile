@@ -9,6 +9,11 @@
 #   stage `coordinator`  `paravol coordinator`, gRPC API on TCP 7700
 #   stage `worker`       `paravol worker`, cells on TCP 7701 (gRPC) and UDP 7702 (QUIC)
 #
+# Health: each daemon stage has a HEALTHCHECK that runs `paravol health`
+# (the gRPC health service) against its own port, PARAVOL_HEALTH_ADDR; move
+# that variable with the listen address. `docker ps` shows (healthy) once the
+# coordinator serves, and a worker once it is registered.
+#
 # Settings come from PARAVOL_* variables (override them with `-e` or in
 # compose.yaml), or mount a TOML file and pass `--config FILE`.
 
@@ -27,6 +32,9 @@ ENV PARAVOL_LISTEN=0.0.0.0:7700 \
     PARAVOL_DATA_ROOT=/srv/paravol/data
 WORKDIR /var/lib/paravol
 EXPOSE 7700/tcp
+ENV PARAVOL_HEALTH_ADDR=127.0.0.1:7700
+HEALTHCHECK --interval=5s --timeout=4s --start-period=10s --retries=3 \
+    CMD ["/usr/local/bin/paravol", "health", "--timeout", "3"]
 # The job database and the jobs' frames: keep them in a volume so a
 # restarted container resumes its jobs.
 VOLUME ["/var/lib/paravol"]
@@ -42,6 +50,11 @@ ENV PARAVOL_COORDINATOR=http://coordinator:7700 \
     PARAVOL_DATA_ROOT=/srv/paravol/data
 WORKDIR /var/lib/paravol-worker
 EXPOSE 7701/tcp 7702/udp
+# The worker's health service shares the gRPC cell service's port; it says
+# SERVING only while the worker is registered.
+ENV PARAVOL_HEALTH_ADDR=127.0.0.1:7701
+HEALTHCHECK --interval=5s --timeout=4s --start-period=20s --retries=3 \
+    CMD ["/usr/local/bin/paravol", "health", "--timeout", "3"]
 # SIGTERM: the worker leaves the cluster (waiting at most drain_ms, 2 s by
 # default, for the coordinator) and exits 0; `docker stop -t` must allow
 # longer than that.

@@ -7,9 +7,11 @@
 //!   `JobSpec::resolve` through a `DataRoot`), so a job it accepts is one
 //!   they accept;
 //! - an error names the file, the field and the reason, and the command
-//!   exits non-zero.
+//!   exits non-zero;
+//! - `submit` runs the same checks ([`validate_for_submit`]) before it
+//!   connects.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::Args;
@@ -127,13 +129,33 @@ impl Summary {
     }
 }
 
+/// Parses and resolves a job file's text against a data root: the check
+/// both `check` and `submit` run.
+pub fn resolve(job: &Path, text: &str, data_root: &Path) -> Result<ResolvedJob> {
+    JobSpec::from_toml(text)
+        .and_then(|spec| spec.resolve(&DataRoot::new(data_root)))
+        .with_context(|| format!("job {}", job.display()))
+}
+
+/// What `submit` checks before it connects: every field that needs no
+/// file, and the whole resolve when the dataset is a scene (it needs no
+/// file) or when `data_root` names a local copy of the coordinator's.
+pub fn validate_for_submit(job: &Path, text: &str, data_root: Option<&Path>) -> Result<()> {
+    let spec = JobSpec::from_toml(text)
+        .and_then(|spec| spec.validate().map(|()| spec))
+        .with_context(|| format!("job {}", job.display()))?;
+    match data_root {
+        Some(root) => resolve(job, text, root).map(drop),
+        None if spec.dataset.scene.is_some() => resolve(job, text, Path::new(".")).map(drop),
+        None => Ok(()),
+    }
+}
+
 /// Runs `paravol check`.
 pub fn run(args: &CheckArgs) -> Result<()> {
     let text = std::fs::read_to_string(&args.job)
         .with_context(|| format!("reading job {}", args.job.display()))?;
-    let job = JobSpec::from_toml(&text)
-        .and_then(|spec| spec.resolve(&DataRoot::new(&args.data_root)))
-        .with_context(|| format!("job {}", args.job.display()))?;
+    let job = resolve(&args.job, &text, &args.data_root)?;
     let summary = Summary::of(&job);
     if args.json {
         output::line(&serde_json::to_string_pretty(&summary).context("the summary as JSON")?);

@@ -2,6 +2,7 @@
 //! client commands (`submit`, `watch`, `jobs`, `cancel`, `workers`).
 
 use std::collections::HashMap;
+use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -14,6 +15,7 @@ use tonic::transport::Channel;
 
 use paravol_daemon::signal::terminated;
 
+use super::exit::{self, Code, Exit};
 use crate::output;
 
 /// Arguments of `paravol worker`.
@@ -75,7 +77,7 @@ pub struct CoordinatorArgs {
 /// How to reach the coordinator.
 #[derive(Debug, Clone, Args)]
 pub struct ClientArgs {
-    /// The coordinator's address.
+    /// The coordinator's address (`host:port`, or a URL).
     #[arg(
         long,
         env = "PARAVOL_COORDINATOR",
@@ -90,16 +92,26 @@ pub struct ClientArgs {
 /// Arguments of `paravol submit`.
 #[derive(Debug, Args)]
 pub struct SubmitArgs {
-    /// The job spec (TOML).
+    /// The job spec (TOML); checked here as `paravol check` does before
+    /// anything is sent.
     pub job: PathBuf,
     #[command(flatten)]
     pub client: ClientArgs,
-    /// Where to download the frames and the animation.
-    #[arg(long, default_value = "out/job")]
-    pub out: PathBuf,
+    /// Where to download the frames and the animation [default:
+    /// out/job-<id>].
+    #[arg(long)]
+    pub out: Option<PathBuf>,
     /// Return once submitted, without following the job.
     #[arg(long)]
     pub detach: bool,
+    /// Also resolve the job's dataset against this local directory (a copy
+    /// or mount of the coordinator's data root) before submitting.
+    #[arg(long)]
+    pub data_root: Option<PathBuf>,
+    /// Print one JSON object (the job's outcome, or with --detach its id)
+    /// on stdout instead of text.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Arguments of `paravol watch`.
@@ -112,6 +124,9 @@ pub struct WatchArgs {
     /// Download frames and the animation here.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Print one JSON object with the job's outcome on stdout.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Arguments of `paravol cancel`.
@@ -163,6 +178,10 @@ pub fn worker(args: WorkerArgs) -> Result<()> {
     set("NAME", args.name);
     set("THREADS", args.threads.map(|t| t.to_string()));
     set("LISTEN_HTTP", args.listen_http);
+    // `host:port` means http://host:port, as for the client commands.
+    if let Some(c) = env.get_mut("PARAVOL_COORDINATOR") {
+        *c = endpoint_url(c);
+    }
     let settings = paravol_worker::config::WorkerConfig::load(args.config.as_deref(), &env)?;
     runtime()?.block_on(paravol_worker::run(settings, terminated(), None))
 }
@@ -205,29 +224,64 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
     })
 }
 
-/// Connects to the coordinator.
-pub async fn connect(url: &str) -> Result<CoordinatorClient<Channel>> {
-    let client = CoordinatorClient::connect(url.to_string())
-        .await
-        .with_context(|| format!("connecting to the coordinator at {url}"))?;
+/// A coordinator address as a URL: `host:port` gets `http://` in front;
+/// an address with a scheme is taken as it is.
+pub fn endpoint_url(addr: &str) -> String {
+    let addr = addr.trim();
+    if addr.contains("://") {
+        addr.to_string()
+    } else {
+        format!("http://{addr}")
+    }
+}
+
+/// The hint printed with an unreachable coordinator.
+const UNREACHABLE_HINT: &str =
+    "is it running? Pass --coordinator HOST:PORT or set PARAVOL_COORDINATOR";
+
+/// Connects to the coordinator; an unreachable one is one [`Exit`] line.
+pub async fn connect(addr: &str) -> Result<CoordinatorClient<Channel>> {
+    let url = endpoint_url(addr);
+    let client = match CoordinatorClient::connect(url.clone()).await {
+        Ok(c) => c,
+        Err(e) => {
+            return Err(Exit::new(
+                Code::Unreachable,
+                format!(
+                    "cannot reach the coordinator at {url} ({})",
+                    exit::root_cause(&e)
+                ),
+            )
+            .hint(UNREACHABLE_HINT)
+            .into());
+        }
+    };
     Ok(client
         .max_decoding_message_size(paravol_proto::MAX_MESSAGE_BYTES)
         .max_encoding_message_size(paravol_proto::MAX_MESSAGE_BYTES))
 }
 
-/// Turns an RPC status into an error that reads well.
+/// Turns an RPC status into an error that reads well, with the exit
+/// status it means.
 pub fn rpc_error(s: tonic::Status) -> anyhow::Error {
     match s.code() {
-        tonic::Code::InvalidArgument => {
-            anyhow::anyhow!("the coordinator refused the job: {}", s.message())
-        }
-        tonic::Code::Unauthenticated => {
-            anyhow::anyhow!("{} (pass --token or set PARAVOL_TOKEN)", s.message())
+        tonic::Code::InvalidArgument => Exit::new(
+            Code::Refused,
+            format!("the coordinator refused the job: {}", s.message()),
+        )
+        .into(),
+        tonic::Code::Unauthenticated | tonic::Code::PermissionDenied => {
+            Exit::new(Code::Refused, s.message())
+                .hint("pass --token or set PARAVOL_TOKEN")
+                .into()
         }
         tonic::Code::NotFound => anyhow::anyhow!("{}", s.message()),
-        tonic::Code::Unavailable => {
-            anyhow::anyhow!("the coordinator is unreachable: {}", s.message())
-        }
+        tonic::Code::Unavailable => Exit::new(
+            Code::Unreachable,
+            format!("the coordinator is unreachable: {}", s.message()),
+        )
+        .hint(UNREACHABLE_HINT)
+        .into(),
         _ => anyhow::anyhow!("{}: {}", s.code(), s.message()),
     }
 }
@@ -261,6 +315,8 @@ pub struct JobOutcome {
     pub state: String,
     /// Frames written.
     pub frames: u32,
+    /// Frames of the job.
+    pub frames_total: u32,
     /// Wall time from submission to the last event.
     pub seconds: f64,
     /// Last statistics reported.
@@ -269,12 +325,97 @@ pub struct JobOutcome {
     pub message: String,
 }
 
-/// Follows a job with a progress bar, downloading frames to `out`.
+/// How [`follow`] shows progress.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Progress {
+    /// Nothing (the caller prints its own summary).
+    Quiet,
+    /// A bar on a terminal, else a line on stderr per state change and at
+    /// most one a second while frames arrive.
+    Shown,
+}
+
+/// Progress lines for a stderr that is not a terminal (a log, a pipe, CI).
+#[derive(Debug)]
+struct Lines {
+    job: u64,
+    last_state: Option<pb::JobState>,
+    last_frames: u32,
+    last_at: Option<Instant>,
+    /// Frames already done at the first event (a resumed job).
+    first: Option<u32>,
+}
+
+impl Lines {
+    fn event(&mut self, e: &pb::JobEvent, started: Instant) {
+        let state = e.job_state();
+        if self.first.is_none() && state == pb::JobState::Running {
+            self.first = Some(e.frames_done);
+        }
+        let changed = self.last_state != Some(state);
+        let due = self
+            .last_at
+            .is_none_or(|t| t.elapsed() >= Duration::from_secs(1));
+        if !changed && !(due && e.frames_done != self.last_frames) {
+            return;
+        }
+        let mut text = format!(
+            "job {}: {}, {}/{} frames",
+            self.job,
+            state_name(state),
+            e.frames_done,
+            e.frames_total
+        );
+        if let Some(s) = &e.stats
+            && state == pb::JobState::Running
+        {
+            text.push_str(&format!(", {} workers, epoch {}", s.workers, s.epoch));
+            let secs = started.elapsed().as_secs_f64();
+            let fresh = e.frames_done.saturating_sub(self.first.unwrap_or(0));
+            if fresh > 0 && e.frames_total > e.frames_done {
+                let eta = secs / f64::from(fresh) * f64::from(e.frames_total - e.frames_done);
+                text.push_str(&format!(", ETA {eta:.0} s"));
+            }
+        }
+        if state == pb::JobState::Queued {
+            text.push_str(" (waiting for the job before it or for a worker)");
+        }
+        if !e.message.is_empty() {
+            text.push_str(&format!(": {}", e.message));
+        }
+        output::note(&text);
+        self.last_state = Some(state);
+        self.last_frames = e.frames_done;
+        self.last_at = Some(Instant::now());
+    }
+}
+/// Fetches one of a job's files into `dir`.
+async fn fetch_into(
+    client: &mut CoordinatorClient<Channel>,
+    job: u64,
+    name: &str,
+    dir: &Path,
+) -> Result<()> {
+    let data = client
+        .fetch_file(pb::FetchFileRequest {
+            job_id: job,
+            name: name.to_string(),
+        })
+        .await
+        .map_err(rpc_error)?
+        .into_inner()
+        .data;
+    let path = dir.join(name);
+    std::fs::write(&path, data).with_context(|| format!("writing {}", path.display()))
+}
+
+/// Follows a job, downloading frames to `out`; progress on stderr as
+/// `progress` says.
 pub async fn follow(
     client: &mut CoordinatorClient<Channel>,
     job: u64,
     out: Option<&Path>,
-    quiet: bool,
+    progress: Progress,
 ) -> Result<JobOutcome> {
     if let Some(dir) = out {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -285,11 +426,19 @@ pub async fn follow(
         .await
         .map_err(rpc_error)?
         .into_inner();
-    let bar = if quiet {
-        ProgressBar::hidden()
-    } else {
+    let terminal = std::io::stderr().is_terminal();
+    let bar = if progress == Progress::Shown && terminal {
         ProgressBar::new(0)
+    } else {
+        ProgressBar::hidden()
     };
+    let mut lines = (progress == Progress::Shown && !terminal).then_some(Lines {
+        job,
+        last_state: None,
+        last_frames: 0,
+        last_at: None,
+        first: None,
+    });
     bar.set_style(
         ProgressStyle::with_template("{bar:40} {pos}/{len} frames  {msg}  ETA {eta}")
             .expect("invariant: a valid progress template"),
@@ -298,7 +447,9 @@ pub async fn follow(
     while let Some(event) = stream.message().await.map_err(rpc_error)? {
         bar.set_length(u64::from(event.frames_total));
         bar.set_position(u64::from(event.frames_done));
-        if let Some(s) = &event.stats {
+        if event.job_state() == pb::JobState::Queued {
+            bar.set_message("queued");
+        } else if let Some(s) = &event.stats {
             let secs = started.elapsed().as_secs_f64().max(1e-3);
             bar.set_message(format!(
                 "{} workers, {:.0} cells/s, epoch {}",
@@ -307,25 +458,18 @@ pub async fn follow(
                 s.epoch
             ));
         }
+        if let Some(l) = lines.as_mut() {
+            l.event(&event, started);
+        }
         if event.frame >= 0
             && let Some(dir) = out
         {
-            let name = format!("frame_{:04}.png", event.frame);
-            let data = client
-                .fetch_file(pb::FetchFileRequest {
-                    job_id: job,
-                    name: name.clone(),
-                })
-                .await
-                .map_err(rpc_error)?
-                .into_inner()
-                .data;
-            std::fs::write(dir.join(&name), data)
-                .with_context(|| format!("writing {}", dir.join(&name).display()))?;
+            fetch_into(client, job, &format!("frame_{:04}.png", event.frame), dir).await?;
         }
         outcome.job_state = event.job_state();
         outcome.state = state_name(outcome.job_state).into();
         outcome.frames = event.frames_done;
+        outcome.frames_total = event.frames_total;
         outcome.message = event.message.clone();
         if event.stats.is_some() {
             outcome.stats = event.stats.clone();
@@ -340,48 +484,29 @@ pub async fn follow(
         && let Some(dir) = out
     {
         // Frames written before we started watching (a resumed job).
-        let total = client
-            .list_jobs(pb::ListJobsRequest {})
-            .await
-            .map_err(rpc_error)?
-            .into_inner()
-            .jobs
-            .into_iter()
-            .find(|j| j.job_id == job)
-            .map_or(0, |j| j.frames_total);
-        for f in 0..total {
+        for f in 0..outcome.frames_total {
             let name = format!("frame_{f:04}.png");
             if !dir.join(&name).exists() {
-                let data = client
-                    .fetch_file(pb::FetchFileRequest {
-                        job_id: job,
-                        name: name.clone(),
-                    })
-                    .await
-                    .map_err(rpc_error)?
-                    .into_inner()
-                    .data;
-                std::fs::write(dir.join(&name), data)?;
+                fetch_into(client, job, &name, dir).await?;
             }
         }
-        let gif = client
-            .fetch_file(pb::FetchFileRequest {
-                job_id: job,
-                name: "animation.gif".into(),
-            })
-            .await
-            .map_err(rpc_error)?
-            .into_inner()
-            .data;
-        std::fs::write(dir.join("animation.gif"), gif)?;
+        fetch_into(client, job, "animation.gif", dir).await?;
     }
     Ok(outcome)
+}
+
+/// The default download directory of job `id`.
+pub fn default_out(id: u64) -> PathBuf {
+    PathBuf::from(format!("out/job-{id}"))
 }
 
 /// Runs `paravol submit`.
 pub fn submit(args: SubmitArgs) -> Result<()> {
     let spec = std::fs::read_to_string(&args.job)
         .with_context(|| format!("reading {}", args.job.display()))?;
+    // The `check` verb's path: a job refused here never reaches the network.
+    super::check::validate_for_submit(&args.job, &spec, args.data_root.as_deref())
+        .map_err(|e| Exit::new(Code::Refused, format!("{e:#}")))?;
     runtime()?.block_on(async move {
         let mut client = connect(&args.client.coordinator).await?;
         let reply = client
@@ -392,45 +517,86 @@ pub fn submit(args: SubmitArgs) -> Result<()> {
             .await
             .map_err(rpc_error)?
             .into_inner();
-        output::line(&format!(
-            "submitted job {}: {}",
-            reply.job_id, reply.summary
-        ));
+        let id = reply.job_id;
+        let out = args.out.clone().unwrap_or_else(|| default_out(id));
+        if args.json {
+            if args.detach {
+                output::line(&serde_json::to_string(&serde_json::json!({
+                    "id": id, "state": "submitted", "frames_total": reply.frames,
+                    "summary": reply.summary,
+                }))?);
+            }
+        } else {
+            output::line(&format!("submitted job {id}: {}", reply.summary));
+        }
         if args.detach {
             return Ok(());
         }
-        let outcome = follow(&mut client, reply.job_id, Some(&args.out), false).await?;
-        report(reply.job_id, &outcome, Some(&args.out))
+        let progress = Progress::Shown;
+        let outcome = tokio::select! {
+            r = follow(&mut client, id, Some(&out), progress) => r?,
+            _ = tokio::signal::ctrl_c() => {
+                let url = endpoint_url(&args.client.coordinator);
+                return Err(Exit::new(
+                    Code::Interrupted,
+                    format!("interrupted: job {id} goes on on the coordinator"),
+                )
+                .hint(format!(
+                    "follow it with `paravol watch {id} --coordinator {url} --out {}`, or stop it with `paravol cancel {id}`",
+                    out.display()
+                ))
+                .into());
+            }
+        };
+        report(id, &outcome, Some(&out), args.json)
     })
 }
 
-fn report(job: u64, o: &JobOutcome, out: Option<&Path>) -> Result<()> {
+/// Prints how a job ended; a job that did not finish is an [`Exit`] with
+/// its status.
+fn report(job: u64, o: &JobOutcome, out: Option<&Path>, json: bool) -> Result<()> {
+    let s = o.stats.clone().unwrap_or_default();
+    if json {
+        output::line(&serde_json::to_string(&serde_json::json!({
+            "id": job, "state": o.state, "frames_done": o.frames, "frames_total": o.frames_total,
+            "seconds": o.seconds, "error": o.message, "out_dir": out.map(|d| d.display().to_string()),
+            "cells_fetched": s.cells_fetched, "bytes_on_wire": s.bytes_on_wire,
+            "cache_hits": s.cache_hits, "cache_misses": s.cache_misses, "blocked_ms": s.blocked_ms,
+            "busy_ms": s.busy_ms, "workers": s.workers, "worker_losses": s.worker_losses,
+            "epoch": s.epoch, "phases": s.phases,
+        }))?);
+    }
     match o.job_state {
         pb::JobState::Finished => {
-            let s = o.stats.clone().unwrap_or_default();
-            output::line(&format!(
-                "job {job} finished: {} frames in {:.1} s ({:.1} ms/frame); {} cells fetched, {:.1} MiB on the wire, {} workers, {} lost",
-                o.frames,
-                o.seconds,
-                o.seconds * 1e3 / f64::from(o.frames.max(1)),
-                s.cells_fetched,
-                s.bytes_on_wire as f64 / 1048576.0,
-                s.workers,
-                s.worker_losses
-            ));
-            if let Some(dir) = out {
-                output::line(&format!("frames and animation.gif in {}", dir.display()));
+            if !json {
+                output::line(&format!(
+                    "job {job} finished: {} frames in {:.1} s ({:.1} ms/frame); {} cells fetched, {:.1} MiB on the wire, {} workers, {} lost",
+                    o.frames,
+                    o.seconds,
+                    o.seconds * 1e3 / f64::from(o.frames.max(1)),
+                    s.cells_fetched,
+                    s.bytes_on_wire as f64 / 1048576.0,
+                    s.workers,
+                    s.worker_losses
+                ));
+                if let Some(dir) = out {
+                    output::line(&format!("frames and animation.gif in {}", dir.display()));
+                }
             }
             Ok(())
         }
-        pb::JobState::Cancelled => {
-            output::line(&format!(
-                "job {job} was cancelled after {} frames",
-                o.frames
-            ));
-            Ok(())
+        pb::JobState::Cancelled => Err(Exit::new(
+            Code::Cancelled,
+            format!("job {job} was cancelled after {} frames", o.frames),
+        )
+        .into()),
+        pb::JobState::Failed => {
+            Err(Exit::new(Code::JobFailed, format!("job {job} failed: {}", o.message)).into())
         }
-        other => bail!("job {job} {}: {}", state_name(other), o.message),
+        other => bail!(
+            "the watch of job {job} ended while it was {}",
+            state_name(other)
+        ),
     }
 }
 
@@ -438,8 +604,8 @@ fn report(job: u64, o: &JobOutcome, out: Option<&Path>) -> Result<()> {
 pub fn watch(args: WatchArgs) -> Result<()> {
     runtime()?.block_on(async move {
         let mut client = connect(&args.client.coordinator).await?;
-        let outcome = follow(&mut client, args.job, args.out.as_deref(), false).await?;
-        report(args.job, &outcome, args.out.as_deref())
+        let outcome = follow(&mut client, args.job, args.out.as_deref(), Progress::Shown).await?;
+        report(args.job, &outcome, args.out.as_deref(), args.json)
     })
 }
 
@@ -470,51 +636,6 @@ pub fn jobs(args: ListArgs) -> Result<()> {
                 j.frames_total,
                 j.name,
                 if j.error.is_empty() { String::new() } else { format!("  ({})", j.error) }
-            ));
-        }
-        Ok(())
-    })
-}
-
-/// Runs `paravol workers`.
-pub fn workers(args: ListArgs) -> Result<()> {
-    runtime()?.block_on(async move {
-        let mut client = connect(&args.client.coordinator).await?;
-        let reply = client.list_workers(pb::ListWorkersRequest {}).await.map_err(rpc_error)?.into_inner();
-        if args.json {
-            let rows: Vec<serde_json::Value> = reply
-                .workers
-                .iter()
-                .map(|w| {
-                    let c = w.counters.clone().unwrap_or_default();
-                    serde_json::json!({"id": w.worker_id, "name": w.name, "ready": w.ready,
-                        "grpc": w.grpc_addr, "quic": w.quic_addr, "threads": w.threads,
-                        "last_seen_ms_ago": w.last_seen_ms_ago, "job": c.job_id, "epoch": c.epoch,
-                        "cells_requested": c.cells_requested, "cells_received": c.cells_received,
-                        "cells_sent": c.cells_sent, "bytes_sent": c.bytes_sent,
-                        "bytes_received": c.bytes_received, "blocked_ms": c.blocked_ms,
-                        "busy_ms": c.busy_ms, "bytes_to": c.bytes_to})
-                })
-                .collect();
-            output::line(&serde_json::to_string_pretty(&rows)?);
-            return Ok(());
-        }
-        if reply.workers.is_empty() {
-            output::line("no live workers");
-        }
-        for w in reply.workers {
-            let c = w.counters.unwrap_or_default();
-            output::line(&format!(
-                "worker {:>3} {:<16} {:<7} grpc {:<21} quic {:<21} {} threads, seen {} ms ago, {} cells received, {:.1} MiB sent",
-                w.worker_id,
-                w.name,
-                if w.ready { "ready" } else { "joining" },
-                w.grpc_addr,
-                w.quic_addr,
-                w.threads,
-                w.last_seen_ms_ago,
-                c.cells_received,
-                c.bytes_sent as f64 / 1048576.0
             ));
         }
         Ok(())

@@ -33,6 +33,9 @@ pub struct ConvertArgs {
     /// Read the store back and check its voxels' SHA-256 against the input's.
     #[arg(long)]
     pub verify: bool,
+    /// Print the summary as one JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Writes the whole volume as raw voxels (x fastest, little-endian) and a
@@ -55,6 +58,14 @@ fn write_raw(
     };
     format::write_raw(&volume, output).with_context(|| format!("writing {}", output.display()))?;
     let info = format::info(&volume);
+    if args.json {
+        output::line(&serde_json::to_string(&serde_json::json!({
+            "output": output.display().to_string(), "format": "raw",
+            "dims": info.dims, "voxel_type": format!("{:?}", info.voxel_type),
+            "sha256": info.sha256,
+        }))?);
+        return Ok(());
+    }
     output::line(&format!(
         "wrote {} and its JSON sidecar: {}x{}x{} {:?}, sha256 {}",
         output.display(),
@@ -104,10 +115,18 @@ pub fn run(args: ConvertArgs) -> Result<()> {
     })
     .with_context(|| format!("writing {}", output.display()))?;
     bar.finish_and_clear();
-    output::line(&format!(
+    let seconds = started.elapsed().as_secs_f64();
+    let mut report = serde_json::json!({
+        "output": output.display().to_string(), "format": "pvs", "seconds": seconds,
+        "cells_total": summary.cells_total, "cells_stored": summary.cells_stored,
+        "cells_constant": summary.cells_constant, "volume_bytes": summary.volume_bytes,
+        "file_bytes": summary.file_bytes, "zstd_ratio": summary.ratio,
+    });
+    if !args.json {
+        output::line(&format!(
         "wrote {} in {:.1} s: {} cells, {} stored, {} constant (not stored); {:.1} MiB of voxels -> {:.1} MiB file (zstd ratio {:.2} on stored blocks)",
         output.display(),
-        started.elapsed().as_secs_f64(),
+        seconds,
         summary.cells_total,
         summary.cells_stored,
         summary.cells_constant,
@@ -115,6 +134,7 @@ pub fn run(args: ConvertArgs) -> Result<()> {
         summary.file_bytes as f64 / 1048576.0,
         summary.ratio,
     ));
+    }
     if args.verify {
         let store = StoreSource::open(&output)?;
         let back = format::info(&read_whole_volume(&store)?);
@@ -135,10 +155,16 @@ pub fn run(args: ConvertArgs) -> Result<()> {
                 original.sha256
             );
         }
-        output::line(&format!(
-            "verified: sha256 {} matches the input",
-            back.sha256
-        ));
+        report["verified_sha256"] = serde_json::Value::String(back.sha256.clone());
+        if !args.json {
+            output::line(&format!(
+                "verified: sha256 {} matches the input",
+                back.sha256
+            ));
+        }
+    }
+    if args.json {
+        output::line(&serde_json::to_string(&report)?);
     }
     Ok(())
 }

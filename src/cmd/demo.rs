@@ -17,7 +17,7 @@ use paravol_common::render::FrameRenderer;
 use paravol_common::render::reference::render_reference;
 use paravol_proto::pb;
 
-use super::cluster::{connect, follow, rpc_error, wait_for_workers};
+use super::cluster::{Progress, connect, follow, rpc_error, wait_for_workers};
 use crate::output;
 
 /// Arguments of `paravol demo`.
@@ -47,6 +47,10 @@ pub struct DemoArgs {
     /// Frames of each per-algorithm comparison job (0: skip them).
     #[arg(long, default_value_t = 10)]
     pub compare_frames: u32,
+    /// Keep the cluster and its dashboard serving after the jobs, until
+    /// Ctrl-C.
+    #[arg(long)]
+    pub hold: bool,
 }
 
 /// A local cluster of processes, stopped on drop.
@@ -275,13 +279,30 @@ pub fn run(args: DemoArgs) -> Result<()> {
         .enable_all()
         .build()?;
     let result = rt.block_on(async {
-        tokio::select! {
+        let r = tokio::select! {
             r = demo(&args, &cluster) => r,
             _ = tokio::signal::ctrl_c() => bail!("interrupted; the demo cluster is being stopped"),
+        };
+        if r.is_ok() && args.hold {
+            output::line(&format!(
+                "holding: the dashboard {} serves until Ctrl-C",
+                cluster.dashboard
+            ));
+            let _ = tokio::signal::ctrl_c().await;
         }
+        r
     });
     drop(cluster);
-    let _ = std::fs::remove_dir_all(&dir);
+    match &result {
+        Ok(()) => {
+            let _ = std::fs::remove_dir_all(&dir);
+        }
+        // The logs are what explains a failure: keep them.
+        Err(_) => output::note(&format!(
+            "the demo failed; the coordinator's and workers' logs are kept in {}",
+            dir.display()
+        )),
+    }
     result
 }
 
@@ -298,7 +319,7 @@ async fn demo(args: &DemoArgs, cluster: &LocalCluster) -> Result<()> {
         .map_err(rpc_error)?
         .into_inner();
     output::line(&format!("job {}: {}", reply.job_id, reply.summary));
-    let outcome = follow(&mut client, reply.job_id, Some(&args.out), false).await?;
+    let outcome = follow(&mut client, reply.job_id, Some(&args.out), Progress::Shown).await?;
     if outcome.job_state != paravol_proto::pb::JobState::Finished {
         bail!("the demo job {}: {}", outcome.state, outcome.message);
     }
@@ -394,7 +415,7 @@ async fn demo(args: &DemoArgs, cluster: &LocalCluster) -> Result<()> {
                 .await
                 .map_err(rpc_error)?
                 .into_inner();
-            let o = follow(&mut client, reply.job_id, None, true).await?;
+            let o = follow(&mut client, reply.job_id, None, Progress::Quiet).await?;
             let s = o.stats.unwrap_or_default();
             let f = f64::from(o.frames.max(1));
             output::line(&format!(

@@ -7,10 +7,14 @@ mod check;
 mod cluster;
 mod convert;
 mod demo;
+pub mod exit;
+mod health;
 mod info;
 mod input;
+mod meta;
 mod render;
 mod sim;
+mod workers;
 
 use clap::{Parser, Subcommand};
 
@@ -21,6 +25,9 @@ pub struct Cli {
     /// More log output (debug level).
     #[arg(short, long, global = true)]
     pub verbose: bool,
+    /// When to colour the logs (`auto`: on a terminal, unless NO_COLOR is set).
+    #[arg(long, global = true, value_enum, default_value_t = crate::output::ColorChoice::Auto)]
+    pub color: crate::output::ColorChoice,
     #[command(subcommand)]
     command: Command,
 }
@@ -53,10 +60,16 @@ enum Command {
     Watch(cluster::WatchArgs),
     /// List jobs.
     Jobs(cluster::ListArgs),
-    /// List live workers and their counters.
-    Workers(cluster::ListArgs),
+    /// List live workers and their counters (`--watch`: a refreshing table).
+    Workers(workers::WorkersArgs),
     /// Cancel a job.
     Cancel(cluster::CancelArgs),
+    /// Ask a coordinator or worker whether it is SERVING (exit 0) or not.
+    Health(health::HealthArgs),
+    /// Print a shell completion script (bash, zsh, fish, elvish, powershell).
+    Completions(meta::CompletionsArgs),
+    /// Print the man page (roff) of paravol and its commands.
+    Man(meta::ManArgs),
 }
 
 /// Runs a parsed command line.
@@ -74,7 +87,10 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Submit(args) => cluster::submit(args),
         Command::Watch(args) => cluster::watch(args),
         Command::Jobs(args) => cluster::jobs(args),
-        Command::Workers(args) => cluster::workers(args),
+        Command::Workers(args) => workers::run(args),
         Command::Cancel(args) => cluster::cancel(args),
+        Command::Health(args) => health::run(&args),
+        Command::Completions(args) => meta::completions(&args),
+        Command::Man(args) => meta::man(&args),
     }
 }

@@ -186,6 +186,9 @@ pub struct RenderArgs {
     /// Skip the animated GIF.
     #[arg(long)]
     pub no_gif: bool,
+    /// Print the summary as one JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// The flags that change the job, so conflict with `--job`.
@@ -538,6 +541,17 @@ fn run_in_core(args: &RenderArgs, job: &ResolvedJob, source: Arc<dyn CellSource>
     let spread = Spread::of(&times);
     let n = cameras.len().max(1) as f64;
     let cache = renderer.cache_stats();
+    if args.json {
+        output::line(&serde_json::to_string(&serde_json::json!({
+            "frames": cameras.len(), "width": width, "height": height,
+            "source": source.describe(), "out_of_core": false, "seconds": wall,
+            "ms_per_frame": {"median": spread.median, "p10": spread.p10, "p90": spread.p90},
+            "samples": total.march.samples, "cells": n_cells, "empty_cells": n_empty,
+            "cells_loaded": cache.loads, "peak_cache_bytes": cache.peak_bytes,
+            "out_dir": args.out.display().to_string(), "gif": !args.no_gif,
+        }))?);
+        return Ok(());
+    }
     output::line(&format!(
         "rendered {} frames {width}x{height} of {} in {wall:.1} s: {:.1} ms/frame median (p10 {:.1}, p90 {:.1}); \
          {:.2} M samples/frame, {:.0}% of cells empty and skipped, {} cells loaded (peak cache {:.0} MiB)",
@@ -649,6 +663,17 @@ fn run_out_of_core(
     let ray_state_mib = (f64::from(width) * f64::from(height) * f64::from(frames_per_phase))
         * std::mem::size_of::<paravol_common::render::front::FrontRay>() as f64
         / 1048576.0;
+    if args.json {
+        output::line(&serde_json::to_string(&serde_json::json!({
+            "frames": cameras.len(), "width": width, "height": height,
+            "source": source.describe(), "out_of_core": true, "seconds": wall,
+            "ms_per_frame": wall * 1e3 / cameras.len().max(1) as f64, "phases": n_phases,
+            "cells_loaded": loads, "peak_cache_bytes": stats.cells.peak_bytes,
+            "memory_bytes": memory, "samples": stats.work.march.samples,
+            "out_dir": args.out.display().to_string(), "gif": !args.no_gif,
+        }))?);
+        return Ok(());
+    }
     output::line(&format!(
         "rendered {} frames {width}x{height} of {} out of core in {wall:.1} s ({:.1} ms/frame): {} phases, {} cells read ({:.2} per non-empty cell per phase), peak {:.1} MiB of cells within --memory {:.1} MiB, {:.0} MiB of ray state for {} frames per phase; {:.2} M samples/frame",
         cameras.len(),

@@ -23,6 +23,7 @@
 pub mod config;
 pub mod epoch;
 pub mod grpc;
+pub mod health;
 pub mod net;
 pub mod quic;
 pub mod runner;
@@ -80,8 +81,10 @@ pub async fn run(
     let grpc_addr = listener.local_addr()?;
     let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
     let service = net::grpc_service(Arc::clone(&router));
+    let (health, health_service) = health::service().await;
     tokio::spawn(async move {
         if let Err(e) = tonic::transport::Server::builder()
+            .add_service(health_service)
             .add_service(service)
             .serve_with_incoming(incoming)
             .await
@@ -158,10 +161,12 @@ pub async fn run(
         advertise_quic,
         registered: std::sync::Mutex::new(None),
         metrics,
+        health,
     };
     tokio::select! {
         r = worker.serve() => r,
         () = shutdown => {
+            worker.health.draining().await;
             worker.leave().await;
             Ok(())
         }
@@ -179,6 +184,8 @@ struct Worker {
     registered: std::sync::Mutex<Option<Registration>>,
     /// This worker's own metrics (served with `listen_http`).
     metrics: Arc<paravol_dashboard::Metrics>,
+    /// Its gRPC health statuses and systemd readiness.
+    health: health::Health,
 }
 
 /// The registration of this worker.
@@ -212,6 +219,14 @@ impl Worker {
             .await
             .context("registering with the coordinator")?
             .into_inner();
+        let ours = env!("CARGO_PKG_VERSION");
+        if !reply.coordinator_version.is_empty() && reply.coordinator_version != ours {
+            tracing::error!(
+                coordinator = %reply.coordinator_version,
+                worker = ours,
+                "version mismatch: the coordinator runs another paravol version; run the same version on every host"
+            );
+        }
         tracing::info!(
             worker = reply.worker_id,
             lease_ms = reply.lease_ms,
@@ -222,6 +237,7 @@ impl Worker {
             incarnation: reply.incarnation,
         };
         *self.registered.lock().unwrap_or_else(|e| e.into_inner()) = Some(reg);
+        self.health.registered(reg.id).await;
         Ok(reg)
     }
 
@@ -264,6 +280,9 @@ impl Worker {
             let mut client = self.connect().await;
             let reg = match self.register(&mut client).await {
                 Ok(r) => r,
+                // The coordinator refuses this worker's version: retrying
+                // cannot help, so the worker stops with the reason.
+                Err(e) if health::is_version_refusal(&e) => return Err(e),
                 Err(e) => {
                     tracing::warn!(error = %e, "registration failed; retrying");
                     tokio::time::sleep(Duration::from_millis(300)).await;
@@ -273,6 +292,7 @@ impl Worker {
             if let Err(e) = self.session(client, reg).await {
                 tracing::warn!(error = %e, "lost the coordinator session; registering again");
             }
+            self.health.unregistered().await;
             tokio::time::sleep(Duration::from_millis(200)).await;
         }
     }

@@ -24,6 +24,7 @@ pub fn hello(r: &pb::RegisterRequest) -> WorkerHello {
         quic_addr: r.quic_addr.clone(),
         quic_cert: r.quic_cert.clone(),
         threads: r.threads,
+        version: r.version.clone(),
     }
 }
 
@@ -33,6 +34,7 @@ pub fn registered(r: Registered) -> pb::RegisterReply {
         worker_id: r.worker,
         lease_ms: r.lease_ms,
         incarnation: r.incarnation,
+        coordinator_version: env!("CARGO_PKG_VERSION").into(),
     }
 }
 
@@ -155,6 +157,9 @@ pub fn workers(list: Vec<WorkerInfo>) -> pb::ListWorkersReply {
                 last_seen_ms_ago: w.last_seen_ms_ago,
                 counters: Some(counters_to_wire(w.counters)),
                 ready: w.ready,
+                // Registration admits only this coordinator's version
+                // (`registry::check_version`), so it is every listed worker's.
+                version: env!("CARGO_PKG_VERSION").into(),
             })
             .collect(),
     }
