@@ -53,7 +53,13 @@ width = 16
 height = 16
 
 [path]
+kind = "orbit"
+axis = "y"
+start_deg = 0.0
+step_deg = 5.0
 frames = 2
+distance = 2.5
+elevation_deg = 20.0
 "#;
 
 #[test]
@@ -138,7 +144,10 @@ fn a_cancelled_job_is_status_6_and_submit_shows_progress_without_a_terminal() {
         if let Some(s) = submit.try_wait().unwrap() {
             break s;
         }
-        assert!(started.elapsed() < Duration::from_secs(20), "submit did not end");
+        assert!(
+            started.elapsed() < Duration::from_secs(20),
+            "submit did not end"
+        );
         std::thread::sleep(Duration::from_millis(50));
     };
     let mut stderr = String::new();
@@ -149,7 +158,10 @@ fn a_cancelled_job_is_status_6_and_submit_shows_progress_without_a_terminal() {
     assert!(stderr.contains(&format!("job {id}: queued")), "{stderr}");
     assert!(stderr.contains("cancelled"), "{stderr}");
     // Watching the cancelled job says the same, as JSON too.
-    let o = run(&["watch", &id.to_string(), "--coordinator", &addr, "--json"], &dir);
+    let o = run(
+        &["watch", &id.to_string(), "--coordinator", &addr, "--json"],
+        &dir,
+    );
     assert_eq!(o.status.code(), Some(6), "{}", err(&o));
     let v: serde_json::Value = serde_json::from_str(out(&o).trim()).unwrap();
     assert_eq!(v["state"], "cancelled");
@@ -165,7 +177,9 @@ fn a_failed_job_is_status_5() {
     // A job on a store, queued (no workers), whose store is gone when the
     // coordinator restarts: resuming it fails the job.
     let o = run(
-        &["convert", "--scene", "simple", "--size", "16", "--cell", "8", "x.pvs"],
+        &[
+            "convert", "--scene", "simple", "--size", "16", "--cell", "8", "x.pvs",
+        ],
         &dir,
     );
     assert!(o.status.success(), "{}", err(&o));
@@ -177,7 +191,17 @@ fn a_failed_job_is_status_5() {
     let port = free_port();
     let (c, url) = start_coordinator(&dir, port, "before");
     let mut guard = Guard(vec![c]);
-    let o = run(&["submit", "job.toml", "--coordinator", &url, "--detach", "--json"], &dir);
+    let o = run(
+        &[
+            "submit",
+            "job.toml",
+            "--coordinator",
+            &url,
+            "--detach",
+            "--json",
+        ],
+        &dir,
+    );
     assert!(o.status.success(), "{}", err(&o));
     let v: serde_json::Value = serde_json::from_str(out(&o).trim()).unwrap();
     let id = v["id"].as_u64().unwrap();

@@ -125,13 +125,19 @@ fn a_coordinator_serves_health_and_tells_systemd_it_is_ready() {
     let port = free_port();
     let mut guard = Guard(vec![coordinator(&dir, port, Some(&sock_path))]);
     let said = datagrams(&sock, Duration::from_secs(20), "READY=1");
-    assert!(said.contains("READY=1"), "no READY=1 on NOTIFY_SOCKET: {said:?}");
+    assert!(
+        said.contains("READY=1"),
+        "no READY=1 on NOTIFY_SOCKET: {said:?}"
+    );
     // Ready means it answers: the health service says SERVING at once.
     let addr = format!("127.0.0.1:{port}");
     let o = health(&addr, &[]);
     assert_eq!(o.status.code(), Some(0), "{}", stdout(&o));
     assert!(stdout(&o).contains("SERVING"), "{}", stdout(&o));
-    let o = health(&format!("http://{addr}"), &["--service", "paravol.v1.Coordinator", "--json"]);
+    let o = health(
+        &format!("http://{addr}"),
+        &["--service", "paravol.v1.Coordinator", "--json"],
+    );
     assert_eq!(o.status.code(), Some(0));
     let v: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
     assert_eq!(v["status"], "SERVING");
@@ -169,7 +175,10 @@ fn a_worker_is_not_serving_until_it_is_registered() {
     assert!(err.contains("NOT_SERVING"), "{err}");
     assert_eq!(err.lines().count(), 1, "{err}");
     let said = datagrams(&sock, Duration::from_millis(500), "READY=1");
-    assert!(!said.contains("READY=1"), "READY=1 before registration: {said:?}");
+    assert!(
+        !said.contains("READY=1"),
+        "READY=1 before registration: {said:?}"
+    );
     // The coordinator comes up: the worker registers and turns SERVING,
     // and tells systemd.
     guard.0.push(coordinator(&dir, coordinator_port, None));
@@ -178,7 +187,10 @@ fn a_worker_is_not_serving_until_it_is_registered() {
     let o = health(&waddr, &["--service", "paravol.v1.Worker"]);
     assert_eq!(o.status.code(), Some(0), "{o:?}");
     let said = datagrams(&sock, Duration::from_secs(10), "READY=1");
-    assert!(said.contains("READY=1"), "no READY=1 after registration: {said:?}");
+    assert!(
+        said.contains("READY=1"),
+        "no READY=1 after registration: {said:?}"
+    );
     // The coordinator goes away: the worker is NOT_SERVING again until it
     // can register again.
     let mut c = guard.0.pop().unwrap();

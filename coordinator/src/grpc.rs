@@ -44,8 +44,7 @@ impl Coordinator for Shared {
     ) -> Result<Response<pb::RegisterReply>, Status> {
         let now = self.now_ms();
         let hello = convert::hello(request.get_ref());
-        if let Err(why) =
-            crate::registry::check_version(&hello.version, env!("CARGO_PKG_VERSION"))
+        if let Err(why) = crate::registry::check_version(&hello.version, env!("CARGO_PKG_VERSION"))
         {
             tracing::warn!(name = %hello.name, grpc = %hello.grpc_addr, "refused a worker: {why}");
             return Err(Status::failed_precondition(why));

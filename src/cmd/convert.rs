@@ -124,16 +124,16 @@ pub fn run(args: ConvertArgs) -> Result<()> {
     });
     if !args.json {
         output::line(&format!(
-        "wrote {} in {:.1} s: {} cells, {} stored, {} constant (not stored); {:.1} MiB of voxels -> {:.1} MiB file (zstd ratio {:.2} on stored blocks)",
-        output.display(),
-        seconds,
-        summary.cells_total,
-        summary.cells_stored,
-        summary.cells_constant,
-        summary.volume_bytes as f64 / 1048576.0,
-        summary.file_bytes as f64 / 1048576.0,
-        summary.ratio,
-    ));
+            "wrote {} in {:.1} s: {} cells, {} stored, {} constant (not stored); {:.1} MiB of voxels -> {:.1} MiB file (zstd ratio {:.2} on stored blocks)",
+            output.display(),
+            seconds,
+            summary.cells_total,
+            summary.cells_stored,
+            summary.cells_constant,
+            summary.volume_bytes as f64 / 1048576.0,
+            summary.file_bytes as f64 / 1048576.0,
+            summary.ratio,
+        ));
     }
     if args.verify {
         let store = StoreSource::open(&output)?;

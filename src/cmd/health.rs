@@ -12,9 +12,9 @@ use std::time::Duration;
 
 use anyhow::Result;
 use clap::Args;
+use tonic_health::pb::HealthCheckRequest;
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
-use tonic_health::pb::HealthCheckRequest;
 
 use super::cluster::endpoint_url;
 use super::exit::{Code, Exit};

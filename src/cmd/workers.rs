@@ -75,8 +75,18 @@ fn table(workers: &[pb::WorkerInfo], before: Option<(&[pb::WorkerInfo], f64)>) -
     };
     out.push_str(&format!(
         "{:>3} {:<14} {:<7} {:<8} {:>3} {:>9} {:>9} {:>9} {:>9} {:>9} {:>8} {:>9}\n",
-        "id", "name", "state", "version", "thr", "hits", "misses", "evicted", "postponed",
-        "hit rate", "blocked", "cells/s"
+        "id",
+        "name",
+        "state",
+        "version",
+        "thr",
+        "hits",
+        "misses",
+        "evicted",
+        "postponed",
+        "hit rate",
+        "blocked",
+        "cells/s"
     ));
     for w in workers {
         let c = w.counters.clone().unwrap_or_default();
@@ -92,7 +102,11 @@ fn table(workers: &[pb::WorkerInfo], before: Option<(&[pb::WorkerInfo], f64)>) -
             w.worker_id,
             w.name,
             if w.ready { "ready" } else { "joining" },
-            if w.version.is_empty() { "?" } else { &w.version },
+            if w.version.is_empty() {
+                "?"
+            } else {
+                &w.version
+            },
             w.threads,
             c.cache_hits,
             c.cache_misses,

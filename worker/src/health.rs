@@ -11,8 +11,8 @@
 //! - `READY=1` goes to systemd at the first registration, `STOPPING=1`
 //!   when draining begins.
 
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use paravol_proto::pb::worker_server::WorkerServer;
 use tonic::server::NamedService;
