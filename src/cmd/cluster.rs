@@ -356,7 +356,8 @@ impl Lines {
         let due = self
             .last_at
             .is_none_or(|t| t.elapsed() >= Duration::from_secs(1));
-        if !changed && !(due && e.frames_done != self.last_frames) {
+        let advanced = due && e.frames_done != self.last_frames;
+        if !(changed || advanced) {
             return;
         }
         let mut text = format!(
