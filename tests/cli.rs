@@ -450,3 +450,29 @@ fn the_shipped_job_files_still_check() {
         assert!(out.status.success(), "{}: {}", job.display(), text(&out).1);
     }
 }
+
+#[test]
+fn a_closed_stdout_ends_quietly_and_completions_and_man_print() {
+    // The reader is gone before paravol writes: EPIPE must end it quietly.
+    let mut child = Command::new(env!("CARGO_BIN_EXE_paravol"))
+        .args(["man"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("paravol runs");
+    drop(child.stdout.take());
+    let out = child.wait_with_output().expect("paravol ends");
+    let (_, stderr) = text(&out);
+    assert!(out.status.success(), "{:?} {stderr}", out.status);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    let out = paravol(&["completions", "bash"]);
+    let (stdout, stderr) = text(&out);
+    assert!(out.status.success(), "{stderr}");
+    assert!(
+        stdout.contains("submit") && stdout.contains("--coordinator"),
+        "{stdout}"
+    );
+    let out = paravol(&["man"]);
+    let (stdout, _) = text(&out);
+    assert!(stdout.contains(".TH paravol 1"), "{stdout}");
+}
