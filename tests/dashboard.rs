@@ -97,7 +97,7 @@ impl Dashboard {
 fn start_coordinator(dir: &Path) -> (Child, SocketAddr, SocketAddr) {
     let log = std::fs::File::create(dir.join("coordinator.log")).unwrap();
     let mut child = Command::new(support::exe())
-        .args(["coordinator", "--print-addr", "--lease-ms", "2000"])
+        .args(["coordinator", "--insecure", "--print-addr", "--lease-ms", "2000"])
         .args(["--listen", "127.0.0.1:0", "--listen-http", "127.0.0.1:0"])
         .arg("--state-dir")
         .arg(dir.join("state"))
@@ -129,7 +129,7 @@ fn start_coordinator(dir: &Path) -> (Child, SocketAddr, SocketAddr) {
 fn start_worker(dir: &Path, grpc: SocketAddr, i: usize, http: Option<SocketAddr>) -> Child {
     let log = std::fs::File::create(dir.join(format!("worker-{i}.log"))).unwrap();
     let mut cmd = Command::new(support::exe());
-    cmd.args(["worker", "--listen-grpc", "127.0.0.1:0"])
+    cmd.args(["worker", "--insecure", "--listen-grpc", "127.0.0.1:0"])
         .args(["--listen-quic", "127.0.0.1:0", "--threads", "1"])
         .args(["--coordinator", &format!("http://{grpc}")])
         .args(["--name", &format!("w{i}")])

@@ -6,6 +6,10 @@
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use paravol_daemon::secret::{self, Secret};
+use paravol_daemon::tls::{Ca, NodeTls};
 
 use serde::Deserialize;
 
@@ -18,6 +22,16 @@ const FIELDS: &[&str] = &[
     "lease_ms",
     "token",
     "read_token",
+    "insecure",
+    "allow_insecure_remote",
+    "ca_file",
+    "ca_key_file",
+    "cert_file",
+    "key_file",
+    "token_file",
+    "read_token_file",
+    "join_token_file",
+    "open_reads",
 ];
 
 pub use paravol_daemon::config::ConfigError;
@@ -43,6 +57,29 @@ pub struct CoordinatorConfig {
     /// are open, as the read RPCs are); the submission token is accepted
     /// for reads too.
     pub read_token: Option<String>,
+    /// Plain text, no certificates: for loopback experiments only (refused
+    /// on a non-loopback address unless `allow_insecure_remote`).
+    pub insecure: bool,
+    /// Accept `insecure` on a non-loopback address (loudly warned).
+    pub allow_insecure_remote: bool,
+    /// The cluster CA certificate (PEM); clients are verified against it.
+    pub ca_file: Option<PathBuf>,
+    /// The CA's key: lets the coordinator sign the certificates of workers
+    /// that join with the join token (none: joining is off).
+    pub ca_key_file: Option<PathBuf>,
+    /// The coordinator's certificate (PEM, role coordinator).
+    pub cert_file: Option<PathBuf>,
+    /// The coordinator's private key (PEM).
+    pub key_file: Option<PathBuf>,
+    /// File holding the submission token (else the systemd credential
+    /// `token`, else `token`).
+    pub token_file: Option<PathBuf>,
+    /// File holding the read token (else the credential `read_token`).
+    pub read_token_file: Option<PathBuf>,
+    /// File holding the join token (else the credential `join_token`).
+    pub join_token_file: Option<PathBuf>,
+    /// Reads (list, watch, fetch, workers, the dashboard) need no token.
+    pub open_reads: bool,
 }
 
 impl Default for CoordinatorConfig {
@@ -55,6 +92,16 @@ impl Default for CoordinatorConfig {
             token: None,
             listen_http: None,
             read_token: None,
+            insecure: false,
+            allow_insecure_remote: false,
+            ca_file: None,
+            ca_key_file: None,
+            cert_file: None,
+            key_file: None,
+            token_file: None,
+            read_token_file: None,
+            join_token_file: None,
+            open_reads: false,
         }
     }
 }
@@ -68,6 +115,23 @@ pub struct Settings {
     pub listen: SocketAddr,
     /// Parsed dashboard address.
     pub listen_http: Option<SocketAddr>,
+    /// The tokens, read from their files or credentials.
+    pub secrets: Secrets,
+    /// The coordinator's TLS identity (none: `insecure`).
+    pub tls: Option<NodeTls>,
+    /// The CA that signs joining workers (needs `ca_key_file`).
+    pub ca: Option<Arc<Ca>>,
+}
+
+/// The coordinator's tokens (each `None` when not configured).
+#[derive(Debug, Clone, Default)]
+pub struct Secrets {
+    /// Submissions and cancellations (also reads).
+    pub token: Option<Secret>,
+    /// Reads.
+    pub read_token: Option<Secret>,
+    /// Joining workers.
+    pub join_token: Option<Secret>,
 }
 
 impl Layered for CoordinatorConfig {
@@ -78,7 +142,62 @@ impl Layered for CoordinatorConfig {
 impl CoordinatorConfig {
     /// Loads `file` (if any), then `PARAVOL_*` entries of `env`.
     pub fn load(file: Option<&Path>, env: &dyn Source) -> Result<Settings, ConfigError> {
-        paravol_daemon::config::load::<CoordinatorConfig>(file, env)?.check()
+        let mut s = paravol_daemon::config::load::<CoordinatorConfig>(file, env)?.check()?;
+        s.secrets = s.config.secrets(env)?;
+        Ok(s)
+    }
+
+    /// Reads the tokens: each from its file, else its systemd credential,
+    /// else (submission and read tokens) the inline value.
+    pub fn secrets(&self, env: &dyn Source) -> Result<Secrets, ConfigError> {
+        let load = |field: &'static str, file: &Option<PathBuf>, inline: &Option<String>| {
+            let bad = |e: String| ConfigError::field::<CoordinatorConfig>(field, e);
+            match secret::load(file.as_deref(), field.trim_end_matches("_file"), env).map_err(bad)? {
+                Some(s) => Ok(Some(s)),
+                None => inline
+                    .as_ref()
+                    .map(|t| Secret::new(t.clone()))
+                    .transpose()
+                    .map_err(bad),
+            }
+        };
+        Ok(Secrets {
+            token: load("token_file", &self.token_file, &self.token)?,
+            read_token: load("read_token_file", &self.read_token_file, &self.read_token)?,
+            join_token: load("join_token_file", &self.join_token_file, &None)?,
+        })
+    }
+
+    /// Loads the certificates, or checks that `insecure` is allowed here.
+    fn tls(&self, listen: SocketAddr) -> Result<(Option<NodeTls>, Option<Arc<Ca>>), ConfigError> {
+        let field = |f: &'static str, e: String| ConfigError::field::<CoordinatorConfig>(f, e);
+        if self.insecure {
+            if !listen.ip().is_loopback() && !self.allow_insecure_remote {
+                return Err(field(
+                    "insecure",
+                    format!("refusing plain text on {listen}, which is not a loopback address: give the coordinator certificates (docs/deploy.md), or set allow_insecure_remote on a network you trust"),
+                ));
+            }
+            return Ok((None, None));
+        }
+        let need = |f: &'static str, v: &Option<PathBuf>| {
+            v.clone().ok_or_else(|| {
+                field(f, "TLS needs ca_file, cert_file and key_file (see `paravol cert`), or set insecure for a loopback experiment".into())
+            })
+        };
+        let (ca, cert, key) = (
+            need("ca_file", &self.ca_file)?,
+            need("cert_file", &self.cert_file)?,
+            need("key_file", &self.key_file)?,
+        );
+        let tls = NodeTls::load(&ca, &cert, &key).map_err(|e| field("cert_file", e.to_string()))?;
+        let signer = match &self.ca_key_file {
+            Some(k) => Some(Arc::new(
+                Ca::load_files(&ca, k).map_err(|e| field("ca_key_file", e.to_string()))?,
+            )),
+            None => None,
+        };
+        Ok((Some(tls), signer))
     }
 
     /// Checks every field.
@@ -115,9 +234,13 @@ impl CoordinatorConfig {
                 ));
             }
         }
+        let (tls, ca) = self.tls(listen)?;
         Ok(Settings {
             listen,
             listen_http,
+            secrets: Secrets::default(),
+            tls,
+            ca,
             config: self,
         })
     }
@@ -129,6 +252,41 @@ mod tests {
 
     use super::*;
 
+    fn insecure(mut env: HashMap<String, String>) -> HashMap<String, String> {
+        env.insert("PARAVOL_INSECURE".into(), "true".into());
+        env
+    }
+
+    #[test]
+    fn tls_is_the_default_and_insecure_stays_on_loopback() {
+        let none: HashMap<String, String> = HashMap::new();
+        let err = CoordinatorConfig::load(None, &none).unwrap_err().to_string();
+        assert!(err.contains("ca_file"), "{err}");
+        let mut remote = insecure(HashMap::new());
+        remote.insert("PARAVOL_LISTEN".into(), "0.0.0.0:7700".into());
+        let err = CoordinatorConfig::load(None, &remote).unwrap_err().to_string();
+        assert!(err.contains("not a loopback address"), "{err}");
+        remote.insert("PARAVOL_ALLOW_INSECURE_REMOTE".into(), "true".into());
+        assert!(CoordinatorConfig::load(None, &remote).unwrap().tls.is_none());
+    }
+
+    #[test]
+    fn tokens_come_from_files_and_never_print() {
+        let dir = std::env::temp_dir().join(format!("paravol-ccfg-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("token"), "submit-secret-1\n").unwrap();
+        std::fs::write(dir.join("join_token"), "join-secret-22\n").unwrap();
+        let mut env = insecure(HashMap::new());
+        env.insert("PARAVOL_TOKEN_FILE".into(), dir.join("token").display().to_string());
+        env.insert("CREDENTIALS_DIRECTORY".into(), dir.display().to_string());
+        let s = CoordinatorConfig::load(None, &env).unwrap();
+        assert!(s.secrets.token.as_ref().unwrap().matches("submit-secret-1"));
+        assert!(s.secrets.join_token.as_ref().unwrap().matches("join-secret-22"));
+        assert!(s.secrets.read_token.is_none());
+        let shown = format!("{:?}", s.secrets);
+        assert!(!shown.contains("secret-1") && !shown.contains("secret-22"), "{shown}");
+    }
+
     #[test]
     fn defaults_and_environment() {
         let env: HashMap<String, String> = [
@@ -139,18 +297,19 @@ mod tests {
             ),
         ]
         .into();
+        let env = insecure(env);
         let s = CoordinatorConfig::load(None, &env).unwrap();
         assert_eq!(s.config.lease_ms, 2500);
         assert_eq!(s.config.state_dir, PathBuf::from("/var/lib/paravol"));
         assert_eq!(s.listen_http, None);
         let http: HashMap<String, String> =
             [("PARAVOL_LISTEN_HTTP".to_string(), "127.0.0.1:0".to_string())].into();
-        let s = CoordinatorConfig::load(None, &http).unwrap();
+        let s = CoordinatorConfig::load(None, &insecure(http)).unwrap();
         assert_eq!(s.listen_http, Some("127.0.0.1:0".parse().unwrap()));
         let bad_http: HashMap<String, String> =
             [("PARAVOL_LISTEN_HTTP".to_string(), "nowhere".to_string())].into();
         assert!(
-            CoordinatorConfig::load(None, &bad_http)
+            CoordinatorConfig::load(None, &insecure(bad_http))
                 .unwrap_err()
                 .to_string()
                 .contains("listen_http")
@@ -158,7 +317,7 @@ mod tests {
         let bad: HashMap<String, String> =
             [("PARAVOL_LEASE_MS".to_string(), "5".to_string())].into();
         assert!(
-            CoordinatorConfig::load(None, &bad)
+            CoordinatorConfig::load(None, &insecure(bad))
                 .unwrap_err()
                 .to_string()
                 .contains("lease_ms")

@@ -4,7 +4,8 @@
 //!
 //! Invariants:
 //! - domain errors map to `tonic::Code` in exactly one function, [`status`];
-//! - no domain logic here: every handler is decode, call, encode.
+//! - no domain logic here: every handler is check the caller (`auth`),
+//!   decode, call, encode.
 
 pub mod convert;
 
@@ -17,6 +18,7 @@ use tokio_stream::wrappers::UnboundedReceiverStream;
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status};
 
+use crate::auth;
 use crate::files::write_frame;
 use crate::service::{ServiceError, Shared};
 
@@ -34,6 +36,15 @@ pub fn status(e: ServiceError) -> Status {
     }
 }
 
+/// Checks a read RPC's caller (see [`auth::Auth::read`]).
+fn read<T>(request: &Request<T>, what: &str) -> Result<(), Status> {
+    auth::of(request)?.read(
+        auth::caller(request).as_ref(),
+        auth::bearer(request).as_deref(),
+        what,
+    )
+}
+
 type Boxed<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
 
 #[tonic::async_trait]
@@ -42,9 +53,11 @@ impl Coordinator for Shared {
         &self,
         request: Request<pb::RegisterRequest>,
     ) -> Result<Response<pb::RegisterReply>, Status> {
+        let auth = auth::of(&request)?;
         let now = self.now_ms();
-        let hello = convert::hello(request.get_ref());
+        let (hello, who) = auth.register(auth::caller(&request), convert::hello(request.get_ref()))?;
         let reply = self.lock().register(&hello, now);
+        auth.bind(reply.worker, who.as_ref());
         Ok(Response::new(convert::registered(reply)))
     }
 
@@ -52,6 +65,8 @@ impl Coordinator for Shared {
         &self,
         request: Request<pb::HeartbeatRequest>,
     ) -> Result<Response<pb::HeartbeatReply>, Status> {
+        let auth = auth::of(&request)?;
+        auth.worker(auth::caller(&request), request.get_ref().worker_id, "Heartbeat")?;
         let now = self.now_ms();
         let r = request.into_inner();
         let counters = r.counters.map(paravol_proto::counters_from_wire);
@@ -72,9 +87,14 @@ impl Coordinator for Shared {
         &self,
         request: Request<pb::LeaveRequest>,
     ) -> Result<Response<pb::LeaveReply>, Status> {
+        let auth = auth::of(&request)?;
+        auth.worker(auth::caller(&request), request.get_ref().worker_id, "Leave")?;
         let now = self.now_ms();
         let r = request.into_inner();
         let ok = self.lock().leave(r.worker_id, r.incarnation, now);
+        if ok {
+            auth.unbind(r.worker_id);
+        }
         Ok(Response::new(pb::LeaveReply { ok }))
     }
 
@@ -84,6 +104,8 @@ impl Coordinator for Shared {
         &self,
         request: Request<pb::AssignmentsRequest>,
     ) -> Result<Response<Self::AssignmentsStream>, Status> {
+        let auth = auth::of(&request)?;
+        auth.worker(auth::caller(&request), request.get_ref().worker_id, "Assignments")?;
         let r = request.into_inner();
         let (tx, rx) = mpsc::unbounded_channel();
         let now = self.now_ms();
@@ -99,10 +121,20 @@ impl Coordinator for Shared {
         &self,
         request: Request<tonic::Streaming<pb::TileResult>>,
     ) -> Result<Response<pb::SubmitTilesReply>, Status> {
+        let auth = auth::of(&request)?;
+        let who = auth::caller(&request);
+        if auth.tls() {
+            auth.worker_role(who.as_ref(), "SubmitTiles")?;
+        }
         let mut stream = request.into_inner();
         let (mut accepted, mut refused) = (0u64, 0u64);
         while let Some(tile) = stream.message().await? {
             let (job, frame) = (tile.job_id, tile.frame);
+            if auth.tls() && !who.as_ref().is_some_and(|c| auth.speaks_for(c, tile.worker_id)) {
+                auth.refuse_tile(who.as_ref(), tile.worker_id);
+                refused += 1;
+                continue;
+            }
             let result = self.lock().tile(convert::tile(tile));
             match result {
                 Ok(Some(task)) => {
@@ -123,6 +155,13 @@ impl Coordinator for Shared {
         &self,
         request: Request<pb::SubmitJobRequest>,
     ) -> Result<Response<pb::SubmitJobReply>, Status> {
+        let auth = auth::of(&request)?;
+        auth.user(
+            auth::caller(&request).as_ref(),
+            &request.get_ref().token,
+            auth::bearer(&request).as_deref(),
+            "SubmitJob",
+        )?;
         let r = request.into_inner();
         let now = self.now_ms();
         let shared = self.clone();
@@ -142,6 +181,7 @@ impl Coordinator for Shared {
         &self,
         request: Request<pb::WatchJobRequest>,
     ) -> Result<Response<Self::WatchJobStream>, Status> {
+        read(&request, "WatchJob")?;
         let (tx, rx) = mpsc::unbounded_channel();
         self.lock()
             .watch(request.get_ref().job_id, tx)
@@ -153,8 +193,9 @@ impl Coordinator for Shared {
 
     async fn list_jobs(
         &self,
-        _request: Request<pb::ListJobsRequest>,
+        request: Request<pb::ListJobsRequest>,
     ) -> Result<Response<pb::ListJobsReply>, Status> {
+        read(&request, "ListJobs")?;
         let list = self.lock().list().map_err(status)?;
         Ok(Response::new(convert::jobs(list)))
     }
@@ -163,6 +204,13 @@ impl Coordinator for Shared {
         &self,
         request: Request<pb::CancelJobRequest>,
     ) -> Result<Response<pb::CancelJobReply>, Status> {
+        let auth = auth::of(&request)?;
+        auth.user(
+            auth::caller(&request).as_ref(),
+            &request.get_ref().token,
+            auth::bearer(&request).as_deref(),
+            "CancelJob",
+        )?;
         let r = request.into_inner();
         let now = self.now_ms();
         self.lock()
@@ -173,8 +221,9 @@ impl Coordinator for Shared {
 
     async fn list_workers(
         &self,
-        _request: Request<pb::ListWorkersRequest>,
+        request: Request<pb::ListWorkersRequest>,
     ) -> Result<Response<pb::ListWorkersReply>, Status> {
+        read(&request, "ListWorkers")?;
         let now = self.now_ms();
         let list = self.lock().list_workers(now);
         Ok(Response::new(convert::workers(list)))
@@ -184,6 +233,7 @@ impl Coordinator for Shared {
         &self,
         request: Request<pb::FetchFileRequest>,
     ) -> Result<Response<pb::FetchFileReply>, Status> {
+        read(&request, "FetchFile")?;
         let r = request.into_inner();
         let path = self.lock().file_path(r.job_id, &r.name).map_err(status)?;
         let data = tokio::fs::read(&path)
@@ -191,4 +241,13 @@ impl Coordinator for Shared {
             .map_err(|e| Status::internal(format!("{}: {e}", path.display())))?;
         Ok(Response::new(pb::FetchFileReply { data }))
     }
+
+    async fn join_cluster(
+        &self,
+        request: Request<pb::JoinClusterRequest>,
+    ) -> Result<Response<pb::JoinClusterReply>, Status> {
+        let auth = auth::of(&request)?;
+        auth.join(request.get_ref()).map(Response::new)
+    }
+
 }

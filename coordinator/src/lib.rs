@@ -13,8 +13,12 @@
 //! - `service`, `registry` and `job_store` see no `pb::` or `tonic` types
 //!   and take time as an argument; `grpc` is a thin adapter;
 //! - `run` takes its configuration as values and a shutdown future;
-//! - file writes run on blocking threads, never on the runtime's threads.
+//! - file writes run on blocking threads, never on the runtime's threads;
+//! - the API is served with TLS (client certificates verified against the
+//!   cluster CA) unless the configuration says `insecure`; `auth` checks
+//!   the caller of every RPC.
 
+pub mod auth;
 pub mod config;
 pub mod dashboard;
 pub mod files;
@@ -80,7 +84,7 @@ pub async fn serve(
         cfg.data_root.clone(),
         cfg.state_dir.clone(),
         cfg.lease_ms,
-        cfg.token.clone(),
+        settings.secrets.token.as_ref().map(|t| t.expose().to_string()),
     );
     let start = Instant::now();
     let resumed = service.resume(0).context("resuming unfinished jobs")?;
@@ -121,10 +125,13 @@ pub async fn serve(
                 .with_context(|| format!("binding the dashboard address {http_addr}"))?;
             let bound = listener.local_addr()?;
             tracing::info!(listen_http = %bound, "dashboard listening");
-            let backend = Arc::new(dashboard::CoordinatorBackend::new(
-                shared.clone(),
-                cfg.read_token.clone(),
-            ));
+            let read_token = settings.secrets.read_token.as_ref().map(|t| t.expose().to_string());
+            if read_token.is_none() && !cfg.open_reads && settings.tls.is_some() {
+                anyhow::bail!(
+                    "the dashboard ({http_addr}) would be open to anyone: set read_token_file (or the credential read_token), or open_reads = true"
+                );
+            }
+            let backend = Arc::new(dashboard::CoordinatorBackend::new(shared.clone(), read_token));
             tokio::spawn(async move {
                 let stop = async move {
                     let _ = http_stop_rx.await;
@@ -159,7 +166,23 @@ pub async fn serve(
     let service = CoordinatorServer::new(shared)
         .max_decoding_message_size(paravol_proto::MAX_MESSAGE_BYTES)
         .max_encoding_message_size(paravol_proto::MAX_MESSAGE_BYTES);
-    tonic::transport::Server::builder()
+    let auth = Arc::new(auth::Auth::new(&settings));
+    let service = tonic::service::interceptor::InterceptedService::new(service, auth::layer(auth));
+    let mut server = tonic::transport::Server::builder();
+    if let Some(tls) = &settings.tls {
+        // Client certificates are verified against the CA when presented,
+        // and optional at the handshake: `JoinCluster` and token-carrying
+        // users come without one; `auth` decides per RPC.
+        let config = tonic::transport::ServerTlsConfig::new()
+            .identity(tonic::transport::Identity::from_pem(&tls.cert_pem, tls.key_pem()))
+            .client_ca_root(tonic::transport::Certificate::from_pem(&tls.ca_pem))
+            .client_auth_optional(true);
+        server = server.tls_config(config).context("the coordinator's TLS configuration")?;
+        tracing::info!(identity = %tls.identity, "mutual TLS on the coordinator API");
+    } else {
+        tracing::warn!(listen = %addr, "INSECURE: the coordinator API is plain text and trusts every client; for loopback experiments only");
+    }
+    server
         .add_service(service)
         .serve_with_incoming_shutdown(
             tokio_stream::wrappers::TcpListenerStream::new(listener),

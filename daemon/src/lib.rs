@@ -3,8 +3,9 @@
 //! [`DataRoot`] that confines the files a job names, the layered
 //! configuration loader (TOML file, then the daemon's own `PARAVOL_*`
 //! variables through a [`config::Source`]), connect-with-backoff, the
-//! shutdown signal future, and the workers' counters (domain type of the
-//! heartbeat).
+//! shutdown signal future, the workers' counters (domain type of the
+//! heartbeat), the cluster's TLS identity (`tls`: CA, node certificates,
+//! rustls configurations, peer identity) and tokens (`secret`).
 //!
 //! Invariants:
 //! - this crate knows no wire types (no `pb::`, `tonic` or `prost`) and no
@@ -17,6 +18,8 @@ pub mod backoff;
 pub mod config;
 pub mod counters;
 pub mod data_root;
+pub mod secret;
 pub mod signal;
+pub mod tls;
 
 pub use data_root::DataRoot;

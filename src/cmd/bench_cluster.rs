@@ -113,9 +113,7 @@ fn spec(size: u32, frames: u32, algorithm: &str, transport: &str) -> Result<Stri
 
 /// Runs one job; returns (wall ms/frame, stats).
 async fn one_job(
-    client: &mut paravol_proto::pb::coordinator_client::CoordinatorClient<
-        tonic::transport::Channel,
-    >,
+    client: &mut super::cluster::Client,
     text: &str,
 ) -> Result<(f64, pb::JobStats, Vec<u8>)> {
     let started = Instant::now();
@@ -229,7 +227,7 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
         let dir = std::env::temp_dir().join(format!("paravol-bench-{}-{n}", std::process::id()));
         let cluster = LocalCluster::start(&dir, n, (cores / n as usize).max(1))?;
         let result: Result<()> = rt.block_on(async {
-            let mut client = connect_retry(&cluster.url).await?;
+            let mut client = connect_retry(&cluster.access).await?;
             wait_for_workers(&mut client, n as usize, Duration::from_secs(60)).await?;
             for transport in &args.transports {
                 for algorithm in &args.algorithms {

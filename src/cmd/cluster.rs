@@ -9,8 +9,8 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use paravol_proto::pb;
-use paravol_proto::pb::coordinator_client::CoordinatorClient;
-use tonic::transport::Channel;
+
+pub use super::access::{Access, Client, ClientArgs, connect};
 
 use paravol_daemon::signal::terminated;
 
@@ -43,6 +43,47 @@ pub struct WorkerArgs {
     /// Serve this worker's /metrics and /healthz here (HOST:PORT).
     #[arg(long)]
     pub listen_http: Option<String>,
+    #[command(flatten)]
+    pub tls: DaemonTlsArgs,
+    /// A file holding the join token: joins the cluster when there is no certificate yet.
+    #[arg(long)]
+    pub join_token_file: Option<PathBuf>,
+    /// Where a joined worker keeps its certificate and key.
+    #[arg(long)]
+    pub state_dir: Option<PathBuf>,
+}
+
+/// The TLS flags of both daemons.
+#[derive(Debug, Args)]
+pub struct DaemonTlsArgs {
+    /// Plain text and no certificates: loopback experiments only.
+    #[arg(long)]
+    pub insecure: bool,
+    /// The cluster CA certificate (PEM).
+    #[arg(long)]
+    pub ca_file: Option<PathBuf>,
+    /// This node's certificate (PEM).
+    #[arg(long)]
+    pub cert_file: Option<PathBuf>,
+    /// This node's key (PEM).
+    #[arg(long)]
+    pub key_file: Option<PathBuf>,
+}
+
+impl DaemonTlsArgs {
+    fn set(self, env: &mut HashMap<String, String>) {
+        let path = |p: Option<PathBuf>| p.map(|p| p.to_string_lossy().into_owned());
+        for (k, v) in [
+            ("CA_FILE", path(self.ca_file)),
+            ("CERT_FILE", path(self.cert_file)),
+            ("KEY_FILE", path(self.key_file)),
+            ("INSECURE", self.insecure.then(|| "true".to_string())),
+        ] {
+            if let Some(v) = v {
+                env.insert(format!("PARAVOL_{k}"), v);
+            }
+        }
+    }
 }
 
 /// Arguments of `paravol coordinator`.
@@ -70,22 +111,25 @@ pub struct CoordinatorArgs {
     /// `dashboard on http://ADDR/` after it with `--listen-http`.
     #[arg(long)]
     pub print_addr: bool,
+    #[command(flatten)]
+    pub tls: DaemonTlsArgs,
+    /// The CA key: lets workers join with the join token (signs their certificates).
+    #[arg(long)]
+    pub ca_key_file: Option<PathBuf>,
+    /// A file holding the join token.
+    #[arg(long)]
+    pub join_token_file: Option<PathBuf>,
+    /// A file holding the submission token.
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
+    /// A file holding the read token.
+    #[arg(long)]
+    pub read_token_file: Option<PathBuf>,
+    /// Reads (jobs, watch, fetch, workers, the dashboard) need no token.
+    #[arg(long)]
+    pub open_reads: bool,
 }
 
-/// How to reach the coordinator.
-#[derive(Debug, Clone, Args)]
-pub struct ClientArgs {
-    /// The coordinator's address.
-    #[arg(
-        long,
-        env = "PARAVOL_COORDINATOR",
-        default_value = "http://127.0.0.1:7700"
-    )]
-    pub coordinator: String,
-    /// Submission token.
-    #[arg(long, env = "PARAVOL_TOKEN", default_value = "")]
-    pub token: String,
-}
 
 /// Arguments of `paravol submit`.
 #[derive(Debug, Args)]
@@ -163,6 +207,10 @@ pub fn worker(args: WorkerArgs) -> Result<()> {
     set("NAME", args.name);
     set("THREADS", args.threads.map(|t| t.to_string()));
     set("LISTEN_HTTP", args.listen_http);
+    let path = |p: Option<PathBuf>| p.map(|p| p.to_string_lossy().into_owned());
+    set("JOIN_TOKEN_FILE", path(args.join_token_file));
+    set("STATE_DIR", path(args.state_dir));
+    args.tls.set(&mut env);
     let settings = paravol_worker::config::WorkerConfig::load(args.config.as_deref(), &env)?;
     runtime()?.block_on(paravol_worker::run(settings, terminated(), None))
 }
@@ -186,6 +234,13 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
     );
     set("LEASE_MS", args.lease_ms.map(|t| t.to_string()));
     set("LISTEN_HTTP", args.listen_http);
+    let path = |p: Option<PathBuf>| p.map(|p| p.to_string_lossy().into_owned());
+    set("CA_KEY_FILE", path(args.ca_key_file));
+    set("JOIN_TOKEN_FILE", path(args.join_token_file));
+    set("TOKEN_FILE", path(args.token_file));
+    set("READ_TOKEN_FILE", path(args.read_token_file));
+    set("OPEN_READS", args.open_reads.then(|| "true".to_string()));
+    args.tls.set(&mut env);
     let settings =
         paravol_coordinator::config::CoordinatorConfig::load(args.config.as_deref(), &env)?;
     let print = args.print_addr;
@@ -205,15 +260,6 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
     })
 }
 
-/// Connects to the coordinator.
-pub async fn connect(url: &str) -> Result<CoordinatorClient<Channel>> {
-    let client = CoordinatorClient::connect(url.to_string())
-        .await
-        .with_context(|| format!("connecting to the coordinator at {url}"))?;
-    Ok(client
-        .max_decoding_message_size(paravol_proto::MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(paravol_proto::MAX_MESSAGE_BYTES))
-}
 
 /// Turns an RPC status into an error that reads well.
 pub fn rpc_error(s: tonic::Status) -> anyhow::Error {
@@ -222,7 +268,7 @@ pub fn rpc_error(s: tonic::Status) -> anyhow::Error {
             anyhow::anyhow!("the coordinator refused the job: {}", s.message())
         }
         tonic::Code::Unauthenticated => {
-            anyhow::anyhow!("{} (pass --token or set PARAVOL_TOKEN)", s.message())
+            anyhow::anyhow!("{} (pass --token-file or --token, or a user certificate with --cert and --key)", s.message())
         }
         tonic::Code::NotFound => anyhow::anyhow!("{}", s.message()),
         tonic::Code::Unavailable => {
@@ -271,7 +317,7 @@ pub struct JobOutcome {
 
 /// Follows a job with a progress bar, downloading frames to `out`.
 pub async fn follow(
-    client: &mut CoordinatorClient<Channel>,
+    client: &mut Client,
     job: u64,
     out: Option<&Path>,
     quiet: bool,
@@ -383,11 +429,11 @@ pub fn submit(args: SubmitArgs) -> Result<()> {
     let spec = std::fs::read_to_string(&args.job)
         .with_context(|| format!("reading {}", args.job.display()))?;
     runtime()?.block_on(async move {
-        let mut client = connect(&args.client.coordinator).await?;
+        let mut client = connect(&args.client.access()?).await?;
         let reply = client
             .submit_job(pb::SubmitJobRequest {
                 spec_toml: spec,
-                token: args.client.token.clone(),
+                token: args.client.access()?.token(),
             })
             .await
             .map_err(rpc_error)?
@@ -437,7 +483,7 @@ fn report(job: u64, o: &JobOutcome, out: Option<&Path>) -> Result<()> {
 /// Runs `paravol watch`.
 pub fn watch(args: WatchArgs) -> Result<()> {
     runtime()?.block_on(async move {
-        let mut client = connect(&args.client.coordinator).await?;
+        let mut client = connect(&args.client.access()?).await?;
         let outcome = follow(&mut client, args.job, args.out.as_deref(), false).await?;
         report(args.job, &outcome, args.out.as_deref())
     })
@@ -446,7 +492,7 @@ pub fn watch(args: WatchArgs) -> Result<()> {
 /// Runs `paravol jobs`.
 pub fn jobs(args: ListArgs) -> Result<()> {
     runtime()?.block_on(async move {
-        let mut client = connect(&args.client.coordinator).await?;
+        let mut client = connect(&args.client.access()?).await?;
         let reply = client.list_jobs(pb::ListJobsRequest {}).await.map_err(rpc_error)?.into_inner();
         if args.json {
             let rows: Vec<serde_json::Value> = reply
@@ -479,7 +525,7 @@ pub fn jobs(args: ListArgs) -> Result<()> {
 /// Runs `paravol workers`.
 pub fn workers(args: ListArgs) -> Result<()> {
     runtime()?.block_on(async move {
-        let mut client = connect(&args.client.coordinator).await?;
+        let mut client = connect(&args.client.access()?).await?;
         let reply = client.list_workers(pb::ListWorkersRequest {}).await.map_err(rpc_error)?.into_inner();
         if args.json {
             let rows: Vec<serde_json::Value> = reply
@@ -524,11 +570,11 @@ pub fn workers(args: ListArgs) -> Result<()> {
 /// Runs `paravol cancel`.
 pub fn cancel(args: CancelArgs) -> Result<()> {
     runtime()?.block_on(async move {
-        let mut client = connect(&args.client.coordinator).await?;
+        let mut client = connect(&args.client.access()?).await?;
         let reply = client
             .cancel_job(pb::CancelJobRequest {
                 job_id: args.job,
-                token: args.client.token.clone(),
+                token: args.client.access()?.token(),
             })
             .await
             .map_err(rpc_error)?
@@ -548,7 +594,7 @@ pub fn cancel(args: CancelArgs) -> Result<()> {
 
 /// Waits until `n` workers are ready (assignment streams open).
 pub async fn wait_for_workers(
-    client: &mut CoordinatorClient<Channel>,
+    client: &mut Client,
     n: usize,
     timeout: Duration,
 ) -> Result<()> {

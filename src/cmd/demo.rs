@@ -2,6 +2,11 @@
 //! rotation rendered by the cluster, and a summary; everything it starts
 //! is stopped when it ends, also on Ctrl-C. `paravol bench cluster` uses
 //! the same local cluster.
+//!
+//! The local cluster runs with mutual TLS, as a real one does: it makes a
+//! cluster CA and a coordinator and a user certificate in its directory,
+//! and its workers join with a join token (the bootstrap a new host uses).
+//! Reads are open (`--open-reads`): the dashboard is on loopback only.
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -17,7 +22,7 @@ use paravol_common::render::FrameRenderer;
 use paravol_common::render::reference::render_reference;
 use paravol_proto::pb;
 
-use super::cluster::{connect, follow, rpc_error, wait_for_workers};
+use super::cluster::{Access, Client, connect, follow, rpc_error, wait_for_workers};
 use crate::output;
 
 /// Arguments of `paravol demo`.
@@ -55,6 +60,8 @@ pub struct LocalCluster {
     children: Vec<Child>,
     /// The coordinator's URL.
     pub url: String,
+    /// How clients reach it (TLS with a user certificate).
+    pub access: Access,
     /// The coordinator's web dashboard.
     pub dashboard: String,
     /// Logs and state.
@@ -85,9 +92,24 @@ impl LocalCluster {
         let mut cluster = LocalCluster {
             children: Vec::new(),
             url: String::new(),
+            access: Access::default(),
             dashboard: String::new(),
             dir: dir.to_path_buf(),
         };
+        // The cluster's identity: a CA, the coordinator's and a user's
+        // certificates, and a join token for the workers.
+        let tls = dir.join("tls");
+        let ca = paravol_daemon::tls::Ca::init(&tls).context("making the demo's cluster CA")?;
+        let coordinator_cert = ca
+            .issue(
+                "coordinator",
+                paravol_daemon::tls::Role::Coordinator,
+                &["127.0.0.1".into()],
+            )?
+            .write_to(&tls, "coordinator")?;
+        let user = ca.issue("demo", paravol_daemon::tls::Role::User, &[])?;
+        let join_token = tls.join("join_token");
+        paravol_daemon::tls::write(&join_token, &paravol_daemon::tls::random_token()?, true)?;
         let mut coordinator = Command::new(&exe)
             .args([
                 "coordinator",
@@ -103,6 +125,17 @@ impl LocalCluster {
             .arg(dir.join("coordinator"))
             .arg("--data-root")
             .arg(dir)
+            .arg("--ca-file")
+            .arg(tls.join(paravol_daemon::tls::CA_CERT))
+            .arg("--cert-file")
+            .arg(&coordinator_cert.0)
+            .arg("--key-file")
+            .arg(&coordinator_cert.1)
+            .arg("--ca-key-file")
+            .arg(tls.join(paravol_daemon::tls::CA_KEY))
+            .arg("--join-token-file")
+            .arg(&join_token)
+            .arg("--open-reads")
             .env("PARAVOL_LOG", "info")
             .stdout(Stdio::piped())
             .stderr(log("coordinator.log")?)
@@ -128,7 +161,13 @@ impl LocalCluster {
                 )
             })?
             .to_string();
-        cluster.url = format!("http://{addr}");
+        cluster.url = format!("https://{addr}");
+        cluster.access = Access {
+            url: cluster.url.clone(),
+            ca_pem: Some(ca.cert_pem().to_string()),
+            identity: Some((user.cert_pem, user.key_pem)),
+            token: None,
+        };
         let mut line = String::new();
         stdout
             .read_line(&mut line)
@@ -156,6 +195,12 @@ impl LocalCluster {
                 .args(["--threads", &threads_per_worker.to_string()])
                 .arg("--data-root")
                 .arg(dir)
+                .arg("--ca-file")
+                .arg(tls.join(paravol_daemon::tls::CA_CERT))
+                .arg("--join-token-file")
+                .arg(&join_token)
+                .arg("--state-dir")
+                .arg(dir.join(format!("worker-{i}")))
                 .env("PARAVOL_LOG", "info")
                 .stdout(Stdio::null())
                 .stderr(log(&format!("worker-{i}.log"))?)
@@ -286,7 +331,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
 }
 
 async fn demo(args: &DemoArgs, cluster: &LocalCluster) -> Result<()> {
-    let mut client = connect_retry(&cluster.url).await?;
+    let mut client = connect_retry(&cluster.access).await?;
     wait_for_workers(&mut client, args.workers as usize, Duration::from_secs(60)).await?;
     let text = spec(args, &args.algorithm, args.frames)?;
     let reply = client
@@ -418,11 +463,9 @@ async fn demo(args: &DemoArgs, cluster: &LocalCluster) -> Result<()> {
 }
 
 /// Connects to a coordinator that may still be starting (up to 20 s).
-pub async fn connect_retry(
-    url: &str,
-) -> Result<paravol_proto::pb::coordinator_client::CoordinatorClient<tonic::transport::Channel>> {
+pub async fn connect_retry(access: &Access) -> Result<Client> {
     use paravol_daemon::backoff::{Backoff, connect_with_backoff};
     let policy = Backoff::new(Duration::from_millis(100), Duration::from_millis(100))
         .give_up_after(Duration::from_secs(20));
-    connect_with_backoff("the coordinator", policy, || connect(url)).await
+    connect_with_backoff("the coordinator", policy, || connect(access)).await
 }

@@ -1,8 +1,10 @@
 //! Command-line interface: argument types and dispatch.
 
+mod access;
 mod bench;
 mod bench_accuracy;
 mod bench_cluster;
+mod cert;
 mod check;
 mod cluster;
 mod convert;
@@ -57,6 +59,9 @@ enum Command {
     Workers(cluster::ListArgs),
     /// Cancel a job.
     Cancel(cluster::CancelArgs),
+    /// The cluster CA and node certificates (mutual TLS on every link).
+    #[command(subcommand)]
+    Cert(cert::CertCommand),
 }
 
 /// Runs a parsed command line.
@@ -76,5 +81,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Jobs(args) => cluster::jobs(args),
         Command::Workers(args) => cluster::workers(args),
         Command::Cancel(args) => cluster::cancel(args),
+        Command::Cert(cmd) => cert::run(cmd),
     }
 }

@@ -49,7 +49,7 @@ trap cleanup EXIT
 
 # The coordinator prints `listening on ADDR` then `dashboard on http://ADDR/`.
 mkfifo "$dir/addr"
-PARAVOL_LOG=info "$paravol" coordinator --print-addr \
+PARAVOL_LOG=info "$paravol" coordinator --insecure --print-addr \
     --listen 127.0.0.1:0 --listen-http 127.0.0.1:0 \
     --state-dir "$dir/state" --data-root "$dir" \
     >"$dir/addr" 2>"$dir/coordinator.log" &
@@ -61,7 +61,7 @@ grpc="http://${grpc_line#listening on }"
 url="${http_line#dashboard on }"
 
 for i in $(seq 0 $((workers - 1))); do
-    PARAVOL_LOG=info PARAVOL_HEARTBEAT_MS=200 "$paravol" worker \
+    PARAVOL_LOG=info PARAVOL_HEARTBEAT_MS=200 "$paravol" worker --insecure \
         --coordinator "$grpc" --name "w$i" --threads 1 \
         --listen-grpc 127.0.0.1:0 --listen-quic 127.0.0.1:0 --data-root "$dir" \
         >/dev/null 2>"$dir/worker-$i.log" &

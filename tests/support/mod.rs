@@ -13,6 +13,8 @@
 // Test harness: a failed step should fail the test.
 #![allow(clippy::unwrap_used, clippy::print_stderr, dead_code)]
 
+pub mod tls;
+
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
@@ -87,7 +89,7 @@ impl Drop for Cluster {
 pub fn start_coordinator(dir: &Path, port: u16, tag: &str) -> (Child, String) {
     let log = std::fs::File::create(dir.join(format!("coordinator-{tag}.log"))).unwrap();
     let mut child = Command::new(exe())
-        .args(["coordinator", "--print-addr", "--lease-ms", "2000"])
+        .args(["coordinator", "--insecure", "--print-addr", "--lease-ms", "2000"])
         .args(["--listen", &format!("127.0.0.1:{port}")])
         .arg("--state-dir")
         .arg(dir.join("state"))
@@ -116,6 +118,7 @@ pub fn start_worker(dir: &Path, url: &str, i: usize) -> Child {
     Command::new(exe())
         .args([
             "worker",
+            "--insecure",
             "--listen-grpc",
             "127.0.0.1:0",
             "--listen-quic",

@@ -10,6 +10,7 @@ use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
+use paravol_daemon::secret::{self, Secret};
 use serde::Deserialize;
 
 /// The fields `PARAVOL_*` variables may set.
@@ -25,6 +26,13 @@ const FIELDS: &[&str] = &[
     "threads",
     "heartbeat_ms",
     "drain_ms",
+    "insecure",
+    "allow_insecure_remote",
+    "ca_file",
+    "cert_file",
+    "key_file",
+    "join_token_file",
+    "state_dir",
 ];
 
 pub use paravol_daemon::config::ConfigError;
@@ -36,7 +44,8 @@ use paravol_daemon::config::{Layered, Source};
 pub struct WorkerConfig {
     /// Name shown on the dashboard (default: the host name).
     pub name: String,
-    /// The coordinator's gRPC address, e.g. `http://10.0.0.1:7700`.
+    /// The coordinator's gRPC address, e.g. `https://10.0.0.1:7700`
+    /// (`http://` only with `insecure`).
     pub coordinator: String,
     /// Where the cell service listens for gRPC.
     pub listen_grpc: String,
@@ -58,13 +67,31 @@ pub struct WorkerConfig {
     /// After SIGTERM, the longest wait (ms) for the coordinator to take
     /// this worker's leave, so its work moves to the others at once.
     pub drain_ms: u64,
+    /// Plain text, no certificates: for loopback experiments only (refused
+    /// on non-loopback addresses unless `allow_insecure_remote`).
+    pub insecure: bool,
+    /// Accept `insecure` on non-loopback addresses (loudly warned).
+    pub allow_insecure_remote: bool,
+    /// The cluster CA certificate (PEM): the coordinator and peers are
+    /// verified against it.
+    pub ca_file: Option<PathBuf>,
+    /// This worker's certificate (PEM; default: `state_dir/worker.pem`,
+    /// made by joining).
+    pub cert_file: Option<PathBuf>,
+    /// This worker's key (PEM; default: `state_dir/worker.key`).
+    pub key_file: Option<PathBuf>,
+    /// File holding the join token (else the systemd credential
+    /// `join_token`): used once, when there is no certificate yet.
+    pub join_token_file: Option<PathBuf>,
+    /// Where a joined worker keeps its certificate and key.
+    pub state_dir: PathBuf,
 }
 
 impl Default for WorkerConfig {
     fn default() -> WorkerConfig {
         WorkerConfig {
             name: hostname(),
-            coordinator: "http://127.0.0.1:7700".into(),
+            coordinator: "https://127.0.0.1:7700".into(),
             listen_grpc: "127.0.0.1:0".into(),
             listen_quic: "127.0.0.1:0".into(),
             listen_http: None,
@@ -74,6 +101,13 @@ impl Default for WorkerConfig {
             threads: 0,
             heartbeat_ms: 500,
             drain_ms: 2000,
+            insecure: false,
+            allow_insecure_remote: false,
+            ca_file: None,
+            cert_file: None,
+            key_file: None,
+            join_token_file: None,
+            state_dir: PathBuf::from("paravol-worker-state"),
         }
     }
 }
@@ -101,6 +135,25 @@ pub struct Settings {
     pub heartbeat: Duration,
     /// The longest wait for the coordinator to take the leave on SIGTERM.
     pub drain: Duration,
+    /// The join token (from its file or credential), if any.
+    pub join_token: Option<Secret>,
+}
+
+impl Settings {
+    /// Where this worker's certificate and key are (configured, or kept
+    /// in the state directory after joining).
+    pub fn cert_paths(&self) -> (PathBuf, PathBuf) {
+        (
+            self.config
+                .cert_file
+                .clone()
+                .unwrap_or_else(|| self.config.state_dir.join("worker.pem")),
+            self.config
+                .key_file
+                .clone()
+                .unwrap_or_else(|| self.config.state_dir.join("worker.key")),
+        )
+    }
 }
 
 impl Layered for WorkerConfig {
@@ -112,7 +165,10 @@ impl WorkerConfig {
     /// Loads `file` (if any), then `env` entries starting with `PARAVOL_`
     /// (e.g. `PARAVOL_COORDINATOR`, `PARAVOL_DATA_ROOT`).
     pub fn load(file: Option<&Path>, env: &dyn Source) -> Result<Settings, ConfigError> {
-        paravol_daemon::config::load::<WorkerConfig>(file, env)?.check()
+        let mut s = paravol_daemon::config::load::<WorkerConfig>(file, env)?.check()?;
+        s.join_token = secret::load(s.config.join_token_file.as_deref(), "join_token", env)
+            .map_err(|e| ConfigError::field::<WorkerConfig>("join_token_file", e))?;
+        Ok(s)
     }
 
     /// Checks every field.
@@ -149,7 +205,33 @@ impl WorkerConfig {
                 format!("{} is absurd", self.threads),
             ));
         }
+        let field = |f: &'static str, e: String| ConfigError::field::<WorkerConfig>(f, e);
+        if self.insecure {
+            if !self.coordinator.starts_with("http://") {
+                return Err(field("coordinator", "insecure mode speaks plain text: use http://".into()));
+            }
+            let remote = [grpc, quic].into_iter().find(|a| !a.ip().is_loopback());
+            if let Some(a) = remote
+                && !self.allow_insecure_remote
+            {
+                return Err(field(
+                    "insecure",
+                    format!("refusing plain text on {a}, which is not a loopback address: give the worker a CA and a join token or certificate (docs/deploy.md), or set allow_insecure_remote on a network you trust"),
+                ));
+            }
+        } else {
+            if !self.coordinator.starts_with("https://") {
+                return Err(field(
+                    "coordinator",
+                    format!("`{}`: TLS needs https:// (or set insecure for a loopback experiment)", self.coordinator),
+                ));
+            }
+            if self.ca_file.is_none() {
+                return Err(field("ca_file", "TLS needs the cluster CA certificate (or set insecure for a loopback experiment)".into()));
+            }
+        }
         Ok(Settings {
+            join_token: None,
             grpc,
             quic,
             http,
@@ -182,6 +264,7 @@ mod tests {
             ("HOME".to_string(), "/root".to_string()),
             ("PARAVOL_LOG".to_string(), "debug".to_string()),
             ("PARAVOL_TOKEN".to_string(), "for-the-cli".to_string()),
+            ("PARAVOL_INSECURE".to_string(), "true".to_string()),
         ]
         .into();
         let s = WorkerConfig::load(Some(&file), &env).unwrap();
@@ -192,8 +275,11 @@ mod tests {
 
     #[test]
     fn bad_values_name_the_field() {
-        let env: HashMap<String, String> =
-            [("PARAVOL_LISTEN_GRPC".to_string(), "nowhere".to_string())].into();
+        let env: HashMap<String, String> = [
+            ("PARAVOL_LISTEN_GRPC".to_string(), "nowhere".to_string()),
+            ("PARAVOL_INSECURE".to_string(), "true".to_string()),
+        ]
+        .into();
         let err = WorkerConfig::load(None, &env).unwrap_err().to_string();
         assert!(err.contains("listen_grpc"), "{err}");
         let env: HashMap<String, String> = [(
@@ -203,5 +289,20 @@ mod tests {
         .into();
         let err = WorkerConfig::load(None, &env).unwrap_err().to_string();
         assert!(err.contains("coordinator"), "{err}");
+        // TLS is the default: https and a CA; insecure stays on loopback.
+        let env: HashMap<String, String> = [(
+            "PARAVOL_COORDINATOR".to_string(),
+            "https://10.0.0.1:7700".to_string(),
+        )]
+        .into();
+        let err = WorkerConfig::load(None, &env).unwrap_err().to_string();
+        assert!(err.contains("ca_file"), "{err}");
+        let env: HashMap<String, String> = [
+            ("PARAVOL_INSECURE".to_string(), "true".to_string()),
+            ("PARAVOL_LISTEN_QUIC".to_string(), "0.0.0.0:7702".to_string()),
+        ]
+        .into();
+        let err = WorkerConfig::load(None, &env).unwrap_err().to_string();
+        assert!(err.contains("not a loopback address"), "{err}");
     }
 }

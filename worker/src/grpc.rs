@@ -124,6 +124,13 @@ pub fn heartbeat(worker: u32, incarnation: u64, counters: WorkerCounters) -> pb:
     }
 }
 
+/// The verified worker identity of a peer's cell-service request, put
+/// there by `links::cell_service_gate` (`None` in insecure mode): what the
+/// cell layer matches against the epoch's members.
+pub fn peer_of<T>(request: &tonic::Request<T>) -> Option<&paravol_daemon::tls::PeerIdentity> {
+    request.extensions().get::<paravol_daemon::tls::PeerIdentity>()
+}
+
 /// A finished tile for the coordinator.
 pub fn tile(t: TileOut, worker: u32, incarnation: u64) -> pb::TileResult {
     pb::TileResult {

@@ -6,8 +6,9 @@
 //!
 //! Rooms: `epoch` (what an epoch is: id, driver events, byte counters),
 //! `runner` (the node driver, domain types only), `net`/`quic` (cell
-//! traffic), `grpc` (the one adapter between the coordinator's messages
-//! and domain types), `config`. With `listen_http` it serves its own
+//! traffic), `links` (mutual TLS under the cluster CA on every link, the
+//! join with a bootstrap token, or `insecure` plain text), `grpc` (the one
+//! adapter between the coordinator's messages and domain types), `config`. With `listen_http` it serves its own
 //! Prometheus `/metrics` (crate `paravol-dashboard`), fed from the same
 //! counters its heartbeats carry.
 //!
@@ -23,6 +24,7 @@
 pub mod config;
 pub mod epoch;
 pub mod grpc;
+pub mod links;
 pub mod net;
 pub mod quic;
 pub mod runner;
@@ -72,16 +74,27 @@ pub async fn run(
             .num_threads(settings.config.threads)
             .build_global();
     }
+    let links = links::Links::establish(&settings).await?;
     let router = Arc::new(Router::default());
-    // The gRPC cell service.
+    // The gRPC cell service: TLS callers must hold a worker certificate,
+    // whose identity the handler finds in the request's extensions.
     let listener = tokio::net::TcpListener::bind(settings.grpc)
         .await
         .with_context(|| format!("binding the gRPC cell service on {}", settings.grpc))?;
     let grpc_addr = listener.local_addr()?;
     let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
-    let service = net::grpc_service(Arc::clone(&router));
+    let service = tonic::service::interceptor::InterceptedService::new(
+        net::grpc_service(Arc::clone(&router)),
+        links::cell_service_gate(matches!(links, links::Links::Tls(_))),
+    );
+    let mut server = tonic::transport::Server::builder();
+    if let Some(tls) = links.grpc_server_tls() {
+        server = server
+            .tls_config(tls)
+            .context("the cell service's TLS configuration")?;
+    }
     tokio::spawn(async move {
-        if let Err(e) = tonic::transport::Server::builder()
+        if let Err(e) = server
             .add_service(service)
             .serve_with_incoming(incoming)
             .await
@@ -90,8 +103,7 @@ pub async fn run(
         }
     });
     // The QUIC endpoint.
-    let identity = quic::generate_identity()?;
-    let endpoint = quic::endpoint(settings.quic, &identity)?;
+    let endpoint = links.quic_endpoint(settings.quic)?;
     let quic_addr = endpoint.local_addr()?;
     tokio::spawn(net::quic_accept_loop(endpoint.clone(), Arc::clone(&router)));
     tracing::info!(grpc = %grpc_addr, quic = %quic_addr, "cell service listening");
@@ -153,7 +165,7 @@ pub async fn run(
         settings: settings.clone(),
         router,
         endpoint,
-        identity,
+        links,
         advertise_grpc,
         advertise_quic,
         registered: std::sync::Mutex::new(None),
@@ -172,7 +184,7 @@ struct Worker {
     settings: Settings,
     router: Arc<Router>,
     endpoint: quinn::Endpoint,
-    identity: quic::Identity,
+    links: links::Links,
     advertise_grpc: String,
     advertise_quic: String,
     /// The current registration, to leave with on shutdown.
@@ -189,24 +201,25 @@ struct Registration {
 }
 
 impl Worker {
-    async fn connect(&self) -> CoordinatorClient<Channel> {
-        let url = self.settings.config.coordinator.clone();
+    async fn connect(&self) -> Result<CoordinatorClient<Channel>> {
+        let endpoint = self.links.coordinator(&self.settings.config.coordinator)?;
         let policy = Backoff::new(Duration::from_millis(100), Duration::from_secs(2));
-        connect_forever("the coordinator", policy, || {
-            CoordinatorClient::connect(url.clone())
+        Ok(connect_forever("the coordinator", policy, || {
+            let endpoint = endpoint.clone();
+            async move { endpoint.connect().await.map(CoordinatorClient::new) }
         })
         .await
         .max_decoding_message_size(paravol_proto::MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(paravol_proto::MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(paravol_proto::MAX_MESSAGE_BYTES))
     }
 
     async fn register(&self, client: &mut CoordinatorClient<Channel>) -> Result<Registration> {
         let reply = client
             .register(grpc::register_request(&grpc::Hello {
-                name: self.settings.config.name.clone(),
+                name: self.links.name(&self.settings.config.name),
                 grpc_addr: self.advertise_grpc.clone(),
                 quic_addr: self.advertise_quic.clone(),
-                quic_cert: self.identity.cert_der.clone(),
+                quic_cert: self.links.registered_cert(),
                 threads: rayon::current_num_threads() as u32,
             }))
             .await
@@ -234,9 +247,9 @@ impl Worker {
             tracing::info!("shutting down (never registered)");
             return;
         };
-        let url = self.settings.config.coordinator.clone();
+        let endpoint = self.links.coordinator(&self.settings.config.coordinator).ok();
         let told = tokio::time::timeout(self.settings.drain, async {
-            let mut client = CoordinatorClient::connect(url).await.ok()?;
+            let mut client = CoordinatorClient::new(endpoint?.connect().await.ok()?);
             client
                 .leave(pb::LeaveRequest {
                     worker_id: reg.id,
@@ -261,7 +274,7 @@ impl Worker {
     /// coordinator forgets this worker (a coordinator restart, a lapsed lease).
     async fn serve(&self) -> Result<()> {
         loop {
-            let mut client = self.connect().await;
+            let mut client = self.connect().await?;
             let reg = match self.register(&mut client).await {
                 Ok(r) => r,
                 Err(e) => {
@@ -474,6 +487,7 @@ impl Worker {
             sends_rx,
             Arc::clone(&runner.traffic),
             (kind == Transport::Quic).then(|| self.endpoint.clone()),
+            self.links.clone(),
         ));
         tracing::info!(
             job = epoch.job,

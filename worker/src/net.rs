@@ -12,8 +12,9 @@
 //! - messages of another job or epoch are dropped on arrival;
 //! - every frame is length-prefixed and capped at `MAX_MESSAGE_BYTES`;
 //!   cells are decompressed with a hard cap of one block (`proto`);
-//! - QUIC peers are authenticated by pinning the certificate each worker
-//!   registered with the coordinator.
+//! - peers are authenticated by `links`: mutual TLS under the cluster CA on
+//!   both transports (or, `insecure`, QUIC pinning of the registered
+//!   certificate and plain-text gRPC).
 
 use std::collections::HashMap;
 use std::net::SocketAddr;
@@ -243,6 +244,7 @@ pub async fn send_loop(
     mut sends: mpsc::UnboundedReceiver<(NodeId, Msg)>,
     traffic: Arc<Traffic>,
     quic: Option<quinn::Endpoint>,
+    links: crate::links::Links,
 ) {
     let mut lanes: HashMap<NodeId, mpsc::UnboundedSender<(PeerMessage, bool)>> = HashMap::new();
     let by_id: HashMap<NodeId, PeerAddr> = peers.into_iter().map(|p| (p.id, p)).collect();
@@ -255,11 +257,11 @@ pub async fn send_loop(
             match by_id.get(&to).cloned() {
                 Some(peer) => match kind {
                     Transport::Grpc => {
-                        tokio::spawn(grpc_lane(peer, rx));
+                        tokio::spawn(grpc_lane(peer, rx, links.clone()));
                     }
                     Transport::Quic => match quic.clone() {
                         Some(endpoint) => {
-                            tokio::spawn(quic_lane(endpoint, peer, rx));
+                            tokio::spawn(quic_lane(endpoint, peer, rx, links.clone()));
                         }
                         None => tracing::error!(%to, "no QUIC endpoint"),
                     },
@@ -273,11 +275,22 @@ pub async fn send_loop(
 }
 
 /// One ordered gRPC stream to a peer, reconnecting until it succeeds.
-async fn grpc_lane(peer: PeerAddr, rx: mpsc::UnboundedReceiver<(PeerMessage, bool)>) {
-    let url = format!("http://{}", peer.grpc);
+async fn grpc_lane(
+    peer: PeerAddr,
+    rx: mpsc::UnboundedReceiver<(PeerMessage, bool)>,
+    links: crate::links::Links,
+) {
+    let endpoint = match links.peer_grpc(&peer) {
+        Ok(e) => e,
+        Err(e) => {
+            tracing::error!(peer = %peer.id, error = %e, "cannot reach the peer");
+            return;
+        }
+    };
     let policy = Backoff::new(Duration::from_millis(50), Duration::from_secs(1));
     let client = connect_forever("a peer's cell service", policy, || {
-        WorkerClient::connect(url.clone())
+        let endpoint = endpoint.clone();
+        async move { endpoint.connect().await.map(WorkerClient::new) }
     })
     .await;
     let mut client = client
@@ -295,12 +308,13 @@ async fn quic_lane(
     endpoint: quinn::Endpoint,
     peer: PeerAddr,
     mut rx: mpsc::UnboundedReceiver<(PeerMessage, bool)>,
+    links: crate::links::Links,
 ) {
     let Some(addr) = peer.quic else {
         tracing::error!(peer = %peer.id, "the peer has no QUIC address");
         return;
     };
-    let config = match crate::quic::client_config(&peer.cert) {
+    let (config, server_name) = match links.peer_quic(&peer) {
         Ok(c) => c,
         Err(e) => {
             tracing::error!(peer = %peer.id, error = %e, "QUIC client configuration");
@@ -309,7 +323,7 @@ async fn quic_lane(
     };
     let mut delay = std::time::Duration::from_millis(50);
     let conn = loop {
-        match endpoint.connect_with(config.clone(), addr, crate::quic::SERVER_NAME) {
+        match endpoint.connect_with(config.clone(), addr, &server_name) {
             Ok(connecting) => match connecting.await {
                 Ok(c) => break c,
                 Err(e) => tracing::debug!(peer = %peer.id, error = %e, "QUIC connect"),

@@ -1,20 +1,30 @@
-//! The QUIC endpoint of a worker: a self-signed certificate generated at
-//! start-up, registered with the coordinator, and pinned by peers.
+//! The QUIC endpoint of a worker.
 //!
-//! Invariant: a client accepts a server only if it presents exactly the
-//! certificate that peer registered (no certificate authority is trusted),
-//! and TLS 1.3 signatures are still verified against that certificate.
+//! With TLS (the default) both ends present their cluster certificates:
+//! the server accepts only clients whose certificate chains to the cluster
+//! CA and says role `worker`, and a client accepts a server only if its
+//! certificate chains to the CA and names the peer it dialled (the worker
+//! name in the certificate that peer registered with). In `insecure` mode
+//! (loopback experiments) each worker makes a self-signed certificate at
+//! start-up and peers pin the one it registered; clients are anonymous.
+//!
+//! Invariants:
+//! - with TLS, a QUIC connection exists only between two workers of the
+//!   cluster CA; [`peer_identity`] is the verified identity of the far end;
+//! - pinning is used only in `insecure` mode, where there is no CA; TLS 1.3
+//!   signatures are verified against the pinned certificate.
 
 use std::net::SocketAddr;
 use std::sync::Arc;
 
 use anyhow::{Context, Result};
+use paravol_daemon::tls::{NodeTls, PeerIdentity, Role, identity_of};
 use rustls::client::danger::{HandshakeSignatureValid, ServerCertVerified, ServerCertVerifier};
 use rustls::crypto::{CryptoProvider, verify_tls12_signature, verify_tls13_signature};
 use rustls::pki_types::{CertificateDer, PrivateKeyDer, PrivatePkcs8KeyDer, ServerName, UnixTime};
 use rustls::{DigitallySignedStruct, SignatureScheme};
 
-/// The name every worker certificate carries.
+/// The name every self-signed (insecure-mode) certificate carries.
 pub const SERVER_NAME: &str = "paravol-worker";
 
 /// A worker's QUIC identity.
@@ -36,11 +46,7 @@ pub fn generate_identity() -> Result<Identity> {
 }
 
 fn provider() -> Arc<CryptoProvider> {
-    // ring, not aws-lc-rs: it builds without cmake on every machine. Its
-    // lack of post-quantum key exchange is why the call is deprecated.
-    #[allow(deprecated)]
-    let p = rustls::crypto::ring::default_provider();
-    Arc::new(p)
+    paravol_daemon::tls::provider()
 }
 
 fn transport() -> Arc<quinn::TransportConfig> {
@@ -50,7 +56,42 @@ fn transport() -> Arc<quinn::TransportConfig> {
     Arc::new(t)
 }
 
-/// A server (and client) endpoint bound to `bind`.
+/// A server (and client) endpoint with the cluster certificate of `tls`,
+/// accepting only worker certificates of the cluster CA.
+pub fn tls_endpoint(bind: SocketAddr, tls: &NodeTls) -> Result<quinn::Endpoint> {
+    let config = tls
+        .server_config(&[Role::Worker])
+        .context("the QUIC server certificate")?;
+    let crypto =
+        quinn::crypto::rustls::QuicServerConfig::try_from(config).context("QUIC server TLS")?;
+    let mut server = quinn::ServerConfig::with_crypto(Arc::new(crypto));
+    server.transport_config(transport());
+    quinn::Endpoint::server(server, bind).with_context(|| format!("binding QUIC on {bind}"))
+}
+
+/// Client configuration that presents this worker's certificate and
+/// verifies the server against the cluster CA (the server name, the
+/// peer's worker name, is given to `connect_with`).
+pub fn tls_client_config(tls: &NodeTls) -> Result<quinn::ClientConfig> {
+    let config = tls.client_config().context("the QUIC client certificate")?;
+    let crypto =
+        quinn::crypto::rustls::QuicClientConfig::try_from(config).context("QUIC client TLS")?;
+    let mut client = quinn::ClientConfig::new(Arc::new(crypto));
+    client.transport_config(transport());
+    Ok(client)
+}
+
+/// The verified identity of a connection's far end (`None` in insecure
+/// mode, where clients are anonymous).
+pub fn peer_identity(conn: &quinn::Connection) -> Option<PeerIdentity> {
+    let certs = conn
+        .peer_identity()?
+        .downcast::<Vec<CertificateDer<'static>>>()
+        .ok()?;
+    identity_of(certs.first()?).ok()
+}
+
+/// An insecure-mode server (and client) endpoint bound to `bind`.
 pub fn endpoint(bind: SocketAddr, identity: &Identity) -> Result<quinn::Endpoint> {
     let cert = CertificateDer::from(identity.cert_der.clone());
     let key = PrivateKeyDer::Pkcs8(PrivatePkcs8KeyDer::from(identity.key_der.clone()));
@@ -67,7 +108,7 @@ pub fn endpoint(bind: SocketAddr, identity: &Identity) -> Result<quinn::Endpoint
     quinn::Endpoint::server(server, bind).with_context(|| format!("binding QUIC on {bind}"))
 }
 
-/// Client configuration that accepts only `peer_cert`.
+/// Insecure-mode client configuration that accepts only `peer_cert`.
 pub fn client_config(peer_cert: &[u8]) -> Result<quinn::ClientConfig> {
     let verifier = Arc::new(Pinned {
         cert: peer_cert.to_vec(),
