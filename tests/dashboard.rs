@@ -97,7 +97,13 @@ impl Dashboard {
 fn start_coordinator(dir: &Path) -> (Child, SocketAddr, SocketAddr) {
     let log = std::fs::File::create(dir.join("coordinator.log")).unwrap();
     let mut child = Command::new(support::exe())
-        .args(["coordinator", "--insecure", "--print-addr", "--lease-ms", "2000"])
+        .args([
+            "coordinator",
+            "--insecure",
+            "--print-addr",
+            "--lease-ms",
+            "2000",
+        ])
         .args(["--listen", "127.0.0.1:0", "--listen-http", "127.0.0.1:0"])
         .arg("--state-dir")
         .arg(dir.join("state"))

@@ -73,7 +73,12 @@ async fn ready_workers(client: &mut CoordinatorClient<Channel>, n: usize) -> Vec
     let started = Instant::now();
     loop {
         if let Ok(r) = client.list_workers(pb::ListWorkersRequest {}).await {
-            let ready: Vec<_> = r.into_inner().workers.into_iter().filter(|w| w.ready).collect();
+            let ready: Vec<_> = r
+                .into_inner()
+                .workers
+                .into_iter()
+                .filter(|w| w.ready)
+                .collect();
             if ready.len() >= n {
                 return ready;
             }
@@ -96,14 +101,20 @@ async fn frames_over_mutual_tls_equal_the_single_process_render() {
     let mut names: Vec<_> = workers.iter().map(|w| w.name.clone()).collect();
     names.sort();
     assert_eq!(names, ["w0", "w1"], "names come from the certificates");
-    assert!(cluster.dir.join("state-w1/worker.pem").exists(), "the joined worker keeps its certificate");
+    assert!(
+        cluster.dir.join("state-w1/worker.pem").exists(),
+        "the joined worker keeps its certificate"
+    );
     for transport in ["grpc", "quic"] {
         let text = spec(transport);
         let want = expected_pngs(&text, &cluster.dir);
         let (job, end) = run_job(&mut client, &text).await;
         assert_eq!(end.state, "finished", "{transport}: {}", end.message);
         let got = frames_of(&mut client, job, want.len()).await;
-        assert!(got == want, "{transport}: frames over TLS differ from the single-process render");
+        assert!(
+            got == want,
+            "{transport}: frames over TLS differ from the single-process render"
+        );
     }
 }
 
@@ -333,8 +344,14 @@ async fn a_worker_certificate_cannot_speak_for_another_worker() {
         .unwrap()
         .into_inner()
         .workers;
-    assert!(list.iter().any(|w| w.worker_id == w0.worker_id && w.name == "w0"));
-    assert!(list.iter().any(|w| w.worker_id == me.worker_id && w.name == "rogue"));
+    assert!(
+        list.iter()
+            .any(|w| w.worker_id == w0.worker_id && w.name == "w0")
+    );
+    assert!(
+        list.iter()
+            .any(|w| w.worker_id == me.worker_id && w.name == "rogue")
+    );
     assert!(cluster.log("coordinator-0.log").contains("refused"));
 }
 
@@ -352,7 +369,13 @@ async fn a_join_token_bootstraps_a_worker_and_a_wrong_token_is_refused() {
     assert!(log.contains("join token is wrong"), "{log}");
     assert!(!cluster.dir.join("state-w5/worker.pem").exists());
     // The right token.
-    let good = tls::start_worker(&cluster.dir, &cluster.url, &pki, "w5", Enrol::Join(&pki.join_token()));
+    let good = tls::start_worker(
+        &cluster.dir,
+        &cluster.url,
+        &pki,
+        "w5",
+        Enrol::Join(&pki.join_token()),
+    );
     cluster.workers.push(Some(good));
     let mut user = tls::user_client(&cluster, &pki).await;
     let first = ready_workers(&mut user, 1).await.remove(0);
@@ -364,15 +387,32 @@ async fn a_join_token_bootstraps_a_worker_and_a_wrong_token_is_refused() {
     old.kill().unwrap();
     old.wait().unwrap();
     let missing = cluster.dir.join("no-such-token");
-    let again = tls::start_worker(&cluster.dir, &cluster.url, &pki, "w5", Enrol::Join(&missing));
+    let again = tls::start_worker(
+        &cluster.dir,
+        &cluster.url,
+        &pki,
+        "w5",
+        Enrol::Join(&missing),
+    );
     cluster.workers.push(Some(again));
     let started = Instant::now();
     loop {
-        let list = user.list_workers(pb::ListWorkersRequest {}).await.unwrap().into_inner().workers;
-        if list.iter().any(|w| w.ready && w.worker_id != first.worker_id && w.name == "w5") {
+        let list = user
+            .list_workers(pb::ListWorkersRequest {})
+            .await
+            .unwrap()
+            .into_inner()
+            .workers;
+        if list
+            .iter()
+            .any(|w| w.ready && w.worker_id != first.worker_id && w.name == "w5")
+        {
             break;
         }
-        assert!(started.elapsed() < Duration::from_secs(30), "the restarted worker never registered");
+        assert!(
+            started.elapsed() < Duration::from_secs(30),
+            "the restarted worker never registered"
+        );
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
 }
@@ -423,17 +463,31 @@ async fn users_need_tokens_or_certificates_and_tokens_are_never_echoed() {
             .insert("authorization", format!("Bearer {t}").parse().unwrap());
         r
     };
-    assert!(anon.list_jobs(bearer("read-token-12345678", pb::ListJobsRequest {})).await.is_ok());
-    assert!(anon.list_jobs(bearer("read-token-12345679", pb::ListJobsRequest {})).await.is_err());
+    assert!(
+        anon.list_jobs(bearer("read-token-12345678", pb::ListJobsRequest {}))
+            .await
+            .is_ok()
+    );
+    assert!(
+        anon.list_jobs(bearer("read-token-12345679", pb::ListJobsRequest {}))
+            .await
+            .is_err()
+    );
     let submit = |token: &str| pb::SubmitJobRequest {
         spec_toml: "not = [valid".into(),
         token: token.into(),
     };
     // The read token does not submit; the submission token passes the gate
     // (and the broken spec is then refused as such).
-    let e = anon.submit_job(submit("read-token-12345678")).await.unwrap_err();
+    let e = anon
+        .submit_job(submit("read-token-12345678"))
+        .await
+        .unwrap_err();
     assert_eq!(e.code(), tonic::Code::Unauthenticated);
-    let e = anon.submit_job(submit("submit-token-abcdefgh")).await.unwrap_err();
+    let e = anon
+        .submit_job(submit("submit-token-abcdefgh"))
+        .await
+        .unwrap_err();
     assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
     // A user certificate submits without a token.
     let mut user = tls::user_client(&cluster, &pki).await;
@@ -441,10 +495,20 @@ async fn users_need_tokens_or_certificates_and_tokens_are_never_echoed() {
     assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
     // The CLI: a token file works, no token is refused with a hint.
     let ca = pki.ca();
-    let base = ["jobs", "--coordinator", url.as_str(), "--ca", ca.to_str().unwrap()];
+    let base = [
+        "jobs",
+        "--coordinator",
+        url.as_str(),
+        "--ca",
+        ca.to_str().unwrap(),
+    ];
     let read = dir.join("read");
     let ok = paravol(&[&base[..], &["--token-file", read.to_str().unwrap()]].concat());
-    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
     let no = paravol(&base);
     assert!(!no.status.success());
     assert!(String::from_utf8_lossy(&no.stderr).contains("--token-file"));

@@ -79,7 +79,8 @@ impl Auth {
 
     /// The caller holds a worker certificate (any worker).
     pub fn worker_role(&self, caller: Option<&Caller>, what: &str) -> Result<(), Status> {
-        self.need_role(caller.cloned(), Role::Worker, what).map(|_| ())
+        self.need_role(caller.cloned(), Role::Worker, what)
+            .map(|_| ())
     }
 
     /// Calls refused so far (rogue or misconfigured clients).
@@ -89,14 +90,22 @@ impl Auth {
 
     fn refuse(&self, who: Option<&Caller>, what: &str, why: &str) -> Status {
         self.refused.fetch_add(1, Ordering::Relaxed);
-        let caller = who.map_or_else(|| "an unauthenticated client".to_string(), |c| c.identity.to_string());
+        let caller = who.map_or_else(
+            || "an unauthenticated client".to_string(),
+            |c| c.identity.to_string(),
+        );
         tracing::warn!(%caller, rpc = what, reason = why, "refused");
         Status::permission_denied(format!("{what}: {why}"))
     }
 
     fn unauthenticated(&self, what: &str, why: &str) -> Status {
         self.refused.fetch_add(1, Ordering::Relaxed);
-        tracing::warn!(caller = "an unauthenticated client", rpc = what, reason = why, "refused");
+        tracing::warn!(
+            caller = "an unauthenticated client",
+            rpc = what,
+            reason = why,
+            "refused"
+        );
         Status::unauthenticated(format!("{what}: {why}"))
     }
 
@@ -107,7 +116,11 @@ impl Auth {
     /// `Register`: the caller must hold a worker certificate; the hello's
     /// name and certificate become the certificate's (peers verify each
     /// other by them). Returns the caller, for [`Auth::bind`].
-    pub fn register(&self, caller: Option<Caller>, mut hello: WorkerHello) -> Result<(WorkerHello, Option<Caller>), Status> {
+    pub fn register(
+        &self,
+        caller: Option<Caller>,
+        mut hello: WorkerHello,
+    ) -> Result<(WorkerHello, Option<Caller>), Status> {
         if !self.tls {
             return Ok((hello, None));
         }
@@ -131,17 +144,27 @@ impl Auth {
 
     fn need_role(&self, caller: Option<Caller>, role: Role, what: &str) -> Result<Caller, Status> {
         match caller {
-            None => Err(self.unauthenticated(what, "a client certificate of the cluster CA is required")),
-            Some(c) if c.identity.role != role => {
-                Err(self.refuse(Some(&c), what, &format!("needs a {} certificate", role.name())))
+            None => {
+                Err(self
+                    .unauthenticated(what, "a client certificate of the cluster CA is required"))
             }
+            Some(c) if c.identity.role != role => Err(self.refuse(
+                Some(&c),
+                what,
+                &format!("needs a {} certificate", role.name()),
+            )),
             Some(c) => Ok(c),
         }
     }
 
     /// A worker RPC for `worker_id`: the caller must be the certificate
     /// that registered that id.
-    pub fn worker(&self, caller: Option<Caller>, worker_id: u32, what: &str) -> Result<Option<Caller>, Status> {
+    pub fn worker(
+        &self,
+        caller: Option<Caller>,
+        worker_id: u32,
+        what: &str,
+    ) -> Result<Option<Caller>, Status> {
         if !self.tls {
             return Ok(None);
         }
@@ -149,7 +172,11 @@ impl Auth {
         if self.speaks_for(&c, worker_id) {
             Ok(Some(c))
         } else {
-            Err(self.refuse(Some(&c), what, &format!("this certificate did not register worker {worker_id}")))
+            Err(self.refuse(
+                Some(&c),
+                what,
+                &format!("this certificate did not register worker {worker_id}"),
+            ))
         }
     }
 
@@ -160,7 +187,11 @@ impl Auth {
 
     /// A refused tile (counted and logged).
     pub fn refuse_tile(&self, caller: Option<&Caller>, worker_id: u32) {
-        let _ = self.refuse(caller, "SubmitTiles", &format!("a tile for worker {worker_id} from another certificate"));
+        let _ = self.refuse(
+            caller,
+            "SubmitTiles",
+            &format!("a tile for worker {worker_id} from another certificate"),
+        );
     }
 
     fn token_matches(&self, token: &str, read: bool) -> bool {
@@ -171,22 +202,37 @@ impl Auth {
 
     /// Submit and cancel: the submission token (field or bearer metadata)
     /// or a user certificate; open only without TLS and without a token.
-    pub fn user(&self, caller: Option<&Caller>, field: &str, bearer: Option<&str>, what: &str) -> Result<(), Status> {
+    pub fn user(
+        &self,
+        caller: Option<&Caller>,
+        field: &str,
+        bearer: Option<&str>,
+        what: &str,
+    ) -> Result<(), Status> {
         if caller.is_some_and(|c| c.identity.role == Role::User) {
             return Ok(());
         }
-        if self.token_matches(field, false) || bearer.is_some_and(|b| self.token_matches(b, false)) {
+        if self.token_matches(field, false) || bearer.is_some_and(|b| self.token_matches(b, false))
+        {
             return Ok(());
         }
         if !self.tls && self.token.is_none() {
             return Ok(());
         }
-        Err(self.unauthenticated(what, "the submission token is missing or wrong (or use a user certificate)"))
+        Err(self.unauthenticated(
+            what,
+            "the submission token is missing or wrong (or use a user certificate)",
+        ))
     }
 
     /// Reads: open when configured so (or without TLS and without any
     /// token); else a read or submission token, or a user certificate.
-    pub fn read(&self, caller: Option<&Caller>, bearer: Option<&str>, what: &str) -> Result<(), Status> {
+    pub fn read(
+        &self,
+        caller: Option<&Caller>,
+        bearer: Option<&str>,
+        what: &str,
+    ) -> Result<(), Status> {
         if self.open_reads
             || (!self.tls && self.token.is_none() && self.read_token.is_none())
             || caller.is_some_and(|c| c.identity.role == Role::User)
@@ -194,14 +240,21 @@ impl Auth {
         {
             return Ok(());
         }
-        Err(self.unauthenticated(what, "reads need the read token (authorization: Bearer) or a user certificate"))
+        Err(self.unauthenticated(
+            what,
+            "reads need the read token (authorization: Bearer) or a user certificate",
+        ))
     }
 
     /// `JoinCluster`: checks the join token and signs a worker certificate
     /// for the requested name.
     pub fn join(&self, r: &pb::JoinClusterRequest) -> Result<pb::JoinClusterReply, Status> {
         let (Some(token), Some(ca)) = (&self.join_token, &self.ca) else {
-            return Err(self.refuse(None, "JoinCluster", "joining is off (no join token or no CA key configured)"));
+            return Err(self.refuse(
+                None,
+                "JoinCluster",
+                "joining is off (no join token or no CA key configured)",
+            ));
         };
         if !token.matches(&r.token) {
             return Err(self.unauthenticated("JoinCluster", "the join token is wrong"));

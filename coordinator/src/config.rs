@@ -152,7 +152,9 @@ impl CoordinatorConfig {
     pub fn secrets(&self, env: &dyn Source) -> Result<Secrets, ConfigError> {
         let load = |field: &'static str, file: &Option<PathBuf>, inline: &Option<String>| {
             let bad = |e: String| ConfigError::field::<CoordinatorConfig>(field, e);
-            match secret::load(file.as_deref(), field.trim_end_matches("_file"), env).map_err(bad)? {
+            match secret::load(file.as_deref(), field.trim_end_matches("_file"), env)
+                .map_err(bad)?
+            {
                 Some(s) => Ok(Some(s)),
                 None => inline
                     .as_ref()
@@ -175,7 +177,9 @@ impl CoordinatorConfig {
             if !listen.ip().is_loopback() && !self.allow_insecure_remote {
                 return Err(field(
                     "insecure",
-                    format!("refusing plain text on {listen}, which is not a loopback address: give the coordinator certificates (docs/deploy.md), or set allow_insecure_remote on a network you trust"),
+                    format!(
+                        "refusing plain text on {listen}, which is not a loopback address: give the coordinator certificates (docs/deploy.md), or set allow_insecure_remote on a network you trust"
+                    ),
                 ));
             }
             return Ok((None, None));
@@ -260,14 +264,23 @@ mod tests {
     #[test]
     fn tls_is_the_default_and_insecure_stays_on_loopback() {
         let none: HashMap<String, String> = HashMap::new();
-        let err = CoordinatorConfig::load(None, &none).unwrap_err().to_string();
+        let err = CoordinatorConfig::load(None, &none)
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("ca_file"), "{err}");
         let mut remote = insecure(HashMap::new());
         remote.insert("PARAVOL_LISTEN".into(), "0.0.0.0:7700".into());
-        let err = CoordinatorConfig::load(None, &remote).unwrap_err().to_string();
+        let err = CoordinatorConfig::load(None, &remote)
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("not a loopback address"), "{err}");
         remote.insert("PARAVOL_ALLOW_INSECURE_REMOTE".into(), "true".into());
-        assert!(CoordinatorConfig::load(None, &remote).unwrap().tls.is_none());
+        assert!(
+            CoordinatorConfig::load(None, &remote)
+                .unwrap()
+                .tls
+                .is_none()
+        );
     }
 
     #[test]
@@ -277,14 +290,26 @@ mod tests {
         std::fs::write(dir.join("token"), "submit-secret-1\n").unwrap();
         std::fs::write(dir.join("join_token"), "join-secret-22\n").unwrap();
         let mut env = insecure(HashMap::new());
-        env.insert("PARAVOL_TOKEN_FILE".into(), dir.join("token").display().to_string());
+        env.insert(
+            "PARAVOL_TOKEN_FILE".into(),
+            dir.join("token").display().to_string(),
+        );
         env.insert("CREDENTIALS_DIRECTORY".into(), dir.display().to_string());
         let s = CoordinatorConfig::load(None, &env).unwrap();
         assert!(s.secrets.token.as_ref().unwrap().matches("submit-secret-1"));
-        assert!(s.secrets.join_token.as_ref().unwrap().matches("join-secret-22"));
+        assert!(
+            s.secrets
+                .join_token
+                .as_ref()
+                .unwrap()
+                .matches("join-secret-22")
+        );
         assert!(s.secrets.read_token.is_none());
         let shown = format!("{:?}", s.secrets);
-        assert!(!shown.contains("secret-1") && !shown.contains("secret-22"), "{shown}");
+        assert!(
+            !shown.contains("secret-1") && !shown.contains("secret-22"),
+            "{shown}"
+        );
     }
 
     #[test]

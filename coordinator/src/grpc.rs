@@ -55,7 +55,8 @@ impl Coordinator for Shared {
     ) -> Result<Response<pb::RegisterReply>, Status> {
         let auth = auth::of(&request)?;
         let now = self.now_ms();
-        let (hello, who) = auth.register(auth::caller(&request), convert::hello(request.get_ref()))?;
+        let (hello, who) =
+            auth.register(auth::caller(&request), convert::hello(request.get_ref()))?;
         let reply = self.lock().register(&hello, now);
         auth.bind(reply.worker, who.as_ref());
         Ok(Response::new(convert::registered(reply)))
@@ -66,7 +67,11 @@ impl Coordinator for Shared {
         request: Request<pb::HeartbeatRequest>,
     ) -> Result<Response<pb::HeartbeatReply>, Status> {
         let auth = auth::of(&request)?;
-        auth.worker(auth::caller(&request), request.get_ref().worker_id, "Heartbeat")?;
+        auth.worker(
+            auth::caller(&request),
+            request.get_ref().worker_id,
+            "Heartbeat",
+        )?;
         let now = self.now_ms();
         let r = request.into_inner();
         let counters = r.counters.map(paravol_proto::counters_from_wire);
@@ -105,7 +110,11 @@ impl Coordinator for Shared {
         request: Request<pb::AssignmentsRequest>,
     ) -> Result<Response<Self::AssignmentsStream>, Status> {
         let auth = auth::of(&request)?;
-        auth.worker(auth::caller(&request), request.get_ref().worker_id, "Assignments")?;
+        auth.worker(
+            auth::caller(&request),
+            request.get_ref().worker_id,
+            "Assignments",
+        )?;
         let r = request.into_inner();
         let (tx, rx) = mpsc::unbounded_channel();
         let now = self.now_ms();
@@ -130,7 +139,11 @@ impl Coordinator for Shared {
         let (mut accepted, mut refused) = (0u64, 0u64);
         while let Some(tile) = stream.message().await? {
             let (job, frame) = (tile.job_id, tile.frame);
-            if auth.tls() && !who.as_ref().is_some_and(|c| auth.speaks_for(c, tile.worker_id)) {
+            if auth.tls()
+                && !who
+                    .as_ref()
+                    .is_some_and(|c| auth.speaks_for(c, tile.worker_id))
+            {
                 auth.refuse_tile(who.as_ref(), tile.worker_id);
                 refused += 1;
                 continue;
@@ -249,5 +262,4 @@ impl Coordinator for Shared {
         let auth = auth::of(&request)?;
         auth.join(request.get_ref()).map(Response::new)
     }
-
 }

@@ -84,7 +84,11 @@ pub async fn serve(
         cfg.data_root.clone(),
         cfg.state_dir.clone(),
         cfg.lease_ms,
-        settings.secrets.token.as_ref().map(|t| t.expose().to_string()),
+        settings
+            .secrets
+            .token
+            .as_ref()
+            .map(|t| t.expose().to_string()),
     );
     let start = Instant::now();
     let resumed = service.resume(0).context("resuming unfinished jobs")?;
@@ -125,13 +129,20 @@ pub async fn serve(
                 .with_context(|| format!("binding the dashboard address {http_addr}"))?;
             let bound = listener.local_addr()?;
             tracing::info!(listen_http = %bound, "dashboard listening");
-            let read_token = settings.secrets.read_token.as_ref().map(|t| t.expose().to_string());
+            let read_token = settings
+                .secrets
+                .read_token
+                .as_ref()
+                .map(|t| t.expose().to_string());
             if read_token.is_none() && !cfg.open_reads && settings.tls.is_some() {
                 anyhow::bail!(
                     "the dashboard ({http_addr}) would be open to anyone: set read_token_file (or the credential read_token), or open_reads = true"
                 );
             }
-            let backend = Arc::new(dashboard::CoordinatorBackend::new(shared.clone(), read_token));
+            let backend = Arc::new(dashboard::CoordinatorBackend::new(
+                shared.clone(),
+                read_token,
+            ));
             tokio::spawn(async move {
                 let stop = async move {
                     let _ = http_stop_rx.await;
@@ -174,10 +185,15 @@ pub async fn serve(
         // and optional at the handshake: `JoinCluster` and token-carrying
         // users come without one; `auth` decides per RPC.
         let config = tonic::transport::ServerTlsConfig::new()
-            .identity(tonic::transport::Identity::from_pem(&tls.cert_pem, tls.key_pem()))
+            .identity(tonic::transport::Identity::from_pem(
+                &tls.cert_pem,
+                tls.key_pem(),
+            ))
             .client_ca_root(tonic::transport::Certificate::from_pem(&tls.ca_pem))
             .client_auth_optional(true);
-        server = server.tls_config(config).context("the coordinator's TLS configuration")?;
+        server = server
+            .tls_config(config)
+            .context("the coordinator's TLS configuration")?;
         tracing::info!(identity = %tls.identity, "mutual TLS on the coordinator API");
     } else {
         tracing::warn!(listen = %addr, "INSECURE: the coordinator API is plain text and trusts every client; for loopback experiments only");

@@ -105,7 +105,10 @@ impl Access {
 pub struct Bearer(Option<MetadataValue<Ascii>>);
 
 impl tonic::service::Interceptor for Bearer {
-    fn call(&mut self, mut request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+    fn call(
+        &mut self,
+        mut request: tonic::Request<()>,
+    ) -> Result<tonic::Request<()>, tonic::Status> {
         if let Some(v) = &self.0 {
             request.metadata_mut().insert("authorization", v.clone());
         }
@@ -126,7 +129,9 @@ pub async fn connect(access: &Access) -> Result<Client> {
         if let Some((cert, key)) = &access.identity {
             tls = tls.identity(Identity::from_pem(cert, key));
         }
-        endpoint = endpoint.tls_config(tls).context("the client's TLS configuration")?;
+        endpoint = endpoint
+            .tls_config(tls)
+            .context("the client's TLS configuration")?;
     }
     let channel = endpoint
         .connect()

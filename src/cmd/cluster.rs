@@ -130,7 +130,6 @@ pub struct CoordinatorArgs {
     pub open_reads: bool,
 }
 
-
 /// Arguments of `paravol submit`.
 #[derive(Debug, Args)]
 pub struct SubmitArgs {
@@ -260,7 +259,6 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
     })
 }
 
-
 /// Turns an RPC status into an error that reads well.
 pub fn rpc_error(s: tonic::Status) -> anyhow::Error {
     match s.code() {
@@ -268,7 +266,10 @@ pub fn rpc_error(s: tonic::Status) -> anyhow::Error {
             anyhow::anyhow!("the coordinator refused the job: {}", s.message())
         }
         tonic::Code::Unauthenticated => {
-            anyhow::anyhow!("{} (pass --token-file or --token, or a user certificate with --cert and --key)", s.message())
+            anyhow::anyhow!(
+                "{} (pass --token-file or --token, or a user certificate with --cert and --key)",
+                s.message()
+            )
         }
         tonic::Code::NotFound => anyhow::anyhow!("{}", s.message()),
         tonic::Code::Unavailable => {
@@ -593,11 +594,7 @@ pub fn cancel(args: CancelArgs) -> Result<()> {
 }
 
 /// Waits until `n` workers are ready (assignment streams open).
-pub async fn wait_for_workers(
-    client: &mut Client,
-    n: usize,
-    timeout: Duration,
-) -> Result<()> {
+pub async fn wait_for_workers(client: &mut Client, n: usize, timeout: Duration) -> Result<()> {
     let started = Instant::now();
     loop {
         let ready = client

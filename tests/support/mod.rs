@@ -89,7 +89,13 @@ impl Drop for Cluster {
 pub fn start_coordinator(dir: &Path, port: u16, tag: &str) -> (Child, String) {
     let log = std::fs::File::create(dir.join(format!("coordinator-{tag}.log"))).unwrap();
     let mut child = Command::new(exe())
-        .args(["coordinator", "--insecure", "--print-addr", "--lease-ms", "2000"])
+        .args([
+            "coordinator",
+            "--insecure",
+            "--print-addr",
+            "--lease-ms",
+            "2000",
+        ])
         .args(["--listen", &format!("127.0.0.1:{port}")])
         .arg("--state-dir")
         .arg(dir.join("state"))

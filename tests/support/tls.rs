@@ -35,7 +35,11 @@ impl Pki {
             dir: dir.join("pki"),
         };
         let out = paravol(&["cert", "init", "--dir", pki.dir.to_str().unwrap()]);
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         pki.issue("coordinator", "coordinator");
         std::fs::write(pki.dir.join("join_token"), format!("{JOIN_TOKEN}\n")).unwrap();
         pki
@@ -47,7 +51,11 @@ impl Pki {
         let out = paravol(&[
             "cert", "issue", "--ca", d, "--name", name, "--role", role, "--out", d,
         ]);
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         (
             self.dir.join(format!("{name}.pem")),
             self.dir.join(format!("{name}.key")),

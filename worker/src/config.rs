@@ -208,7 +208,10 @@ impl WorkerConfig {
         let field = |f: &'static str, e: String| ConfigError::field::<WorkerConfig>(f, e);
         if self.insecure {
             if !self.coordinator.starts_with("http://") {
-                return Err(field("coordinator", "insecure mode speaks plain text: use http://".into()));
+                return Err(field(
+                    "coordinator",
+                    "insecure mode speaks plain text: use http://".into(),
+                ));
             }
             let remote = [grpc, quic].into_iter().find(|a| !a.ip().is_loopback());
             if let Some(a) = remote
@@ -216,14 +219,19 @@ impl WorkerConfig {
             {
                 return Err(field(
                     "insecure",
-                    format!("refusing plain text on {a}, which is not a loopback address: give the worker a CA and a join token or certificate (docs/deploy.md), or set allow_insecure_remote on a network you trust"),
+                    format!(
+                        "refusing plain text on {a}, which is not a loopback address: give the worker a CA and a join token or certificate (docs/deploy.md), or set allow_insecure_remote on a network you trust"
+                    ),
                 ));
             }
         } else {
             if !self.coordinator.starts_with("https://") {
                 return Err(field(
                     "coordinator",
-                    format!("`{}`: TLS needs https:// (or set insecure for a loopback experiment)", self.coordinator),
+                    format!(
+                        "`{}`: TLS needs https:// (or set insecure for a loopback experiment)",
+                        self.coordinator
+                    ),
                 ));
             }
             if self.ca_file.is_none() {
@@ -299,7 +307,10 @@ mod tests {
         assert!(err.contains("ca_file"), "{err}");
         let env: HashMap<String, String> = [
             ("PARAVOL_INSECURE".to_string(), "true".to_string()),
-            ("PARAVOL_LISTEN_QUIC".to_string(), "0.0.0.0:7702".to_string()),
+            (
+                "PARAVOL_LISTEN_QUIC".to_string(),
+                "0.0.0.0:7702".to_string(),
+            ),
         ]
         .into();
         let err = WorkerConfig::load(None, &env).unwrap_err().to_string();

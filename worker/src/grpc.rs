@@ -128,7 +128,9 @@ pub fn heartbeat(worker: u32, incarnation: u64, counters: WorkerCounters) -> pb:
 /// there by `links::cell_service_gate` (`None` in insecure mode): what the
 /// cell layer matches against the epoch's members.
 pub fn peer_of<T>(request: &tonic::Request<T>) -> Option<&paravol_daemon::tls::PeerIdentity> {
-    request.extensions().get::<paravol_daemon::tls::PeerIdentity>()
+    request
+        .extensions()
+        .get::<paravol_daemon::tls::PeerIdentity>()
 }
 
 /// A finished tile for the coordinator.

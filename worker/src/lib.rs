@@ -247,7 +247,10 @@ impl Worker {
             tracing::info!("shutting down (never registered)");
             return;
         };
-        let endpoint = self.links.coordinator(&self.settings.config.coordinator).ok();
+        let endpoint = self
+            .links
+            .coordinator(&self.settings.config.coordinator)
+            .ok();
         let told = tokio::time::timeout(self.settings.drain, async {
             let mut client = CoordinatorClient::new(endpoint?.connect().await.ok()?);
             client

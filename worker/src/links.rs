@@ -165,7 +165,11 @@ impl Links {
 fn peer_name(peer: &PeerAddr) -> Result<String> {
     let id = identity_of(&peer.cert).with_context(|| format!("peer {}'s certificate", peer.id))?;
     if id.role != Role::Worker {
-        bail!("peer {} registered a {} certificate", peer.id, id.role.name());
+        bail!(
+            "peer {} registered a {} certificate",
+            peer.id,
+            id.role.name()
+        );
     }
     Ok(id.name)
 }
@@ -230,7 +234,12 @@ async fn join(
             csr_der,
         })
         .await
-        .map_err(|s| anyhow::anyhow!("the coordinator refused to let {name} join: {}", s.message()))?
+        .map_err(|s| {
+            anyhow::anyhow!(
+                "the coordinator refused to let {name} join: {}",
+                s.message()
+            )
+        })?
         .into_inner();
     // The certificate must be for this key and from this CA.
     NodeTls::from_pem(ca_pem.to_string(), reply.cert_pem.clone(), key_pem.clone())

@@ -406,7 +406,11 @@ impl NodeTls {
     }
 
     /// The same from PEM texts.
-    pub fn from_pem(ca_pem: String, cert_pem: String, key_pem: String) -> Result<NodeTls, TlsError> {
+    pub fn from_pem(
+        ca_pem: String,
+        cert_pem: String,
+        key_pem: String,
+    ) -> Result<NodeTls, TlsError> {
         let cert = certs_of(&cert_pem, "the node certificate")?.remove(0);
         PrivateKeyDer::from_pem_slice(key_pem.as_bytes())
             .map_err(|e| invalid(format!("the node key: {e}")))?;
@@ -519,9 +523,7 @@ impl ClientCertVerifier for RoleVerifier {
             .verify_client_cert(end_entity, intermediates, now)?;
         match identity_of(end_entity) {
             Ok(id) if self.roles.contains(&id.role) => Ok(ok),
-            Ok(id) => Err(rustls::Error::General(format!(
-                "{id} may not connect here"
-            ))),
+            Ok(id) => Err(rustls::Error::General(format!("{id} may not connect here"))),
             Err(e) => Err(rustls::Error::General(e.to_string())),
         }
     }

@@ -15,7 +15,10 @@ fn a_ca_issues_node_certificates_that_carry_name_and_role() {
     #[cfg(unix)]
     {
         use std::os::unix::fs::PermissionsExt;
-        let mode = std::fs::metadata(dir.join(CA_KEY)).unwrap().permissions().mode();
+        let mode = std::fs::metadata(dir.join(CA_KEY))
+            .unwrap()
+            .permissions()
+            .mode();
         assert_eq!(mode & 0o777, 0o600);
     }
     let ca = Ca::load(&dir).unwrap_or(ca);
@@ -30,7 +33,11 @@ fn a_ca_issues_node_certificates_that_carry_name_and_role() {
         }
     );
     let c = ca
-        .issue("coord", Role::Coordinator, &["127.0.0.1".into(), "coord.example".into()])
+        .issue(
+            "coord",
+            Role::Coordinator,
+            &["127.0.0.1".into(), "coord.example".into()],
+        )
         .unwrap();
     assert_eq!(
         NodeTls::from_pem(ca.cert_pem().into(), c.cert_pem, c.key_pem)
@@ -43,9 +50,13 @@ fn a_ca_issues_node_certificates_that_carry_name_and_role() {
     let other = temp("other");
     let other_ca = Ca::init(&other).unwrap();
     let foreign = other_ca.issue("w1", Role::Worker, &[]).unwrap();
-    let err = NodeTls::from_pem(ca.cert_pem().into(), foreign.cert_pem.clone(), foreign.key_pem)
-        .unwrap_err()
-        .to_string();
+    let err = NodeTls::from_pem(
+        ca.cert_pem().into(),
+        foreign.cert_pem.clone(),
+        foreign.key_pem,
+    )
+    .unwrap_err()
+    .to_string();
     assert!(err.contains("not issued by this cluster CA"), "{err}");
     let der = certs_of(&foreign.cert_pem, "x").unwrap().remove(0);
     assert!(node.verify_peer(&der).is_err());
