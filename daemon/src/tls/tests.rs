@@ -1,3 +1,6 @@
+//! Tests of the cluster identity: CA and node certificates, CSR signing for
+//! the assigned name, and handshakes that admit only the allowed roles.
+
 use super::*;
 
 fn temp(name: &str) -> PathBuf {
