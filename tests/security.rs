@@ -503,7 +503,7 @@ async fn users_need_tokens_or_certificates_and_tokens_are_never_echoed() {
         ca.to_str().unwrap(),
     ];
     let read = dir.join("read");
-    let ok = paravol(&[&base[..], &["--token-file", read.to_str().unwrap()]].concat());
+    let ok = paravol(&[&base[..], &["--token-file", read.to_str().unwrap()][..]].concat());
     assert!(
         ok.status.success(),
         "{}",

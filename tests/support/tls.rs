@@ -166,12 +166,13 @@ pub fn start(name: &str, workers: usize, extra: &[&str]) -> (Cluster, Pki) {
     let pki = Pki::new(&dir);
     let port = free_port();
     let (c, url) = start_coordinator(&dir, &pki, port, extra);
+    let token = pki.join_token();
     let workers = (0..workers)
         .map(|i| {
             let enrol = if i == 0 {
                 Enrol::Issued
             } else {
-                Enrol::Join(&pki.join_token())
+                Enrol::Join(&token)
             };
             Some(start_worker(&dir, &url, &pki, &format!("w{i}"), enrol))
         })
