@@ -386,14 +386,7 @@ async fn a_join_token_bootstraps_a_worker_and_a_wrong_token_is_refused() {
     let mut old = cluster.workers.pop().unwrap().unwrap();
     old.kill().unwrap();
     old.wait().unwrap();
-    let missing = cluster.dir.join("no-such-token");
-    let again = tls::start_worker(
-        &cluster.dir,
-        &cluster.url,
-        &pki,
-        "w5",
-        Enrol::Join(&missing),
-    );
+    let again = tls::start_worker(&cluster.dir, &cluster.url, &pki, "w5", Enrol::Kept);
     cluster.workers.push(Some(again));
     let started = Instant::now();
     loop {

@@ -208,16 +208,16 @@ impl Auth {
         field: &str,
         bearer: Option<&str>,
         what: &str,
-    ) -> Result<(), Status> {
-        if caller.is_some_and(|c| c.identity.role == Role::User) {
-            return Ok(());
-        }
-        if self.token_matches(field, false) || bearer.is_some_and(|b| self.token_matches(b, false))
+    ) -> Result<String, Status> {
+        // The service checks the token again: once the caller is
+        // authorised here, it is handed the configured one.
+        let configured = self.token.as_ref().map(|t| t.expose().to_string());
+        if caller.is_some_and(|c| c.identity.role == Role::User)
+            || self.token_matches(field, false)
+            || bearer.is_some_and(|b| self.token_matches(b, false))
+            || (!self.tls && self.token.is_none())
         {
-            return Ok(());
-        }
-        if !self.tls && self.token.is_none() {
-            return Ok(());
+            return Ok(configured.unwrap_or_default());
         }
         Err(self.unauthenticated(
             what,

@@ -169,7 +169,7 @@ impl Coordinator for Shared {
         request: Request<pb::SubmitJobRequest>,
     ) -> Result<Response<pb::SubmitJobReply>, Status> {
         let auth = auth::of(&request)?;
-        auth.user(
+        let token = auth.user(
             auth::caller(&request).as_ref(),
             &request.get_ref().token,
             auth::bearer(&request).as_deref(),
@@ -180,7 +180,7 @@ impl Coordinator for Shared {
         let shared = self.clone();
         // Resolving opens the dataset: keep it off the runtime threads.
         let reply =
-            tokio::task::spawn_blocking(move || shared.lock().submit(&r.spec_toml, &r.token, now))
+            tokio::task::spawn_blocking(move || shared.lock().submit(&r.spec_toml, &token, now))
                 .await
                 .map_err(|e| Status::internal(e.to_string()))?;
         reply
@@ -218,7 +218,7 @@ impl Coordinator for Shared {
         request: Request<pb::CancelJobRequest>,
     ) -> Result<Response<pb::CancelJobReply>, Status> {
         let auth = auth::of(&request)?;
-        auth.user(
+        let token = auth.user(
             auth::caller(&request).as_ref(),
             &request.get_ref().token,
             auth::bearer(&request).as_deref(),
@@ -227,7 +227,7 @@ impl Coordinator for Shared {
         let r = request.into_inner();
         let now = self.now_ms();
         self.lock()
-            .cancel(r.job_id, &r.token, now)
+            .cancel(r.job_id, &token, now)
             .map(|c| Response::new(convert::cancelled(c)))
             .map_err(status)
     }

@@ -120,6 +120,8 @@ pub enum Enrol<'a> {
     Issued,
     /// It joins with this token file (its state directory keeps the result).
     Join(&'a Path),
+    /// Neither: it uses what its state directory kept.
+    Kept,
 }
 
 /// Starts TLS worker `name`.
@@ -150,6 +152,7 @@ pub fn start_worker(dir: &Path, url: &str, pki: &Pki, name: &str, enrol: Enrol<'
         Enrol::Join(token) => {
             cmd.arg("--join-token-file").arg(token);
         }
+        Enrol::Kept => {}
     }
     cmd.env("PARAVOL_LOG", "info")
         .env("PARAVOL_HEARTBEAT_MS", "200")
