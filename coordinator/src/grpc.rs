@@ -4,7 +4,8 @@
 //!
 //! Invariants:
 //! - domain errors map to `tonic::Code` in exactly one function, [`status`];
-//! - no domain logic here: every handler is decode, call, encode.
+//! - no domain logic here: every handler is check the caller (`auth`),
+//!   decode, call, encode.
 
 pub mod convert;
 
@@ -17,6 +18,7 @@ use tokio_stream::wrappers::UnboundedReceiverStream;
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status};
 
+use crate::auth;
 use crate::files::write_frame;
 use crate::service::{ServiceError, Shared};
 
@@ -36,6 +38,15 @@ pub fn status(e: ServiceError) -> Status {
     }
 }
 
+/// Checks a read RPC's caller (see [`auth::Auth::read`]).
+fn read<T>(request: &Request<T>, what: &str) -> Result<(), Status> {
+    auth::of(request)?.read(
+        auth::caller(request).as_ref(),
+        auth::bearer(request).as_deref(),
+        what,
+    )
+}
+
 type Boxed<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
 
 #[tonic::async_trait]
@@ -44,14 +55,17 @@ impl Coordinator for Shared {
         &self,
         request: Request<pb::RegisterRequest>,
     ) -> Result<Response<pb::RegisterReply>, Status> {
+        let auth = auth::of(&request)?;
         let now = self.now_ms();
-        let hello = convert::hello(request.get_ref());
+        let (hello, who) =
+            auth.register(auth::caller(&request), convert::hello(request.get_ref()))?;
         if let Err(why) = crate::registry::check_version(&hello.version, env!("CARGO_PKG_VERSION"))
         {
             tracing::warn!(name = %hello.name, grpc = %hello.grpc_addr, "refused a worker: {why}");
             return Err(Status::failed_precondition(why));
         }
         let reply = self.lock().register(&hello, now).map_err(status)?;
+        auth.bind(reply.worker, who.as_ref());
         Ok(Response::new(convert::registered(reply)))
     }
 
@@ -59,6 +73,12 @@ impl Coordinator for Shared {
         &self,
         request: Request<pb::HeartbeatRequest>,
     ) -> Result<Response<pb::HeartbeatReply>, Status> {
+        let auth = auth::of(&request)?;
+        auth.worker(
+            auth::caller(&request),
+            request.get_ref().worker_id,
+            "Heartbeat",
+        )?;
         let now = self.now_ms();
         let r = request.into_inner();
         let counters = r.counters.map(paravol_proto::counters_from_wire);
@@ -80,10 +100,15 @@ impl Coordinator for Shared {
         &self,
         request: Request<pb::LeaveRequest>,
     ) -> Result<Response<pb::LeaveReply>, Status> {
+        let auth = auth::of(&request)?;
+        auth.worker(auth::caller(&request), request.get_ref().worker_id, "Leave")?;
         let now = self.now_ms();
         let r = request.into_inner();
         let incarnation = paravol_proto::incarnation_from_wire(r.incarnation, r.incarnation_hi);
         let ok = self.lock().leave(r.worker_id, incarnation, now);
+        if ok {
+            auth.unbind(r.worker_id);
+        }
         Ok(Response::new(pb::LeaveReply { ok }))
     }
 
@@ -93,6 +118,12 @@ impl Coordinator for Shared {
         &self,
         request: Request<pb::AssignmentsRequest>,
     ) -> Result<Response<Self::AssignmentsStream>, Status> {
+        let auth = auth::of(&request)?;
+        auth.worker(
+            auth::caller(&request),
+            request.get_ref().worker_id,
+            "Assignments",
+        )?;
         let r = request.into_inner();
         let (tx, rx) = mpsc::unbounded_channel();
         let now = self.now_ms();
@@ -109,10 +140,24 @@ impl Coordinator for Shared {
         &self,
         request: Request<tonic::Streaming<pb::TileResult>>,
     ) -> Result<Response<pb::SubmitTilesReply>, Status> {
+        let auth = auth::of(&request)?;
+        let who = auth::caller(&request);
+        if auth.tls() {
+            auth.worker_role(who.as_ref(), "SubmitTiles")?;
+        }
         let mut stream = request.into_inner();
         let (mut accepted, mut refused) = (0u64, 0u64);
         while let Some(tile) = stream.message().await? {
             let (job, frame) = (tile.job_id, tile.frame);
+            if auth.tls()
+                && !who
+                    .as_ref()
+                    .is_some_and(|c| auth.speaks_for(c, tile.worker_id))
+            {
+                auth.refuse_tile(who.as_ref(), tile.worker_id);
+                refused += 1;
+                continue;
+            }
             let now = self.now_ms();
             let result = self.lock().tile(convert::tile(tile), now);
             match result {
@@ -134,6 +179,13 @@ impl Coordinator for Shared {
         &self,
         request: Request<pb::SubmitJobRequest>,
     ) -> Result<Response<pb::SubmitJobReply>, Status> {
+        let auth = auth::of(&request)?;
+        let token = auth.user(
+            auth::caller(&request).as_ref(),
+            &request.get_ref().token,
+            auth::bearer(&request).as_deref(),
+            "SubmitJob",
+        )?;
         let r = request.into_inner();
         let now = self.now_ms();
         let shared = self.clone();
@@ -142,7 +194,7 @@ impl Coordinator for Shared {
         let reply = tokio::task::spawn_blocking(move || {
             let (root, policy) = {
                 let s = shared.lock();
-                s.authorize(&r.token)?;
+                s.authorize(&token)?;
                 (s.data_root().to_path_buf(), s.policy())
             };
             let checked = crate::service::check_submission(&r.spec_toml, &root, policy)?;
@@ -161,6 +213,7 @@ impl Coordinator for Shared {
         &self,
         request: Request<pb::WatchJobRequest>,
     ) -> Result<Response<Self::WatchJobStream>, Status> {
+        read(&request, "WatchJob")?;
         let (tx, rx) = mpsc::unbounded_channel();
         self.lock()
             .watch(request.get_ref().job_id, tx)
@@ -172,8 +225,9 @@ impl Coordinator for Shared {
 
     async fn list_jobs(
         &self,
-        _request: Request<pb::ListJobsRequest>,
+        request: Request<pb::ListJobsRequest>,
     ) -> Result<Response<pb::ListJobsReply>, Status> {
+        read(&request, "ListJobs")?;
         let list = self.lock().list().map_err(status)?;
         Ok(Response::new(convert::jobs(list)))
     }
@@ -182,18 +236,26 @@ impl Coordinator for Shared {
         &self,
         request: Request<pb::CancelJobRequest>,
     ) -> Result<Response<pb::CancelJobReply>, Status> {
+        let auth = auth::of(&request)?;
+        let token = auth.user(
+            auth::caller(&request).as_ref(),
+            &request.get_ref().token,
+            auth::bearer(&request).as_deref(),
+            "CancelJob",
+        )?;
         let r = request.into_inner();
         let now = self.now_ms();
         self.lock()
-            .cancel(r.job_id, &r.token, now)
+            .cancel(r.job_id, &token, now)
             .map(|c| Response::new(convert::cancelled(c)))
             .map_err(status)
     }
 
     async fn list_workers(
         &self,
-        _request: Request<pb::ListWorkersRequest>,
+        request: Request<pb::ListWorkersRequest>,
     ) -> Result<Response<pb::ListWorkersReply>, Status> {
+        read(&request, "ListWorkers")?;
         let now = self.now_ms();
         let list = self.lock().list_workers(now);
         Ok(Response::new(convert::workers(list)))
@@ -203,6 +265,7 @@ impl Coordinator for Shared {
         &self,
         request: Request<pb::FetchFileRequest>,
     ) -> Result<Response<pb::FetchFileReply>, Status> {
+        read(&request, "FetchFile")?;
         let r = request.into_inner();
         let path = self.lock().file_path(r.job_id, &r.name).map_err(status)?;
         let data = tokio::fs::read(&path)
@@ -215,6 +278,12 @@ impl Coordinator for Shared {
         &self,
         request: Request<pb::EpochFailureReport>,
     ) -> Result<Response<pb::EpochFailureReply>, Status> {
+        let auth = auth::of(&request)?;
+        auth.worker(
+            auth::caller(&request),
+            request.get_ref().worker_id,
+            "ReportEpochFailure",
+        )?;
         let now = self.now_ms();
         let report = convert::epoch_failure(request.into_inner());
         let accepted = self.lock().report_failure(report, now);
@@ -227,8 +296,17 @@ impl Coordinator for Shared {
         &self,
         request: Request<pb::FetchFileRequest>,
     ) -> Result<Response<Self::FetchFileChunksStream>, Status> {
+        read(&request, "FetchFileChunks")?;
         let r = request.into_inner();
         let path = self.lock().file_path(r.job_id, &r.name).map_err(status)?;
         Ok(Response::new(Box::pin(crate::files::chunks(path))))
+    }
+
+    async fn join_cluster(
+        &self,
+        request: Request<pb::JoinClusterRequest>,
+    ) -> Result<Response<pb::JoinClusterReply>, Status> {
+        let auth = auth::of(&request)?;
+        auth.join(request.get_ref()).map(Response::new)
     }
 }

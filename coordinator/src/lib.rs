@@ -17,7 +17,11 @@
 //!   epochs are planned on the planner thread, never under the lock;
 //! - the API server sends HTTP/2 keepalives, so a peer that vanished is
 //!   found even on an idle stream.
+//! - the API is served with TLS (client certificates verified against the
+//!   cluster CA) unless the configuration says `insecure`; `auth` checks
+//!   the caller of every RPC.
 
+pub mod auth;
 pub mod config;
 pub mod dashboard;
 pub mod files;
@@ -84,7 +88,11 @@ pub async fn serve(
         cfg.data_root.clone(),
         cfg.state_dir.clone(),
         cfg.lease_ms,
-        cfg.token.clone(),
+        settings
+            .secrets
+            .token
+            .as_ref()
+            .map(|t| t.expose().to_string()),
     )
     .with_policy(cfg.policy());
     let resumed = service
@@ -124,9 +132,19 @@ pub async fn serve(
                 .with_context(|| format!("binding the dashboard address {http_addr}"))?;
             let bound = listener.local_addr()?;
             tracing::info!(listen_http = %bound, "dashboard listening");
+            let read_token = settings
+                .secrets
+                .read_token
+                .as_ref()
+                .map(|t| t.expose().to_string());
+            if read_token.is_none() && !cfg.open_reads && settings.tls.is_some() {
+                anyhow::bail!(
+                    "the dashboard ({http_addr}) would be open to anyone: set read_token_file (or the credential read_token), or open_reads = true"
+                );
+            }
             let backend = Arc::new(dashboard::CoordinatorBackend::new(
                 shared.clone(),
-                cfg.read_token.clone(),
+                read_token,
             ));
             tokio::spawn(async move {
                 let stop = async move {
@@ -165,8 +183,29 @@ pub async fn serve(
     let service = CoordinatorServer::new(shared)
         .max_decoding_message_size(paravol_proto::MAX_MESSAGE_BYTES)
         .max_encoding_message_size(paravol_proto::MAX_MESSAGE_BYTES);
+    let auth = Arc::new(auth::Auth::new(&settings));
+    let service = tonic::service::interceptor::InterceptedService::new(service, auth::layer(auth));
+    let mut server = server_builder();
+    if let Some(tls) = &settings.tls {
+        // Client certificates are verified against the CA when presented,
+        // and optional at the handshake: `JoinCluster` and token-carrying
+        // users come without one; `auth` decides per RPC.
+        let config = tonic::transport::ServerTlsConfig::new()
+            .identity(tonic::transport::Identity::from_pem(
+                &tls.cert_pem,
+                tls.key_pem(),
+            ))
+            .client_ca_root(tonic::transport::Certificate::from_pem(&tls.ca_pem))
+            .client_auth_optional(true);
+        server = server
+            .tls_config(config)
+            .context("the coordinator's TLS configuration")?;
+        tracing::info!(identity = %tls.identity, "mutual TLS on the coordinator API");
+    } else {
+        tracing::warn!(listen = %addr, "INSECURE: the coordinator API is plain text and trusts every client; for loopback experiments only");
+    }
     health.serving(addr).await;
-    server_builder()
+    server
         .add_service(health_service)
         .add_service(service)
         .serve_with_incoming_shutdown(

@@ -10,12 +10,12 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use paravol_proto::pb;
-use paravol_proto::pb::coordinator_client::CoordinatorClient;
-use tonic::transport::Channel;
+
+pub use super::access::{Access, Client, ClientArgs, connect};
 
 use paravol_daemon::signal::terminated;
 
-use super::exit::{self, Code, Exit};
+use super::exit::{Code, Exit};
 use crate::output;
 
 /// Arguments of `paravol worker`.
@@ -45,6 +45,47 @@ pub struct WorkerArgs {
     /// Serve this worker's /metrics and /healthz here (HOST:PORT).
     #[arg(long)]
     pub listen_http: Option<String>,
+    #[command(flatten)]
+    pub tls: DaemonTlsArgs,
+    /// A file holding the join token: joins the cluster when there is no certificate yet.
+    #[arg(long)]
+    pub join_token_file: Option<PathBuf>,
+    /// Where a joined worker keeps its certificate and key.
+    #[arg(long)]
+    pub state_dir: Option<PathBuf>,
+}
+
+/// The TLS flags of both daemons.
+#[derive(Debug, Args)]
+pub struct DaemonTlsArgs {
+    /// Plain text and no certificates: loopback experiments only.
+    #[arg(long)]
+    pub insecure: bool,
+    /// The cluster CA certificate (PEM).
+    #[arg(long)]
+    pub ca_file: Option<PathBuf>,
+    /// This node's certificate (PEM).
+    #[arg(long)]
+    pub cert_file: Option<PathBuf>,
+    /// This node's key (PEM).
+    #[arg(long)]
+    pub key_file: Option<PathBuf>,
+}
+
+impl DaemonTlsArgs {
+    fn set(self, env: &mut HashMap<String, String>) {
+        let path = |p: Option<PathBuf>| p.map(|p| p.to_string_lossy().into_owned());
+        for (k, v) in [
+            ("CA_FILE", path(self.ca_file)),
+            ("CERT_FILE", path(self.cert_file)),
+            ("KEY_FILE", path(self.key_file)),
+            ("INSECURE", self.insecure.then(|| "true".to_string())),
+        ] {
+            if let Some(v) = v {
+                env.insert(format!("PARAVOL_{k}"), v);
+            }
+        }
+    }
 }
 
 /// Arguments of `paravol coordinator`.
@@ -72,21 +113,23 @@ pub struct CoordinatorArgs {
     /// `dashboard on http://ADDR/` after it with `--listen-http`.
     #[arg(long)]
     pub print_addr: bool,
-}
-
-/// How to reach the coordinator.
-#[derive(Debug, Clone, Args)]
-pub struct ClientArgs {
-    /// The coordinator's address (`host:port`, or a URL).
-    #[arg(
-        long,
-        env = "PARAVOL_COORDINATOR",
-        default_value = "http://127.0.0.1:7700"
-    )]
-    pub coordinator: String,
-    /// Submission token.
-    #[arg(long, env = "PARAVOL_TOKEN", default_value = "")]
-    pub token: String,
+    #[command(flatten)]
+    pub tls: DaemonTlsArgs,
+    /// The CA key: lets workers join with the join token (signs their certificates).
+    #[arg(long)]
+    pub ca_key_file: Option<PathBuf>,
+    /// A file holding the join token.
+    #[arg(long)]
+    pub join_token_file: Option<PathBuf>,
+    /// A file holding the submission token.
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
+    /// A file holding the read token.
+    #[arg(long)]
+    pub read_token_file: Option<PathBuf>,
+    /// Reads (jobs, watch, fetch, workers, the dashboard) need no token.
+    #[arg(long)]
+    pub open_reads: bool,
 }
 
 /// Arguments of `paravol submit`.
@@ -178,9 +221,16 @@ pub fn worker(args: WorkerArgs) -> Result<()> {
     set("NAME", args.name);
     set("THREADS", args.threads.map(|t| t.to_string()));
     set("LISTEN_HTTP", args.listen_http);
-    // `host:port` means http://host:port, as for the client commands.
+    let path = |p: Option<PathBuf>| p.map(|p| p.to_string_lossy().into_owned());
+    set("JOIN_TOKEN_FILE", path(args.join_token_file));
+    set("STATE_DIR", path(args.state_dir));
+    let insecure = args.tls.insecure;
+    args.tls.set(&mut env);
+    // `host:port` means https://host:port (http:// with --insecure), as
+    // for the client commands.
+    let tls = !insecure && env.get("PARAVOL_INSECURE").is_none_or(|v| v != "true");
     if let Some(c) = env.get_mut("PARAVOL_COORDINATOR") {
-        *c = endpoint_url(c);
+        *c = endpoint_url(c, tls);
     }
     let settings = paravol_worker::config::WorkerConfig::load(args.config.as_deref(), &env)?;
     runtime()?.block_on(paravol_worker::run(settings, terminated(), None))
@@ -205,6 +255,13 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
     );
     set("LEASE_MS", args.lease_ms.map(|t| t.to_string()));
     set("LISTEN_HTTP", args.listen_http);
+    let path = |p: Option<PathBuf>| p.map(|p| p.to_string_lossy().into_owned());
+    set("CA_KEY_FILE", path(args.ca_key_file));
+    set("JOIN_TOKEN_FILE", path(args.join_token_file));
+    set("TOKEN_FILE", path(args.token_file));
+    set("READ_TOKEN_FILE", path(args.read_token_file));
+    set("OPEN_READS", args.open_reads.then(|| "true".to_string()));
+    args.tls.set(&mut env);
     let settings =
         paravol_coordinator::config::CoordinatorConfig::load(args.config.as_deref(), &env)?;
     let print = args.print_addr;
@@ -224,42 +281,22 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
     })
 }
 
-/// A coordinator address as a URL: `host:port` gets `http://` in front;
-/// an address with a scheme is taken as it is.
-pub fn endpoint_url(addr: &str) -> String {
+/// A coordinator address as a URL: `host:port` gets `https://` in front
+/// (`http://` when `tls` is false, i.e. `--insecure`); an address with a
+/// scheme is taken as it is.
+pub fn endpoint_url(addr: &str, tls: bool) -> String {
     let addr = addr.trim();
     if addr.contains("://") {
         addr.to_string()
     } else {
-        format!("http://{addr}")
+        let scheme = if tls { "https" } else { "http" };
+        format!("{scheme}://{addr}")
     }
 }
 
 /// The hint printed with an unreachable coordinator.
-const UNREACHABLE_HINT: &str =
+pub(crate) const UNREACHABLE_HINT: &str =
     "is it running? Pass --coordinator HOST:PORT or set PARAVOL_COORDINATOR";
-
-/// Connects to the coordinator; an unreachable one is one [`Exit`] line.
-pub async fn connect(addr: &str) -> Result<CoordinatorClient<Channel>> {
-    let url = endpoint_url(addr);
-    let client = match CoordinatorClient::connect(url.clone()).await {
-        Ok(c) => c,
-        Err(e) => {
-            return Err(Exit::new(
-                Code::Unreachable,
-                format!(
-                    "cannot reach the coordinator at {url} ({})",
-                    exit::root_cause(&e)
-                ),
-            )
-            .hint(UNREACHABLE_HINT)
-            .into());
-        }
-    };
-    Ok(client
-        .max_decoding_message_size(paravol_proto::MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(paravol_proto::MAX_MESSAGE_BYTES))
-}
 
 /// Turns an RPC status into an error that reads well, with the exit
 /// status it means.
@@ -272,7 +309,7 @@ pub fn rpc_error(s: tonic::Status) -> anyhow::Error {
         .into(),
         tonic::Code::Unauthenticated | tonic::Code::PermissionDenied => {
             Exit::new(Code::Refused, s.message())
-                .hint("pass --token or set PARAVOL_TOKEN")
+                .hint("pass --token-file (or --token), or a user certificate with --cert and --key")
                 .into()
         }
         tonic::Code::NotFound => anyhow::anyhow!("{}", s.message()),
@@ -392,19 +429,14 @@ impl Lines {
 }
 
 /// Fetches one of a job's files into `dir`.
-async fn fetch_into(
-    client: &mut CoordinatorClient<Channel>,
-    job: u64,
-    name: &str,
-    dir: &Path,
-) -> Result<()> {
+async fn fetch_into(client: &mut Client, job: u64, name: &str, dir: &Path) -> Result<()> {
     fetch(client, job, name, &dir.join(name)).await
 }
 
 /// Follows a job, downloading frames to `out`; progress on stderr as
 /// `progress` says.
 pub async fn follow(
-    client: &mut CoordinatorClient<Channel>,
+    client: &mut Client,
     job: u64,
     out: Option<&Path>,
     progress: Progress,
@@ -494,12 +526,7 @@ pub fn default_out(id: u64) -> PathBuf {
 
 /// Downloads file `name` of `job` to `dest`, streamed in chunks (any
 /// size), through a temporary file renamed into place.
-async fn fetch(
-    client: &mut CoordinatorClient<Channel>,
-    job: u64,
-    name: &str,
-    dest: &Path,
-) -> Result<()> {
+async fn fetch(client: &mut Client, job: u64, name: &str, dest: &Path) -> Result<()> {
     use std::io::Write;
     let mut stream = client
         .fetch_file_chunks(pb::FetchFileRequest {
@@ -532,11 +559,11 @@ pub fn submit(args: SubmitArgs) -> Result<()> {
     super::check::validate_for_submit(&args.job, &spec, args.data_root.as_deref())
         .map_err(|e| Exit::new(Code::Refused, format!("{e:#}")))?;
     runtime()?.block_on(async move {
-        let mut client = connect(&args.client.coordinator).await?;
+        let mut client = connect(&args.client.access()?).await?;
         let reply = client
             .submit_job(pb::SubmitJobRequest {
                 spec_toml: spec,
-                token: args.client.token.clone(),
+                token: args.client.access()?.token(),
             })
             .await
             .map_err(rpc_error)?
@@ -560,7 +587,7 @@ pub fn submit(args: SubmitArgs) -> Result<()> {
         let outcome = tokio::select! {
             r = follow(&mut client, id, Some(&out), progress) => r?,
             _ = tokio::signal::ctrl_c() => {
-                let url = endpoint_url(&args.client.coordinator);
+                let url = endpoint_url(&args.client.coordinator, args.client.ca.is_some());
                 return Err(Exit::new(
                     Code::Interrupted,
                     format!("interrupted: job {id} goes on on the coordinator"),
@@ -627,7 +654,7 @@ fn report(job: u64, o: &JobOutcome, out: Option<&Path>, json: bool) -> Result<()
 /// Runs `paravol watch`.
 pub fn watch(args: WatchArgs) -> Result<()> {
     runtime()?.block_on(async move {
-        let mut client = connect(&args.client.coordinator).await?;
+        let mut client = connect(&args.client.access()?).await?;
         let outcome = follow(&mut client, args.job, args.out.as_deref(), Progress::Shown).await?;
         report(args.job, &outcome, args.out.as_deref(), args.json)
     })
@@ -636,7 +663,7 @@ pub fn watch(args: WatchArgs) -> Result<()> {
 /// Runs `paravol jobs`.
 pub fn jobs(args: ListArgs) -> Result<()> {
     runtime()?.block_on(async move {
-        let mut client = connect(&args.client.coordinator).await?;
+        let mut client = connect(&args.client.access()?).await?;
         let reply = client.list_jobs(pb::ListJobsRequest {}).await.map_err(rpc_error)?.into_inner();
         if args.json {
             let rows: Vec<serde_json::Value> = reply
@@ -669,11 +696,11 @@ pub fn jobs(args: ListArgs) -> Result<()> {
 /// Runs `paravol cancel`.
 pub fn cancel(args: CancelArgs) -> Result<()> {
     runtime()?.block_on(async move {
-        let mut client = connect(&args.client.coordinator).await?;
+        let mut client = connect(&args.client.access()?).await?;
         let reply = client
             .cancel_job(pb::CancelJobRequest {
                 job_id: args.job,
-                token: args.client.token.clone(),
+                token: args.client.access()?.token(),
             })
             .await
             .map_err(rpc_error)?
@@ -692,11 +719,7 @@ pub fn cancel(args: CancelArgs) -> Result<()> {
 }
 
 /// Waits until `n` workers are ready (assignment streams open).
-pub async fn wait_for_workers(
-    client: &mut CoordinatorClient<Channel>,
-    n: usize,
-    timeout: Duration,
-) -> Result<()> {
+pub async fn wait_for_workers(client: &mut Client, n: usize, timeout: Duration) -> Result<()> {
     let started = Instant::now();
     loop {
         let ready = client

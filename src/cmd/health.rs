@@ -24,7 +24,7 @@ use crate::output;
 #[derive(Debug, Args)]
 pub struct HealthArgs {
     /// The daemon's gRPC address: the coordinator's API or a worker's gRPC
-    /// cell service (`host:port` or `http://host:port`).
+    /// cell service (`host:port`, `http://host:port` or `https://host:port`).
     #[arg(env = "PARAVOL_HEALTH_ADDR")]
     pub addr: String,
     /// The service to ask about ("" is the whole server; the coordinator's
@@ -37,6 +37,38 @@ pub struct HealthArgs {
     /// Print one JSON object.
     #[arg(long)]
     pub json: bool,
+    /// The cluster CA (PEM): ask over TLS (`host:port` then means https).
+    #[arg(long, env = "PARAVOL_CA")]
+    pub ca: Option<std::path::PathBuf>,
+    /// A client certificate (PEM), for a worker's cell-service port, which
+    /// takes only worker certificates.
+    #[arg(long, env = "PARAVOL_CERT", requires = "key")]
+    pub cert: Option<std::path::PathBuf>,
+    /// The client certificate's key (PEM).
+    #[arg(long, env = "PARAVOL_KEY", requires = "cert")]
+    pub key: Option<std::path::PathBuf>,
+}
+
+/// The TLS settings of a check: the CA, and a client identity.
+#[derive(Default)]
+struct Tls {
+    ca: Option<String>,
+    identity: Option<(String, String)>,
+}
+
+impl HealthArgs {
+    fn tls(&self) -> Result<Tls> {
+        let read = |p: &std::path::PathBuf| {
+            std::fs::read_to_string(p).map_err(|e| anyhow::anyhow!("reading {}: {e}", p.display()))
+        };
+        Ok(Tls {
+            ca: self.ca.as_ref().map(read).transpose()?,
+            identity: match (&self.cert, &self.key) {
+                (Some(c), Some(k)) => Some((read(c)?, read(k)?)),
+                _ => None,
+            },
+        })
+    }
 }
 
 /// What the daemon said.
@@ -47,11 +79,26 @@ enum Answer {
     Unreachable(String),
 }
 
-async fn ask(url: &str, service: &str, timeout: Duration) -> Answer {
-    let endpoint = match tonic::transport::Endpoint::from_shared(url.to_string()) {
+async fn ask(url: &str, tls: &Tls, service: &str, timeout: Duration) -> Answer {
+    let mut endpoint = match tonic::transport::Endpoint::from_shared(url.to_string()) {
         Ok(e) => e.connect_timeout(timeout).timeout(timeout),
         Err(e) => return Answer::Unreachable(format!("bad address: {e}")),
     };
+    if url.starts_with("https://") {
+        use tonic::transport::{Certificate, ClientTlsConfig, Identity};
+        let mut config = ClientTlsConfig::new();
+        match &tls.ca {
+            Some(ca) => config = config.ca_certificate(Certificate::from_pem(ca)),
+            None => return Answer::Refused("an https address needs --ca".into()),
+        }
+        if let Some((cert, key)) = &tls.identity {
+            config = config.identity(Identity::from_pem(cert, key));
+        }
+        endpoint = match endpoint.tls_config(config) {
+            Ok(e) => e,
+            Err(e) => return Answer::Refused(format!("TLS configuration: {e}")),
+        };
+    }
     let channel = match tokio::time::timeout(timeout, endpoint.connect()).await {
         Ok(Ok(c)) => c,
         Ok(Err(e)) => return Answer::Unreachable(super::exit::root_cause(&e)),
@@ -78,12 +125,13 @@ async fn ask(url: &str, service: &str, timeout: Duration) -> Answer {
 
 /// Runs `paravol health`.
 pub fn run(args: &HealthArgs) -> Result<()> {
-    let url = endpoint_url(&args.addr);
+    let tls = args.tls()?;
+    let url = endpoint_url(&args.addr, tls.ca.is_some());
     let timeout = Duration::from_secs_f64(args.timeout.clamp(0.05, 3600.0));
     let answer = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?
-        .block_on(ask(&url, &args.service, timeout));
+        .block_on(ask(&url, &tls, &args.service, timeout));
     let (status, detail, code) = match &answer {
         Answer::Status(ServingStatus::Serving) => ("SERVING", String::new(), None),
         Answer::Status(s) => (s.as_str_name(), String::new(), Some(Code::NotServing)),

@@ -1,8 +1,10 @@
 //! Command-line interface: argument types and dispatch.
 
+mod access;
 mod bench;
 mod bench_accuracy;
 mod bench_cluster;
+mod cert;
 mod check;
 mod cluster;
 mod convert;
@@ -70,6 +72,9 @@ enum Command {
     Completions(meta::CompletionsArgs),
     /// Print the man page (roff) of paravol and its commands.
     Man(meta::ManArgs),
+    /// The cluster CA and node certificates (mutual TLS on every link).
+    #[command(subcommand)]
+    Cert(cert::CertCommand),
 }
 
 /// Runs a parsed command line.
@@ -92,5 +97,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Health(args) => health::run(&args),
         Command::Completions(args) => meta::completions(&args),
         Command::Man(args) => meta::man(&args),
+        Command::Cert(cmd) => cert::run(cmd),
     }
 }

@@ -170,7 +170,7 @@ pub fn run(args: WorkersArgs) -> Result<()> {
         .enable_all()
         .build()?;
     rt.block_on(async move {
-        let mut client = connect(&args.client.coordinator).await?;
+        let mut client = connect(&args.client.access()?).await?;
         let list = |mut c: pb::coordinator_client::CoordinatorClient<_>| async move {
             let r = c
                 .list_workers(pb::ListWorkersRequest {})

@@ -152,6 +152,15 @@ pub fn assignment_epoch(a: &pb::Assignment) -> Option<EpochId> {
     }
 }
 
+/// The verified worker identity of a peer's cell-service request, put
+/// there by `links::cell_service_gate` (`None` in insecure mode): what the
+/// cell layer matches against the epoch's members.
+pub fn peer_of<T>(request: &tonic::Request<T>) -> Option<&paravol_daemon::tls::PeerIdentity> {
+    request
+        .extensions()
+        .get::<paravol_daemon::tls::PeerIdentity>()
+}
+
 /// A finished tile for the coordinator.
 pub fn tile(t: TileOut, worker: u32, incarnation: u128) -> pb::TileResult {
     let (incarnation, incarnation_hi) = paravol_proto::incarnation_to_wire(incarnation);
