@@ -13,6 +13,12 @@
 # PARAVOL_CLUSTER (default "paravol") prefixes the container names so that
 # two clusters can run side by side under different project names.
 #
+# Links are plain text (PARAVOL_INSECURE with PARAVOL_ALLOW_INSECURE_REMOTE,
+# which the daemons require off loopback): the private bridge network is the
+# trust boundary and only loopback reaches the published port. Certificates
+# from `paravol cert` are not mounted here yet; across real hosts use the
+# TLS procedure of docs/deploy.md.
+#
 # The coordinator's gRPC API is published on loopback only, on a free port
 # (PARAVOL_PUBLISH=7700 pins it); nothing else leaves the network.
 
@@ -25,6 +31,8 @@ x-worker: &worker
   environment: &worker-env
     PARAVOL_COORDINATOR: http://${PARAVOL_CLUSTER:-paravol}-coordinator:7700
     PARAVOL_LISTEN_GRPC: 0.0.0.0:7701
+    PARAVOL_INSECURE: "true"
+    PARAVOL_ALLOW_INSECURE_REMOTE: "true"
     PARAVOL_LISTEN_QUIC: 0.0.0.0:7702
     PARAVOL_HEARTBEAT_MS: "500"
     PARAVOL_DRAIN_MS: "2000"
@@ -41,6 +49,9 @@ services:
     hostname: ${PARAVOL_CLUSTER:-paravol}-coordinator
     environment:
       PARAVOL_LISTEN: 0.0.0.0:7700
+      # Plain text on the private network (see the note at the top).
+      PARAVOL_INSECURE: "true"
+      PARAVOL_ALLOW_INSECURE_REMOTE: "true"
       PARAVOL_STATE_DIR: /var/lib/paravol
       PARAVOL_DATA_ROOT: /srv/paravol/data
       PARAVOL_LEASE_MS: "3000"

@@ -19,9 +19,11 @@
 # task that stays unhealthy. The coordinator is published on port
 # PARAVOL_PUBLISH (default 7700) of every node through the routing mesh.
 #
-# Links are plain text for now (the coordinator, workers and clients on one
-# overlay network); when mutual TLS lands, its --insecure switch belongs in
-# the environment below.
+# Links are plain text for now (PARAVOL_INSECURE with
+# PARAVOL_ALLOW_INSECURE_REMOTE: the daemons refuse plain text off loopback
+# without it): the overlay network is the trust boundary. Mounting the
+# certificates of `paravol cert` as secrets is not wired here yet; across
+# real hosts use the TLS procedure of docs/deploy.md.
 
 version: "3.8"
 
@@ -30,6 +32,9 @@ services:
     image: paravol-coordinator:${PARAVOL_TAG:-latest}
     environment:
       PARAVOL_LISTEN: 0.0.0.0:7700
+      # Plain text on the private network (see the note at the top).
+      PARAVOL_INSECURE: "true"
+      PARAVOL_ALLOW_INSECURE_REMOTE: "true"
       PARAVOL_STATE_DIR: /var/lib/paravol
       PARAVOL_DATA_ROOT: /srv/paravol/data
       PARAVOL_LEASE_MS: "3000"
@@ -62,6 +67,8 @@ services:
     environment:
       PARAVOL_COORDINATOR: http://coordinator:7700
       PARAVOL_LISTEN_GRPC: 0.0.0.0:7701
+      PARAVOL_INSECURE: "true"
+      PARAVOL_ALLOW_INSECURE_REMOTE: "true"
       PARAVOL_LISTEN_QUIC: 0.0.0.0:7702
       PARAVOL_ADVERTISE_GRPC: "{{.Task.Name}}:7701"
       PARAVOL_ADVERTISE_QUIC: "{{.Task.Name}}:7702"
