@@ -632,6 +632,7 @@ async fn a_worker_without_the_dataset_is_reported_blocklisted_and_a_job_none_can
     let lacking = Command::new(exe())
         .args([
             "worker",
+            "--insecure",
             "--listen-grpc",
             "127.0.0.1:0",
             "--listen-quic",
@@ -704,6 +705,7 @@ async fn forged_tiles_from_a_registered_client_are_refused_and_a_late_worker_joi
     let rogue = client
         .register(pb::RegisterRequest {
             name: "rogue".into(),
+            version: env!("CARGO_PKG_VERSION").into(),
             ..Default::default()
         })
         .await

@@ -61,7 +61,7 @@ fn wait_health(addr: &str, code: i32) -> Output {
 
 fn coordinator(dir: &Path, port: u16, notify: Option<&Path>) -> Child {
     let mut cmd = Command::new(exe());
-    cmd.args(["coordinator", "--lease-ms", "2000"])
+    cmd.args(["coordinator", "--insecure", "--lease-ms", "2000"])
         .args(["--listen", &format!("127.0.0.1:{port}")])
         .arg("--state-dir")
         .arg(dir.join("state"))
@@ -78,14 +78,21 @@ fn coordinator(dir: &Path, port: u16, notify: Option<&Path>) -> Child {
 
 fn worker(dir: &Path, coordinator: &str, grpc_port: u16, notify: Option<&Path>) -> Child {
     let mut cmd = Command::new(exe());
-    cmd.args(["worker", "--listen-quic", "127.0.0.1:0", "--threads", "1"])
-        .args(["--listen-grpc", &format!("127.0.0.1:{grpc_port}")])
-        .args(["--coordinator", coordinator, "--data-root"])
-        .arg(dir)
-        .env("PARAVOL_LOG", "info")
-        .env("PARAVOL_HEARTBEAT_MS", "200")
-        .stdout(Stdio::null())
-        .stderr(std::fs::File::create(dir.join("worker.log")).unwrap());
+    cmd.args([
+        "worker",
+        "--insecure",
+        "--listen-quic",
+        "127.0.0.1:0",
+        "--threads",
+        "1",
+    ])
+    .args(["--listen-grpc", &format!("127.0.0.1:{grpc_port}")])
+    .args(["--coordinator", coordinator, "--data-root"])
+    .arg(dir)
+    .env("PARAVOL_LOG", "info")
+    .env("PARAVOL_HEARTBEAT_MS", "200")
+    .stdout(Stdio::null())
+    .stderr(std::fs::File::create(dir.join("worker.log")).unwrap());
     if let Some(sock) = notify {
         cmd.env("NOTIFY_SOCKET", sock);
     }

@@ -133,7 +133,7 @@ async fn a_client_without_a_certificate_cannot_register_send_tiles_or_peer_messa
         quic_addr: "127.0.0.1:1".into(),
         quic_cert: vec![],
         threads: 1,
-        version: String::new(),
+        version: env!("CARGO_PKG_VERSION").into(),
     };
     let e = anon.register(hello.clone()).await.unwrap_err();
     assert_eq!(e.code(), tonic::Code::Unauthenticated, "{e:?}");
@@ -275,7 +275,7 @@ async fn a_worker_certificate_cannot_speak_for_another_worker() {
             quic_addr: "127.0.0.1:1".into(),
             quic_cert: vec![1, 2, 3],
             threads: 1,
-            version: String::new(),
+            version: env!("CARGO_PKG_VERSION").into(),
         })
         .await
         .unwrap()

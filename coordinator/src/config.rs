@@ -411,7 +411,7 @@ mod tests {
             ("PARAVOL_ASSEMBLY_MEMORY".to_string(), "64MiB".to_string()),
         ]
         .into();
-        let p = CoordinatorConfig::load(None, &policy)
+        let p = CoordinatorConfig::load(None, &insecure(policy))
             .unwrap()
             .config
             .policy();
@@ -431,7 +431,9 @@ mod tests {
             ("PARAVOL_ASSEMBLY_MEMORY", "1KiB", "assembly_memory"),
         ] {
             let env: HashMap<String, String> = [(key.to_string(), value.to_string())].into();
-            let err = CoordinatorConfig::load(None, &env).unwrap_err().to_string();
+            let err = CoordinatorConfig::load(None, &insecure(env))
+                .unwrap_err()
+                .to_string();
             assert!(err.contains(field), "{key}={value}: {err}");
         }
         let bad: HashMap<String, String> =

@@ -172,7 +172,11 @@ impl WorkerConfig {
     }
 
     /// Checks every field.
-    pub fn check(self) -> Result<Settings, ConfigError> {
+    pub fn check(mut self) -> Result<Settings, ConfigError> {
+        // The default coordinator, in the scheme the mode speaks.
+        if self.insecure && self.coordinator == "https://127.0.0.1:7700" {
+            self.coordinator = "http://127.0.0.1:7700".into();
+        }
         let addr = |field: &'static str, s: &str| {
             s.parse::<SocketAddr>().map_err(|e| {
                 ConfigError::field::<WorkerConfig>(
