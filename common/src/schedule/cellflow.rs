@@ -94,10 +94,7 @@ impl CellFlowPhase {
             .filter(|p| !p.jump && p.algorithm == phase.algorithm)
             .map(|p| {
                 let cells = padding_of(ctx, &p.frames, &stripes, &mut walked);
-                let n = ctx.plan.nodes.len() as u32;
-                let me = ctx.me.0;
-                let left = NodeId((me + n - 1) % n);
-                let right = NodeId((me + 1) % n);
+                let (left, right) = ring_neighbours(&ctx.plan.nodes, ctx.me);
                 for (i, &id) in cells.iter().filter(|id| !padding.contains(id)).enumerate() {
                     if pinned.len() >= fits {
                         break;
@@ -161,5 +158,34 @@ impl CellFlowPhase {
                 ctx.cells.drop_cell(id);
             }
         }
+    }
+}
+
+/// The nodes before and after `me` on the ring of stripes, which are dealt
+/// by position in `nodes` (stripe s to `nodes[s % n]`). Node ids are any
+/// u32 (the coordinator never reuses one), so the ring is by position, not
+/// by id; a node outside `nodes` is its own neighbour.
+fn ring_neighbours(nodes: &[NodeId], me: NodeId) -> (NodeId, NodeId) {
+    let n = nodes.len();
+    match nodes.iter().position(|&x| x == me) {
+        Some(i) if n > 0 => (nodes[(i + n - 1) % n], nodes[(i + 1) % n]),
+        _ => (me, me),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ring_neighbours_go_by_position_not_by_id() {
+        // Ids as a coordinator deals them: from 1, with gaps (never reused).
+        let nodes = [NodeId(3), NodeId(7), NodeId(12)];
+        assert_eq!(ring_neighbours(&nodes, NodeId(3)), (NodeId(12), NodeId(7)));
+        assert_eq!(ring_neighbours(&nodes, NodeId(7)), (NodeId(3), NodeId(12)));
+        assert_eq!(ring_neighbours(&nodes, NodeId(12)), (NodeId(7), NodeId(3)));
+        // Two nodes are each other's neighbours on both sides.
+        let pair = [NodeId(1), NodeId(2)];
+        assert_eq!(ring_neighbours(&pair, NodeId(1)), (NodeId(2), NodeId(2)));
     }
 }
