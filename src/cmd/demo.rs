@@ -374,7 +374,7 @@ async fn demo(args: &DemoArgs, cluster: &LocalCluster) -> Result<()> {
     let misses = stats.cache_misses as f64;
     output::line(&format!(
         "rendered {} frames {}x{} of capsid {}^3 on {} workers in {:.1} s",
-        outcome.frames, args.size, args.size, args.size, stats.workers, outcome.seconds
+        outcome.frames, args.size, args.size, args.size, args.workers, outcome.seconds
     ));
     output::line(&format!(
         "  frame time          {:.1} ms/frame (wall, including start-up)",
