@@ -116,7 +116,8 @@ fn a_cancelled_job_is_status_6_and_submit_shows_progress_without_a_terminal() {
     std::fs::write(dir.join("job.toml"), SCENE_JOB).unwrap();
     // A coordinator without workers: the job stays queued.
     let (c, url) = start_coordinator(&dir, free_port(), "cancel");
-    let mut guard = Guard(vec![c]);
+    // Killed when the test ends, however it ends.
+    let _guard = Guard(vec![c]);
     let addr = url.trim_start_matches("http://").to_string();
     let mut submit = Command::new(exe())
         .args(["submit", "job.toml", "--coordinator", &addr])
@@ -168,7 +169,6 @@ fn a_cancelled_job_is_status_6_and_submit_shows_progress_without_a_terminal() {
     assert_eq!(v["id"], id);
     // The default download directory is per job.
     assert!(dir.join(format!("out/job-{id}")).is_dir());
-    drop(guard.0.pop());
 }
 
 #[test]
