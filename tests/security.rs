@@ -457,6 +457,16 @@ async fn users_need_tokens_or_certificates_and_tokens_are_never_echoed() {
     let mut anon = CoordinatorClient::new(tls::channel(&url, &pki, None).await);
     let e = anon.list_jobs(pb::ListJobsRequest {}).await.unwrap_err();
     assert_eq!(e.code(), tonic::Code::Unauthenticated);
+    // The chunked download is a read too: refused without a token.
+    let e = anon
+        .fetch_file_chunks(pb::FetchFileRequest {
+            job_id: 1,
+            name: "animation.gif".into(),
+        })
+        .await
+        .err()
+        .expect("an anonymous chunked fetch is refused");
+    assert_eq!(e.code(), tonic::Code::Unauthenticated);
     let bearer = |t: &str, m: pb::ListJobsRequest| {
         let mut r = tonic::Request::new(m);
         r.metadata_mut()
