@@ -458,14 +458,15 @@ async fn users_need_tokens_or_certificates_and_tokens_are_never_echoed() {
     let e = anon.list_jobs(pb::ListJobsRequest {}).await.unwrap_err();
     assert_eq!(e.code(), tonic::Code::Unauthenticated);
     // The chunked download is a read too: refused without a token.
-    let e = anon
+    let Err(e) = anon
         .fetch_file_chunks(pb::FetchFileRequest {
             job_id: 1,
             name: "animation.gif".into(),
         })
         .await
-        .err()
-        .expect("an anonymous chunked fetch is refused");
+    else {
+        panic!("an anonymous chunked fetch was answered");
+    };
     assert_eq!(e.code(), tonic::Code::Unauthenticated);
     let bearer = |t: &str, m: pb::ListJobsRequest| {
         let mut r = tonic::Request::new(m);
