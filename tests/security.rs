@@ -312,6 +312,7 @@ async fn a_worker_certificate_cannot_speak_for_another_worker() {
                     worker_id: w0.worker_id,
                     incarnation,
                     incarnation_hi: 0,
+                    ..Default::default()
                 })
                 .await
                 .unwrap_err(),

@@ -105,11 +105,21 @@ impl Coordinator for Shared {
         let now = self.now_ms();
         let r = request.into_inner();
         let incarnation = paravol_proto::incarnation_from_wire(r.incarnation, r.incarnation_hi);
+        if r.drain {
+            let reply = self.lock().drain(r.worker_id, incarnation, now);
+            return Ok(Response::new(pb::LeaveReply {
+                ok: reply.is_some(),
+                released: reply.is_some_and(|d| d.released),
+            }));
+        }
         let ok = self.lock().leave(r.worker_id, incarnation, now);
         if ok {
             auth.unbind(r.worker_id);
         }
-        Ok(Response::new(pb::LeaveReply { ok }))
+        Ok(Response::new(pb::LeaveReply {
+            ok,
+            released: ok,
+        }))
     }
 
     type AssignmentsStream = Boxed<pb::Assignment>;
@@ -285,8 +295,14 @@ impl Coordinator for Shared {
             "ReportEpochFailure",
         )?;
         let now = self.now_ms();
-        let report = convert::epoch_failure(request.into_inner());
-        let accepted = self.lock().report_failure(report, now);
+        let r = request.into_inner();
+        let unreachable = r.unreachable_peers.clone();
+        let report = convert::epoch_failure(r);
+        let accepted = if unreachable.is_empty() {
+            self.lock().report_failure(report, now)
+        } else {
+            self.lock().report_unreachable(report, &unreachable, now)
+        };
         Ok(Response::new(pb::EpochFailureReply { accepted }))
     }
 

@@ -8,6 +8,8 @@
 #   stage `paravol`      the binary alone; runs any subcommand (CLI use)
 #   stage `coordinator`  `paravol coordinator`, gRPC API on TCP 7700
 #   stage `worker`       `paravol worker`, cells on TCP 7701 (gRPC) and UDP 7702 (QUIC)
+#   stage `probe`        the binary plus `rogue`, a hostile client without a
+#                        certificate (deploy/docker/faults.sh; build.sh --probe)
 #
 # Health: each daemon stage has a HEALTHCHECK that runs `paravol health`
 # (the gRPC health service) against its own port, PARAVOL_HEALTH_ADDR; move
@@ -55,8 +57,14 @@ EXPOSE 7701/tcp 7702/udp
 ENV PARAVOL_HEALTH_ADDR=127.0.0.1:7701
 HEALTHCHECK --interval=5s --timeout=4s --start-period=20s --retries=3 \
     CMD ["/usr/local/bin/paravol", "health", "--timeout", "3"]
-# SIGTERM: the worker leaves the cluster (waiting at most drain_ms, 2 s by
-# default, for the coordinator) and exits 0; `docker stop -t` must allow
-# longer than that.
+# SIGTERM: the worker drains (keeps its current epoch until the coordinator
+# releases it at the job's next written frame, at most drain_timeout_ms,
+# 30 s by default), leaves the cluster and exits 0; `docker stop -t` must
+# allow longer than that.
 STOPSIGNAL SIGTERM
 CMD ["worker"]
+
+# Last, so that building the other stages never needs it.
+FROM paravol AS probe
+COPY probe/ /
+ENTRYPOINT ["/usr/local/bin/rogue"]

@@ -8,11 +8,18 @@
 #   paravol-coordinator  `paravol coordinator`
 #   paravol-worker       `paravol worker`
 #
-#   deploy/docker/build.sh [--no-cargo] [--tag TAG]
+#   paravol-probe        the binary plus `rogue` (examples/rogue.rs), a hostile
+#                        client without a certificate (only with --probe)
 #
-#   --no-cargo  use the existing target/release/paravol instead of running
-#               `cargo build --release` first
-#   --tag TAG   image tag (default: latest)
+#   deploy/docker/build.sh [--no-cargo] [--binary PATH] [--probe PATH] [--tag TAG]
+#
+#   --no-cargo     use the existing target/release/paravol instead of running
+#                  `cargo build --release` first
+#   --binary PATH  put this paravol binary in the images (e.g. the optimised
+#                  dev build target/debug/paravol); implies --no-cargo
+#   --probe PATH   also build paravol-probe with this `rogue` binary
+#                  (cargo build --example rogue)
+#   --tag TAG      image tag (default: latest)
 #
 # The context goes to target/docker-context (PARAVOL_DOCKER_CONTEXT
 # overrides it).
@@ -23,10 +30,14 @@ repo="$(cd "$here/../.." && pwd)"
 context="${PARAVOL_DOCKER_CONTEXT:-$repo/target/docker-context}"
 cargo=1
 tag=latest
+binary=""
+probe=""
 
 while [ $# -gt 0 ]; do
     case "$1" in
         --no-cargo) cargo=0 ;;
+        --binary) binary="${2:?--binary needs a path}"; cargo=0; shift ;;
+        --probe) probe="${2:?--probe needs a path}"; shift ;;
         --tag) tag="${2:?--tag needs a value}"; shift ;;
         -h|--help) awk 'NR > 1 && /^#/ { sub(/^# ?/, ""); print; next } NR > 1 { exit }' "${BASH_SOURCE[0]}"; exit 0 ;;
         *) echo "build.sh: unknown argument '$1'" >&2; exit 2 ;;
@@ -40,8 +51,9 @@ if [ "$cargo" = 1 ]; then
     log "cargo build --release"
     (cd "$repo" && cargo build --release --bin paravol)
 fi
-binary="$repo/target/release/paravol"
+binary="${binary:-$repo/target/release/paravol}"
 [ -x "$binary" ] || { log "no binary at $binary"; exit 1; }
+[ -z "$probe" ] || [ -x "$probe" ] || { log "no probe binary at $probe"; exit 1; }
 
 # A fresh context: rootfs/ (owned by root in the image) and state/ (owned by
 # the unprivileged user).
@@ -55,6 +67,11 @@ chmod 1777 "$context/state/tmp"
 # symbol table stays, so panics still name functions.
 objcopy --strip-debug "$binary" "$context/rootfs/usr/local/bin/paravol"
 chmod 0755 "$context/rootfs/usr/local/bin/paravol"
+mkdir -p "$context/probe/usr/local/bin"
+if [ -n "$probe" ]; then
+    objcopy --strip-debug "$probe" "$context/probe/usr/local/bin/rogue"
+    chmod 0755 "$context/probe/usr/local/bin/rogue"
+fi
 
 # Every library ldd resolves, and the loader, at the same absolute paths
 # (symbolic links followed, so the image holds real files). linux-vdso has no
@@ -85,7 +102,9 @@ cp "$here/Dockerfile" "$context/Dockerfile"
 if ! docker buildx version >/dev/null 2>&1; then
     export DOCKER_BUILDKIT=0
 fi
-for target in paravol coordinator worker; do
+targets="paravol coordinator worker"
+[ -z "$probe" ] || targets="$targets probe"
+for target in $targets; do
     case "$target" in
         paravol) image="paravol:$tag" ;;
         *) image="paravol-$target:$tag" ;;
@@ -93,4 +112,4 @@ for target in paravol coordinator worker; do
     log "docker build --target $target -t $image"
     docker build --quiet --target "$target" -t "$image" "$context" >/dev/null
 done
-docker image ls --format '{{.Repository}}:{{.Tag}} {{.Size}}' | grep -E '^paravol(-worker|-coordinator)?:' >&2
+docker image ls --format '{{.Repository}}:{{.Tag}} {{.Size}}' | grep -E '^paravol(-worker|-coordinator|-probe)?:' >&2

@@ -1,6 +1,9 @@
 #!/usr/bin/env bash
-# Smoke test of the container deployment: builds the images, starts
-# compose.yaml (one coordinator, three workers on a user network), waits for
+# Smoke test of the container deployment: builds the images, makes the
+# cluster's certificates (deploy/docker/pki.sh: a CA and the coordinator's
+# certificate from `paravol cert`, a join token for the workers), starts
+# compose.yaml (one coordinator, three workers on a user network, mutual
+# TLS on every link; the host's CLI uses a user certificate), waits for
 # the three workers, submits a small capsid job over gRPC and again over QUIC
 # from the host with `paravol submit`, checks that all frames arrive, that
 # they are byte-identical to a single-process `paravol render` of the same
@@ -9,9 +12,12 @@
 # torn down on exit, also on failure or Ctrl-C; the exit status is non-zero
 # on any failure.
 #
-#   deploy/docker/smoke.sh [--no-build] [--keep-logs DIR]
+#   deploy/docker/smoke.sh [--no-build] [--binary PATH] [--keep-logs DIR]
 #
 #   --no-build       reuse the images from an earlier deploy/docker/build.sh
+#   --binary PATH    build the images from this binary (e.g. the optimised
+#                    dev build target/debug/paravol) instead of a release
+#                    build; also the host's CLI
 #   --keep-logs DIR  write every container's log to DIR before teardown
 #
 # Environment: PARAVOL_SMOKE_TIMEOUT (seconds to wait for the workers, and
@@ -22,9 +28,11 @@ here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 repo="$(cd "$here/../.." && pwd)"
 build=1
 keep_logs=""
+binary=""
 while [ $# -gt 0 ]; do
     case "$1" in
         --no-build) build=0 ;;
+        --binary) binary="${2:?--binary needs a path}"; shift ;;
         --keep-logs) keep_logs="${2:?--keep-logs needs a directory}"; shift ;;
         -h|--help) awk 'NR > 1 && /^#/ { sub(/^# ?/, ""); print; next } NR > 1 { exit }' "${BASH_SOURCE[0]}"; exit 0 ;;
         *) echo "smoke.sh: unknown argument '$1'" >&2; exit 2 ;;
@@ -83,11 +91,17 @@ trap cleanup EXIT
 trap 'exit 130' INT TERM
 
 if [ "$build" = 1 ]; then
-    say "building the binary and the images"
-    "$here/build.sh" >"$work/build.log" 2>&1 || { cat "$work/build.log"; fail "build.sh failed"; }
+    say "building the images${binary:+ from $binary}"
+    "$here/build.sh" ${binary:+--binary "$binary"} >"$work/build.log" 2>&1 || { cat "$work/build.log"; fail "build.sh failed"; }
 fi
-paravol="$repo/target/release/paravol"
+paravol="${binary:-$repo/target/release/paravol}"
 [ -x "$paravol" ] || fail "no host binary at $paravol"
+# The certificates: the coordinator is dialled by its container name.
+export PARAVOL_PKI="$work/pki"
+"$here/pki.sh" "$PARAVOL_PKI" --name "$PARAVOL_CLUSTER-coordinator" --paravol "$paravol" 2>/dev/null \
+    || fail "pki.sh failed"
+export PARAVOL_CA="$PARAVOL_PKI/user/ca.pem" PARAVOL_CERT="$PARAVOL_PKI/user/user.pem" \
+    PARAVOL_KEY="$PARAVOL_PKI/user/user.key"
 for image in paravol-coordinator:latest paravol-worker:latest; do
     docker image inspect "$image" >/dev/null 2>&1 || fail "image $image is missing (run build.sh)"
 done
@@ -96,7 +110,7 @@ say "starting the cluster (project $COMPOSE_PROJECT_NAME, subnet $PARAVOL_SUBNET
 compose up -d >"$work/up.log" 2>&1 || { cat "$work/up.log"; fail "compose up failed"; }
 published="$(compose port coordinator 7700 | tail -n 1)"
 [ -n "$published" ] || fail "the coordinator's port is not published"
-url="http://$published"
+url="https://$published"
 export PARAVOL_COORDINATOR="$url"
 say "coordinator at $url"
 

@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # Tests the swarm stack (deploy/docker/stack.yaml) end to end: builds the
-# images (deploy/docker/build.sh), makes this host a single-node swarm if it
+# images (deploy/docker/build.sh), makes the certificates
+# (deploy/docker/pki.sh; they reach the tasks as swarm secrets, the host's
+# CLI uses the user certificate), makes this host a single-node swarm if it
 # is in none, deploys the stack, waits until the coordinator and the three
 # workers are healthy (`paravol health`, the images' HEALTHCHECK) and
 # registered, submits the smoke job (deploy/docker/smoke-job.toml) with
@@ -9,9 +11,11 @@
 # script created the swarm, leaves it. Clean-up runs on exit, on failure and
 # on Ctrl-C; the exit status is non-zero on any failure.
 #
-#   deploy/docker/stack.sh [--no-build] [--keep-logs DIR]
+#   deploy/docker/stack.sh [--no-build] [--binary PATH] [--keep-logs DIR]
 #
 #   --no-build       reuse the images from an earlier deploy/docker/build.sh
+#   --binary PATH    build the images from this binary (e.g. target/debug/paravol)
+#                    instead of a release build; also the host's CLI
 #   --keep-logs DIR  write each service's log to DIR before clean-up
 #
 # Environment: PARAVOL_STACK_TIMEOUT (seconds to wait for the services and
@@ -23,9 +27,11 @@ here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 repo="$(cd "$here/../.." && pwd)"
 build=1
 keep_logs=""
+binary=""
 while [ $# -gt 0 ]; do
     case "$1" in
         --no-build) build=0 ;;
+        --binary) binary="${2:?--binary needs a path}"; shift ;;
         --keep-logs) keep_logs="${2:?--keep-logs needs a directory}"; shift ;;
         -h|--help) awk 'NR > 1 && /^#/ { sub(/^# ?/, ""); print; next } NR > 1 { exit }' "${BASH_SOURCE[0]}"; exit 0 ;;
         *) echo "stack.sh: unknown argument '$1'" >&2; exit 2 ;;
@@ -47,7 +53,7 @@ if [ -z "${PARAVOL_PUBLISH:-}" ]; then
     PARAVOL_PUBLISH=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])' 2>/dev/null || echo 17700)
 fi
 export PARAVOL_PUBLISH
-url="127.0.0.1:$PARAVOL_PUBLISH"
+url="https://127.0.0.1:$PARAVOL_PUBLISH"
 work="$(mktemp -d "${TMPDIR:-/tmp}/paravol-stack.XXXXXX")"
 created_swarm=0
 deployed=0
@@ -97,11 +103,15 @@ trap cleanup EXIT
 trap 'exit 130' INT TERM
 
 if [ "$build" = 1 ]; then
-    say "building the binary and the images"
-    "$here/build.sh" >"$work/build.log" 2>&1 || { tail -n 30 "$work/build.log"; fail "build.sh failed"; }
+    say "building the images${binary:+ from $binary}"
+    "$here/build.sh" ${binary:+--binary "$binary"} >"$work/build.log" 2>&1 || { tail -n 30 "$work/build.log"; fail "build.sh failed"; }
 fi
-paravol="$repo/target/release/paravol"
+paravol="${binary:-$repo/target/release/paravol}"
 [ -x "$paravol" ] || fail "no host binary at $paravol"
+export PARAVOL_PKI="$work/pki"
+"$here/pki.sh" "$PARAVOL_PKI" --name coordinator --paravol "$paravol" 2>/dev/null || fail "pki.sh failed"
+export PARAVOL_CA="$PARAVOL_PKI/user/ca.pem" PARAVOL_CERT="$PARAVOL_PKI/user/user.pem" \
+    PARAVOL_KEY="$PARAVOL_PKI/user/user.key"
 for image in paravol-coordinator:latest paravol-worker:latest; do
     docker image inspect "$image" >/dev/null 2>&1 || fail "image $image is missing (run build.sh)"
 done

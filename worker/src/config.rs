@@ -26,6 +26,8 @@ const FIELDS: &[&str] = &[
     "threads",
     "heartbeat_ms",
     "drain_ms",
+    "drain_timeout_ms",
+    "peer_timeout_ms",
     "insecure",
     "allow_insecure_remote",
     "ca_file",
@@ -67,6 +69,15 @@ pub struct WorkerConfig {
     /// After SIGTERM, the longest wait (ms) for the coordinator to take
     /// this worker's leave, so its work moves to the others at once.
     pub drain_ms: u64,
+    /// After SIGTERM, the longest time (ms) the worker keeps rendering its
+    /// current epoch before it leaves: it takes no new work and leaves as
+    /// soon as the coordinator releases it (at the job's next written
+    /// frame, when its tiles are re-dealt); 0 leaves at once.
+    pub drain_timeout_ms: u64,
+    /// The peer timeout (ms): a peer of the epoch not reached within it
+    /// (connect, HTTP/2 or QUIC keepalive, a blocked write) is reported to
+    /// the coordinator as unreachable.
+    pub peer_timeout_ms: u64,
     /// Plain text, no certificates: for loopback experiments only (refused
     /// on non-loopback addresses unless `allow_insecure_remote`).
     pub insecure: bool,
@@ -101,6 +112,8 @@ impl Default for WorkerConfig {
             threads: 0,
             heartbeat_ms: 500,
             drain_ms: 2000,
+            drain_timeout_ms: 30_000,
+            peer_timeout_ms: 2000,
             insecure: false,
             allow_insecure_remote: false,
             ca_file: None,
@@ -135,6 +148,10 @@ pub struct Settings {
     pub heartbeat: Duration,
     /// The longest wait for the coordinator to take the leave on SIGTERM.
     pub drain: Duration,
+    /// The longest time the worker keeps its epoch after SIGTERM.
+    pub drain_timeout: Duration,
+    /// The peer timeout.
+    pub peer_timeout: Duration,
     /// The join token (from its file or credential), if any.
     pub join_token: Option<Secret>,
 }
@@ -203,6 +220,18 @@ impl WorkerConfig {
                 format!("{} must be between 50 and 60000", self.heartbeat_ms),
             ));
         }
+        if self.drain_timeout_ms > 3_600_000 {
+            return Err(ConfigError::field::<WorkerConfig>(
+                "drain_timeout_ms",
+                format!("{} is over an hour", self.drain_timeout_ms),
+            ));
+        }
+        if !(200..=600_000).contains(&self.peer_timeout_ms) {
+            return Err(ConfigError::field::<WorkerConfig>(
+                "peer_timeout_ms",
+                format!("{} must be between 200 and 600000", self.peer_timeout_ms),
+            ));
+        }
         if self.threads > 4096 {
             return Err(ConfigError::field::<WorkerConfig>(
                 "threads",
@@ -249,6 +278,8 @@ impl WorkerConfig {
             http,
             heartbeat: Duration::from_millis(self.heartbeat_ms),
             drain: Duration::from_millis(self.drain_ms),
+            drain_timeout: Duration::from_millis(self.drain_timeout_ms),
+            peer_timeout: Duration::from_millis(self.peer_timeout_ms),
             config: self,
         })
     }
@@ -283,6 +314,7 @@ mod tests {
         assert_eq!(s.config.coordinator, "http://10.0.0.1:7700");
         assert_eq!(s.heartbeat, Duration::from_millis(900));
         assert_eq!(s.config.data_root, PathBuf::from("/srv/data"));
+        assert_eq!(s.drain_timeout, Duration::from_secs(30));
     }
 
     #[test]

@@ -136,6 +136,7 @@ pub fn epoch_failure(f: EpochFailed, worker: u32, incarnation: u128) -> pb::Epoc
         job_id: f.epoch.job,
         epoch: f.epoch.epoch,
         causes: f.causes,
+        ..Default::default()
     }
 }
 

@@ -19,7 +19,16 @@
 //!   and messages and tiles of other epochs are dropped or refused;
 //! - `run` takes its configuration as values and a shutdown future, so
 //!   tests run workers with their own settings; it needs tokio's
-//!   multi-thread runtime (job set-up runs in `block_in_place`).
+//!   multi-thread runtime (job set-up runs in `block_in_place`);
+//! - drain (the shutdown future completed: SIGTERM): the worker turns
+//!   NOT_SERVING, asks the coordinator to drain it (`Leave` with `drain`),
+//!   registers no more, keeps rendering its current epoch until the
+//!   coordinator releases it (ends that epoch at the job's next written
+//!   frame and re-deals its tiles) or `drain_timeout_ms` passes, then
+//!   leaves; with nothing running it leaves at once;
+//! - a peer of the epoch not reached within `peer_timeout_ms` is reported
+//!   to the coordinator (`ReportEpochFailure` with `unreachable_peers`),
+//!   which decides whom to drop (`net::Unreachable`).
 
 pub mod config;
 pub mod epoch;
@@ -48,7 +57,8 @@ use tonic::transport::Channel;
 
 use crate::config::Settings;
 use crate::grpc::{EpochStart, Order};
-use crate::net::{Route, Router};
+use crate::epoch::EpochId;
+use crate::net::{PeerWatch, Route, Router, Unreachable};
 use crate::runner::{EpochFailed, Outputs, Runner, TileOut};
 
 /// The deadline of each unary call to the coordinator.
@@ -191,6 +201,8 @@ pub async fn run(
         .clone()
         .unwrap_or_else(|| quic_addr.to_string());
     let worker = Worker {
+        draining: std::sync::atomic::AtomicBool::new(false),
+        running: tokio::sync::watch::Sender::new(None),
         settings: settings.clone(),
         router,
         endpoint,
@@ -201,17 +213,31 @@ pub async fn run(
         metrics,
         health,
     };
+    let serve = worker.serve();
+    tokio::pin!(serve);
     tokio::select! {
-        r = worker.serve() => r,
-        () = shutdown => {
-            worker.health.draining().await;
-            worker.leave().await;
-            Ok(())
-        }
+        r = &mut serve => return r,
+        () = shutdown => {}
     }
+    // Drain: keep serving the session while the current epoch finishes.
+    worker.health.draining().await;
+    tokio::select! {
+        r = &mut serve => {
+            if let Err(e) = r {
+                tracing::warn!(error = %e, "the coordinator session ended while draining");
+            }
+        }
+        () = worker.drain() => {}
+    }
+    worker.leave().await;
+    Ok(())
 }
 
 struct Worker {
+    /// SIGTERM came: take no new registration, leave once released.
+    draining: std::sync::atomic::AtomicBool,
+    /// The epoch running now (none between epochs), for the drain.
+    running: tokio::sync::watch::Sender<Option<EpochId>>,
     settings: Settings,
     router: Arc<Router>,
     endpoint: quinn::Endpoint,
@@ -283,6 +309,78 @@ impl Worker {
         Ok(reg)
     }
 
+    fn is_draining(&self) -> bool {
+        self.draining.load(std::sync::atomic::Ordering::SeqCst)
+    }
+
+    /// Draining: asks the coordinator to give this worker no new epoch and
+    /// waits, at most `drain_timeout_ms`, until it releases it (its epoch
+    /// ends). Returns at once when nothing runs here or the coordinator
+    /// cannot be told; the tiles not delivered by then are re-dealt.
+    async fn drain(&self) {
+        self.draining.store(true, std::sync::atomic::Ordering::SeqCst);
+        let limit = self.settings.drain_timeout;
+        let reg = *self.registered.lock().unwrap_or_else(|e| e.into_inner());
+        let mut running = self.running.subscribe();
+        let Some(reg) = reg else { return };
+        let Some(epoch) = *running.borrow() else {
+            tracing::info!("draining: no epoch runs here; leaving");
+            return;
+        };
+        if limit.is_zero() {
+            return;
+        }
+        let started = std::time::Instant::now();
+        let endpoint = self
+            .links
+            .coordinator(&self.settings.config.coordinator)
+            .ok();
+        let asked = tokio::time::timeout(limit.min(RPC_DEADLINE), async {
+            let mut client = CoordinatorClient::new(coordinator_channel(endpoint?).await.ok()?);
+            let (incarnation, incarnation_hi) = paravol_proto::incarnation_to_wire(reg.incarnation);
+            let r = client
+                .leave(deadline(pb::LeaveRequest {
+                    worker_id: reg.id,
+                    incarnation,
+                    incarnation_hi,
+                    drain: true,
+                }))
+                .await
+                .ok()?
+                .into_inner();
+            Some((r.ok, r.released))
+        })
+        .await;
+        match asked {
+            Ok(Some((true, true))) => {
+                tracing::info!(job = epoch.job, epoch = epoch.epoch, "draining: released at once");
+                return;
+            }
+            Ok(Some((true, false))) => {}
+            _ => {
+                tracing::warn!("draining: the coordinator did not take the drain; leaving now");
+                return;
+            }
+        }
+        tracing::info!(
+            job = epoch.job,
+            epoch = epoch.epoch,
+            drain_timeout_ms = limit.as_millis() as u64,
+            "draining: finishing the current epoch until the coordinator releases this worker"
+        );
+        let wait = limit.saturating_sub(started.elapsed());
+        match tokio::time::timeout(wait, running.wait_for(Option::is_none)).await {
+            Ok(_) => tracing::info!(
+                drained_ms = started.elapsed().as_millis() as u64,
+                "drained: the coordinator released this worker"
+            ),
+            Err(_) => tracing::warn!(
+                drain_timeout_ms = limit.as_millis() as u64,
+                "the drain timeout passed; leaving (the coordinator re-deals the rest)"
+            ),
+        }
+    }
+
     /// Shutting down: tells the coordinator this worker leaves, so its work
     /// moves to the others at once (waiting at most the drain time); if the
     /// coordinator cannot be told, its lease lapses instead.
@@ -304,6 +402,7 @@ impl Worker {
                     worker_id: reg.id,
                     incarnation,
                     incarnation_hi,
+                    drain: false,
                 }))
                 .await
                 .ok()
@@ -324,6 +423,10 @@ impl Worker {
     /// coordinator forgets this worker (a coordinator restart, a lapsed lease).
     async fn serve(&self) -> Result<()> {
         loop {
+            if self.is_draining() {
+                // A drained worker registers no more; `run` leaves.
+                return Ok(());
+            }
             let mut client = self.connect().await?;
             let reg = match self.register(&mut client).await {
                 Ok(r) => r,
@@ -338,6 +441,9 @@ impl Worker {
             };
             if let Err(e) = self.session(client, reg).await {
                 tracing::warn!(error = %e, "lost the coordinator session; registering again");
+            }
+            if self.is_draining() {
+                return Ok(());
             }
             self.health.unregistered().await;
             tokio::time::sleep(Duration::from_millis(200)).await;
@@ -405,6 +511,29 @@ impl Worker {
                 }
             })
         };
+        // Peers this worker cannot reach, reported as found.
+        let (unreachable_tx, mut unreachable_rx) = mpsc::unbounded_channel::<Unreachable>();
+        let peer_reporter = {
+            let mut client = client.clone();
+            tokio::spawn(async move {
+                while let Some(u) = unreachable_rx.recv().await {
+                    let failed = EpochFailed {
+                        epoch: u.epoch,
+                        causes: vec![u.cause.clone()],
+                    };
+                    let mut request = grpc::epoch_failure(failed, reg.id, reg.incarnation);
+                    request.unreachable_peers = vec![u.peer.0];
+                    match client.report_epoch_failure(deadline(request)).await {
+                        Ok(r) => tracing::info!(job = u.epoch.job, epoch = u.epoch.epoch, peer = %u.peer, accepted = r.get_ref().accepted, "told the coordinator a peer is unreachable"),
+                        Err(e) => tracing::warn!(peer = %u.peer, error = %e, "could not report an unreachable peer"),
+                    }
+                }
+            })
+        };
+        let watch = PeerWatch {
+            timeout: self.settings.peer_timeout,
+            report: unreachable_tx,
+        };
         let (incarnation, incarnation_hi) = paravol_proto::incarnation_to_wire(reg.incarnation);
         let mut assignments = client
             .clone()
@@ -423,7 +552,7 @@ impl Worker {
                     Ok(Some(a)) => {
                         let named = grpc::assignment_epoch(&a);
                         match grpc::order(a, &data_root) {
-                            Ok(order) => self.follow(order, reg, &current, &tiles_tx, &failures_tx),
+                            Ok(order) => self.follow(order, reg, &current, &tiles_tx, &failures_tx, &watch),
                             Err(e) => {
                                 tracing::error!(error = format!("{e:#}"), "cannot take the assignment");
                                 // A start this worker cannot run: say why.
@@ -447,12 +576,14 @@ impl Worker {
         hb.abort();
         uplink.abort();
         reporter.abort();
+        peer_reporter.abort();
         result
     }
 
     fn stop_current(&self, current: &Current) {
         let old = current.lock().take();
         self.router.set(None);
+        self.running.send_replace(None);
         if let Some(r) = old {
             let last = r.stop();
             *current.last.lock().unwrap_or_else(|e| e.into_inner()) = Some(last);
@@ -467,6 +598,7 @@ impl Worker {
         current: &Current,
         tiles: &mpsc::UnboundedSender<TileOut>,
         failures: &mpsc::UnboundedSender<EpochFailed>,
+        watch: &PeerWatch,
     ) {
         match order {
             Order::Start(start) => {
@@ -476,9 +608,12 @@ impl Worker {
                 let report = Arc::clone(&current.report);
                 let epoch = start.epoch;
                 match tokio::task::block_in_place(|| {
-                    self.start(start, reg, tiles, failures, report)
+                    self.start(start, reg, tiles, failures, report, watch)
                 }) {
-                    Ok(runner) => *current.lock() = Some(runner),
+                    Ok(runner) => {
+                        self.running.send_replace(Some(runner.epoch));
+                        *current.lock() = Some(runner);
+                    }
                     Err(e) => {
                         tracing::error!(error = format!("{e:#}"), "cannot start the job");
                         let causes = e.chain().map(ToString::to_string).collect();
@@ -507,6 +642,7 @@ impl Worker {
         tiles: &mpsc::UnboundedSender<TileOut>,
         failures: &mpsc::UnboundedSender<EpochFailed>,
         report: Arc<Notify>,
+        watch: &PeerWatch,
     ) -> Result<Runner> {
         let epoch = start.epoch;
         let resolved = &start.job;
@@ -585,6 +721,7 @@ impl Worker {
             Arc::clone(&runner.traffic),
             (kind == Transport::Quic).then(|| self.endpoint.clone()),
             self.links.clone(),
+            watch.clone(),
         ));
         tracing::info!(
             job = epoch.job,

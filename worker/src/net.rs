@@ -33,7 +33,6 @@ use paravol_common::render::sample::PreparedCell;
 use paravol_common::schedule::{Msg, NodeId};
 use paravol_common::tf::Lut;
 use paravol_common::volume::VoxelType;
-use paravol_daemon::backoff::{Backoff, connect_forever};
 use paravol_proto::pb::worker_client::WorkerClient;
 use paravol_proto::pb::worker_server::{Worker, WorkerServer};
 use paravol_proto::pb::{CellsReply, PeerMessage};
@@ -417,8 +416,34 @@ pub fn resolve(addr: &str) -> Option<SocketAddr> {
     }
 }
 
-/// Sends the epoch's messages: reads the driver's sends and writes them to
-/// per-peer connections until the channel closes.
+/// A peer of the epoch this worker cannot reach: no connection for the
+/// peer timeout, or an established one whose keepalive went unanswered
+/// for that long. The worker reports it to the coordinator, which decides
+/// whom to drop (it needs two reporters, or a reporter cut off from a
+/// majority); the transport keeps trying to reconnect meanwhile.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Unreachable {
+    /// The epoch.
+    pub epoch: EpochId,
+    /// The peer.
+    pub peer: NodeId,
+    /// What timed out, as a sentence naming the peer and its address.
+    pub cause: String,
+}
+
+/// How the epoch's lanes watch their peers.
+#[derive(Debug, Clone)]
+pub struct PeerWatch {
+    /// The peer timeout: connect, keepalive and write deadlines.
+    pub timeout: Duration,
+    /// Where unreachable peers are reported.
+    pub report: mpsc::UnboundedSender<Unreachable>,
+}
+
+/// Sends the epoch's messages: opens a lane to every peer at once (so an
+/// unreachable peer is found within the peer timeout, before any cell is
+/// asked of it), then reads the driver's sends and writes them to the
+/// per-peer lanes until the channel closes.
 #[allow(clippy::too_many_arguments)]
 pub async fn send_loop(
     kind: Transport,
@@ -430,116 +455,264 @@ pub async fn send_loop(
     traffic: Arc<Traffic>,
     quic: Option<quinn::Endpoint>,
     links: crate::links::Links,
+    watch: PeerWatch,
 ) {
     let mut lanes: HashMap<NodeId, mpsc::UnboundedSender<(PeerMessage, bool)>> = HashMap::new();
-    let by_id: HashMap<NodeId, PeerAddr> = peers.into_iter().map(|p| (p.id, p)).collect();
+    for peer in peers.into_iter().filter(|p| p.id != me) {
+        let id = peer.id;
+        let (tx, rx) = mpsc::unbounded_channel();
+        let lane = Lane {
+            epoch,
+            peer,
+            rx,
+            links: links.clone(),
+            watch: watch.clone(),
+        };
+        match kind {
+            Transport::Grpc => {
+                tokio::spawn(grpc_lane(lane));
+            }
+            Transport::Quic => match quic.clone() {
+                Some(endpoint) => {
+                    tokio::spawn(quic_lane(endpoint, lane));
+                }
+                None => tracing::error!(peer = %lane.peer.id, "no QUIC endpoint"),
+            },
+        }
+        lanes.insert(id, tx);
+    }
     while let Some((to, msg)) = sends.recv().await {
         let carries_cell = msg.carries_cell();
         let pm = encode_peer(epoch.job, epoch.epoch, me, &msg, voxel_type);
         traffic.add_sent(to.0, pm.encoded_len() as u64);
-        let lane = lanes.entry(to).or_insert_with(|| {
-            let (tx, rx) = mpsc::unbounded_channel();
-            match by_id.get(&to).cloned() {
-                Some(peer) => match kind {
-                    Transport::Grpc => {
-                        tokio::spawn(grpc_lane(peer, rx, links.clone()));
-                    }
-                    Transport::Quic => match quic.clone() {
-                        Some(endpoint) => {
-                            tokio::spawn(quic_lane(endpoint, peer, rx, links.clone()));
-                        }
-                        None => tracing::error!(%to, "no QUIC endpoint"),
-                    },
-                },
-                None => tracing::error!(%to, "message for a node outside the epoch"),
+        match lanes.get(&to) {
+            Some(lane) => {
+                let _ = lane.send((pm, carries_cell));
             }
-            tx
-        });
-        let _ = lane.send((pm, carries_cell));
+            None => tracing::error!(%to, "message for a node outside the epoch"),
+        }
     }
 }
 
-/// One ordered gRPC stream to a peer, reconnecting until it succeeds.
-async fn grpc_lane(
+/// One peer's lane: the epoch, the peer, the messages for it.
+struct Lane {
+    epoch: EpochId,
     peer: PeerAddr,
     rx: mpsc::UnboundedReceiver<(PeerMessage, bool)>,
     links: crate::links::Links,
-) {
-    let endpoint = match links.peer_grpc(&peer) {
-        Ok(e) => e,
-        Err(e) => {
-            tracing::error!(peer = %peer.id, error = %e, "cannot reach the peer");
+    watch: PeerWatch,
+}
+
+impl Lane {
+    /// Waits out a failed connection attempt, keeping what the driver
+    /// sends meanwhile; false when the epoch ended (the driver is gone).
+    async fn backoff(&mut self, delay: Duration, pending: &mut VecDeque<(PeerMessage, bool)>) -> bool {
+        let sleep = tokio::time::sleep(delay);
+        tokio::pin!(sleep);
+        loop {
+            tokio::select! {
+                () = &mut sleep => return true,
+                m = self.rx.recv() => match m {
+                    Some(m) => pending.push_back(m),
+                    None => return false,
+                },
+            }
+        }
+    }
+
+    /// Reports the peer once per outage (again only after it was reached).
+    fn report(&self, reported: &mut bool, cause: String) {
+        if *reported {
             return;
         }
-    };
-    let policy = Backoff::new(Duration::from_millis(50), Duration::from_secs(1));
-    let client = connect_forever("a peer's cell service", policy, || {
-        let endpoint = endpoint.clone();
-        async move { endpoint.connect().await.map(WorkerClient::new) }
-    })
-    .await;
-    let mut client = client
-        .max_decoding_message_size(max_any_peer_message_bytes())
-        .max_encoding_message_size(max_any_peer_message_bytes());
-    let stream = UnboundedReceiverStream::new(rx);
-    let messages = tokio_stream::StreamExt::map(stream, |(pm, _)| pm);
-    if let Err(e) = client.cells(messages).await {
-        tracing::debug!(peer = %peer.id, error = %e, "peer stream ended");
+        *reported = true;
+        tracing::warn!(job = self.epoch.job, epoch = self.epoch.epoch, peer = %self.peer.id, %cause, "peer unreachable");
+        let _ = self.watch.report.send(Unreachable {
+            epoch: self.epoch,
+            peer: self.peer.id,
+            cause,
+        });
     }
 }
 
-/// QUIC to a peer: one ordered stream for control messages, one stream per cell.
-async fn quic_lane(
-    endpoint: quinn::Endpoint,
-    peer: PeerAddr,
-    mut rx: mpsc::UnboundedReceiver<(PeerMessage, bool)>,
-    links: crate::links::Links,
-) {
-    let Some(addr) = peer.quic else {
-        tracing::error!(peer = %peer.id, "the peer has no QUIC address");
-        return;
-    };
-    let (config, server_name) = match links.peer_quic(&peer) {
-        Ok(c) => c,
+/// One ordered gRPC stream to a peer over a channel with HTTP/2 and TCP
+/// keepalive and a connect deadline (the peer timeout). A peer not
+/// reached for the peer timeout, or a stream that breaks (keepalive
+/// unanswered), is reported; the lane reconnects until the epoch ends.
+/// Messages queued while it is down are sent once it is up; those in a
+/// stream that broke are lost (the coordinator re-deals the epoch).
+async fn grpc_lane(mut lane: Lane) {
+    let timeout = lane.watch.timeout;
+    let endpoint = match lane.links.peer_grpc(&lane.peer) {
+        Ok(e) => e
+            .connect_timeout(timeout)
+            .http2_keep_alive_interval(timeout / 2)
+            .keep_alive_timeout(timeout)
+            .keep_alive_while_idle(true)
+            .tcp_keepalive(Some(timeout / 2)),
         Err(e) => {
-            tracing::error!(peer = %peer.id, error = %e, "QUIC client configuration");
+            tracing::error!(peer = %lane.peer.id, error = %e, "cannot reach the peer");
             return;
         }
     };
-    let mut delay = std::time::Duration::from_millis(50);
-    let conn = loop {
-        match endpoint.connect_with(config.clone(), addr, &server_name) {
-            Ok(connecting) => match connecting.await {
-                Ok(c) => break c,
-                Err(e) => tracing::debug!(peer = %peer.id, error = %e, "QUIC connect"),
-            },
-            Err(e) => tracing::debug!(peer = %peer.id, error = %e, "QUIC connect"),
-        }
-        tokio::time::sleep(delay).await;
-        delay = (delay * 2).min(std::time::Duration::from_secs(1));
-    };
-    let mut control = match conn.open_uni().await {
-        Ok(s) => s,
-        Err(e) => {
-            tracing::debug!(peer = %peer.id, error = %e, "QUIC control stream");
-            return;
-        }
-    };
-    while let Some((pm, carries_cell)) = rx.recv().await {
-        let frame = frame(&pm);
-        if carries_cell {
-            let conn = conn.clone();
-            tokio::spawn(async move {
-                if let Ok(mut s) = conn.open_uni().await {
-                    let _ = s.write_all(&frame).await;
-                    let _ = s.finish();
+    let mut pending: VecDeque<(PeerMessage, bool)> = VecDeque::new();
+    let mut down_since = Instant::now();
+    let mut reported = false;
+    let mut delay = Duration::from_millis(50);
+    loop {
+        let channel = match tokio::time::timeout(timeout, endpoint.connect()).await {
+            Ok(Ok(c)) => c,
+            Ok(Err(e)) => {
+                if down_since.elapsed() >= timeout {
+                    let cause = format!("cannot connect to peer {} at {} for {} ms: {e}", lane.peer.id, lane.peer.grpc, down_since.elapsed().as_millis());
+                    lane.report(&mut reported, cause);
                 }
-            });
-        } else if control.write_all(&frame).await.is_err() {
+                if !lane.backoff(delay, &mut pending).await {
+                    return;
+                }
+                delay = (delay * 2).min(Duration::from_secs(1));
+                continue;
+            }
+            Err(_) => {
+                let cause = format!("no connection to peer {} at {} within {} ms", lane.peer.id, lane.peer.grpc, timeout.as_millis());
+                lane.report(&mut reported, cause);
+                if !lane.backoff(delay, &mut pending).await {
+                    return;
+                }
+                continue;
+            }
+        };
+        reported = false;
+        delay = Duration::from_millis(50);
+        let mut client = WorkerClient::new(channel)
+            .max_decoding_message_size(max_any_peer_message_bytes())
+            .max_encoding_message_size(max_any_peer_message_bytes());
+        let (tx, stream_rx) = mpsc::unbounded_channel::<PeerMessage>();
+        for (pm, _) in pending.drain(..) {
+            let _ = tx.send(pm);
+        }
+        let call = client.cells(UnboundedReceiverStream::new(stream_rx));
+        tokio::pin!(call);
+        let ended = loop {
+            tokio::select! {
+                m = lane.rx.recv() => match m {
+                    Some((pm, _)) => {
+                        let _ = tx.send(pm);
+                    }
+                    None => {
+                        // The epoch ended here: finish the stream.
+                        drop(tx);
+                        let _ = tokio::time::timeout(timeout, &mut call).await;
+                        return;
+                    }
+                },
+                r = &mut call => break r,
+            }
+        };
+        down_since = Instant::now();
+        let why = match ended {
+            Ok(_) => "the peer ended the stream".to_string(),
+            Err(e) => e.to_string(),
+        };
+        let cause = format!("the stream to peer {} at {} broke: {why}", lane.peer.id, lane.peer.grpc);
+        lane.report(&mut reported, cause);
+        if !lane.backoff(delay, &mut pending).await {
             return;
         }
     }
-    let _ = control.finish();
+}
+
+/// QUIC to a peer: one ordered stream for control messages, one stream per
+/// cell; connect, idle (keepalive) and write deadlines of the peer
+/// timeout. Like the gRPC lane it reports a peer it cannot reach and
+/// reconnects until the epoch ends.
+async fn quic_lane(endpoint: quinn::Endpoint, mut lane: Lane) {
+    let timeout = lane.watch.timeout;
+    let Some(addr) = lane.peer.quic else {
+        tracing::error!(peer = %lane.peer.id, "the peer has no QUIC address");
+        return;
+    };
+    let (mut config, server_name) = match lane.links.peer_quic(&lane.peer) {
+        Ok(c) => c,
+        Err(e) => {
+            tracing::error!(peer = %lane.peer.id, error = %e, "QUIC client configuration");
+            return;
+        }
+    };
+    config.transport_config(crate::quic::peer_transport(timeout));
+    let mut pending: VecDeque<(PeerMessage, bool)> = VecDeque::new();
+    let mut down_since = Instant::now();
+    let mut reported = false;
+    let mut delay = Duration::from_millis(50);
+    loop {
+        let attempt = async {
+            let connecting = endpoint
+                .connect_with(config.clone(), addr, &server_name)
+                .map_err(|e| e.to_string())?;
+            let conn = connecting.await.map_err(|e| e.to_string())?;
+            let control = conn.open_uni().await.map_err(|e| e.to_string())?;
+            Ok::<_, String>((conn, control))
+        };
+        let (conn, mut control) = match tokio::time::timeout(timeout, attempt).await {
+            Ok(Ok(c)) => c,
+            failed => {
+                let why = match failed {
+                    Ok(Err(e)) => e,
+                    _ => format!("no answer within {} ms", timeout.as_millis()),
+                };
+                if down_since.elapsed() >= timeout || why.starts_with("no answer") {
+                    let cause = format!("cannot connect to peer {} at {addr} (QUIC) for {} ms: {why}", lane.peer.id, down_since.elapsed().as_millis());
+                    lane.report(&mut reported, cause);
+                }
+                if !lane.backoff(delay, &mut pending).await {
+                    return;
+                }
+                delay = (delay * 2).min(Duration::from_secs(1));
+                continue;
+            }
+        };
+        reported = false;
+        delay = Duration::from_millis(50);
+        let why = 'connected: loop {
+            let next = match pending.pop_front() {
+                Some(m) => Some(m),
+                None => tokio::select! {
+                    m = lane.rx.recv() => match m {
+                        Some(m) => Some(m),
+                        None => None,
+                    },
+                    e = conn.closed() => break 'connected e.to_string(),
+                },
+            };
+            let Some((pm, carries_cell)) = next else {
+                let _ = control.finish();
+                return;
+            };
+            let frame = frame(&pm);
+            if carries_cell {
+                let conn = conn.clone();
+                tokio::spawn(async move {
+                    if let Ok(mut s) = conn.open_uni().await {
+                        let _ = tokio::time::timeout(timeout * 4, s.write_all(&frame)).await;
+                        let _ = s.finish();
+                    }
+                });
+            } else {
+                match tokio::time::timeout(timeout, control.write_all(&frame)).await {
+                    Ok(Ok(())) => {}
+                    Ok(Err(e)) => break e.to_string(),
+                    Err(_) => break format!("a write blocked for {} ms", timeout.as_millis()),
+                }
+            }
+        };
+        conn.close(0u32.into(), b"unreachable");
+        down_since = Instant::now();
+        let cause = format!("the QUIC connection to peer {} at {addr} broke: {why}", lane.peer.id);
+        lane.report(&mut reported, cause);
+        if !lane.backoff(delay, &mut pending).await {
+            return;
+        }
+    }
 }
 
 /// A length-prefixed frame.

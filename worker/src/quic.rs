@@ -56,6 +56,18 @@ fn transport() -> Arc<quinn::TransportConfig> {
     Arc::new(t)
 }
 
+/// The transport of a connection to a peer: keepalive at half the peer
+/// timeout and an idle timeout of the peer timeout, so a peer that stops
+/// answering (stopped, partitioned) closes the connection within it (the
+/// idle timeout in force is the smaller of the two ends').
+pub fn peer_transport(timeout: std::time::Duration) -> Arc<quinn::TransportConfig> {
+    let mut t = quinn::TransportConfig::default();
+    t.max_concurrent_uni_streams(4096u32.into());
+    t.keep_alive_interval(Some(timeout / 2));
+    t.max_idle_timeout(quinn::IdleTimeout::try_from(timeout).ok());
+    Arc::new(t)
+}
+
 /// A server (and client) endpoint with the cluster certificate of `tls`,
 /// accepting only worker certificates of the cluster CA.
 pub fn tls_endpoint(bind: SocketAddr, tls: &NodeTls) -> Result<quinn::Endpoint> {

@@ -16,7 +16,14 @@
 //! - a report is accepted only from a live registration that is a member
 //!   of the job's current epoch; anything else is refused and counted;
 //! - a lease that lapses is not a failure of the job (the machine is gone,
-//!   and its id never returns); leaving on purpose is not either.
+//!   and its id never returns); leaving on purpose is not either;
+//! - peer reachability ([`partition_verdict`]): members report the peers
+//!   of the epoch they cannot reach (connect or keepalive timed out); a
+//!   peer named by two or more reporters is dropped, and so is a reporter
+//!   that cannot reach a majority of its peers (of at least two); either is
+//!   blocklisted for the job at once (it would only fail the next epoch
+//!   again) and a new epoch starts; a single report naming a minority of
+//!   peers, or any report in a two-member epoch, drops no one.
 
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -36,6 +43,57 @@ pub struct JobFailures {
     pub blocklist: BTreeSet<u32>,
     /// Epochs that ended on a failure.
     pub failed_epochs: u32,
+    /// The epoch the reachability reports below are of.
+    pub unreachable_epoch: u64,
+    /// Per reporter: the members of that epoch it cannot reach.
+    pub unreachable: BTreeMap<u32, BTreeSet<u32>>,
+}
+
+/// Whom to drop, given who cannot reach whom among `members`: each peer
+/// named by two or more reporters, and each reporter that cannot reach a
+/// majority of the other members (more than half), with the reason. With
+/// two members nobody can tell which side is at fault: nobody is dropped
+/// (a dead or stopped peer loses its lease; the watchdog catches the rest).
+pub fn partition_verdict(
+    reports: &BTreeMap<u32, BTreeSet<u32>>,
+    members: &[u32],
+) -> Vec<(u32, String)> {
+    let mut out: Vec<(u32, String)> = Vec::new();
+    let others = members.len().saturating_sub(1);
+    for &m in members {
+        let named_by: Vec<u32> = reports
+            .iter()
+            .filter(|(r, peers)| **r != m && members.contains(r) && peers.contains(&m))
+            .map(|(r, _)| *r)
+            .collect();
+        if named_by.len() >= 2 {
+            out.push((
+                m,
+                format!("unreachable from its peers (reported by workers {named_by:?})"),
+            ));
+        }
+    }
+    for (&r, peers) in reports {
+        let cut: Vec<u32> = peers
+            .iter()
+            .copied()
+            .filter(|p| *p != r && members.contains(p))
+            .collect();
+        if members.contains(&r)
+            && others >= 2
+            && 2 * cut.len() > others
+            && !out.iter().any(|(w, _)| *w == r)
+        {
+            out.push((
+                r,
+                format!(
+                    "cannot reach {} of its {others} peers (workers {cut:?}): cut off from the cluster",
+                    cut.len()
+                ),
+            ));
+        }
+    }
+    out
 }
 
 impl JobFailures {
@@ -72,13 +130,7 @@ impl Service {
     /// whether the report was accepted (a live member of the job's current
     /// epoch).
     pub fn report_failure(&mut self, f: EpochFailure, now_ms: u64) -> bool {
-        let member = self.registry.is_live(f.worker, f.incarnation)
-            && self.jobs.get(&f.job).is_some_and(|j| {
-                j.state == JobState::Running
-                    && j.epochs.epoch == f.epoch
-                    && j.epochs.involves(f.worker)
-            });
-        if !member {
+        if !self.is_member(&f) {
             self.metrics.message_refused(Refusal::Stale);
             tracing::info!(
                 worker = f.worker,
@@ -94,7 +146,69 @@ impl Service {
             f.causes.join(": ")
         };
         tracing::warn!(worker = f.worker, job = f.job, epoch = f.epoch, %cause, "a worker cannot run its epoch");
-        self.drop_members(f.job, &[(f.worker, cause)], now_ms);
+        self.drop_members(f.job, &[(f.worker, cause)], false, now_ms);
+        true
+    }
+
+    /// Whether the reporter of `f` is a live member of its job's current
+    /// epoch (else the report is refused and counted).
+    fn is_member(&self, f: &EpochFailure) -> bool {
+        let member = self.registry.is_live(f.worker, f.incarnation)
+            && self.jobs.get(&f.job).is_some_and(|j| {
+                j.state == JobState::Running
+                    && j.epochs.epoch == f.epoch
+                    && j.epochs.involves(f.worker)
+            });
+        if !member {
+            self.metrics.message_refused(Refusal::Stale);
+            tracing::info!(
+                worker = f.worker,
+                job = f.job,
+                epoch = f.epoch,
+                "refused a failure report of a stale registration or epoch"
+            );
+        }
+        member
+    }
+
+    /// A member reports peers of its epoch it cannot reach (`f.causes`
+    /// says how). Returns whether the report was accepted. Drops whom
+    /// [`partition_verdict`] names, blocklisted for the job, and starts a
+    /// new epoch; otherwise keeps the report for the next one.
+    pub fn report_unreachable(&mut self, f: EpochFailure, peers: &[u32], now_ms: u64) -> bool {
+        if !self.is_member(&f) {
+            return false;
+        }
+        let Some(job) = self.jobs.get_mut(&f.job) else {
+            return false;
+        };
+        let failures = &mut job.failures;
+        if failures.unreachable_epoch != f.epoch {
+            failures.unreachable_epoch = f.epoch;
+            failures.unreachable.clear();
+        }
+        let members = job.epochs.nodes.clone();
+        failures.unreachable.entry(f.worker).or_default().extend(
+            peers
+                .iter()
+                .copied()
+                .filter(|p| *p != f.worker && members.contains(p)),
+        );
+        let verdict = partition_verdict(&failures.unreachable, &members);
+        tracing::warn!(
+            worker = f.worker,
+            job = f.job,
+            epoch = f.epoch,
+            ?peers,
+            causes = %f.causes.join(": "),
+            drop = ?verdict.iter().map(|v| v.0).collect::<Vec<_>>(),
+            "a worker cannot reach peers"
+        );
+        if verdict.is_empty() {
+            return true;
+        }
+        tracing::warn!(job = f.job, epoch = f.epoch, workers = ?verdict, "partition: dropping the cut-off workers");
+        self.drop_members(f.job, &verdict, true, now_ms);
         true
     }
 
@@ -122,13 +236,14 @@ impl Service {
             })
             .collect();
         tracing::warn!(job = id, workers = ?dropped.iter().map(|d| d.0).collect::<Vec<_>>(), "the progress watchdog drops idle members");
-        self.drop_members(id, &dropped, now_ms);
+        self.drop_members(id, &dropped, false, now_ms);
     }
 
     /// Drops `members` (with their causes) from job `id`'s epoch: counts
-    /// their failures and the failed epoch, then fails the job or starts a
-    /// new epoch without the blocklisted.
-    fn drop_members(&mut self, id: u64, members: &[(u32, String)], now_ms: u64) {
+    /// their failures and the failed epoch (`blocklist`: and blocklists
+    /// them at once), then fails the job or starts a new epoch without the
+    /// blocklisted.
+    fn drop_members(&mut self, id: u64, members: &[(u32, String)], blocklist: bool, now_ms: u64) {
         let (after, max_epochs) = (self.policy.blocklist_after, self.policy.max_failed_epochs);
         let mut events = Vec::new();
         let Some(job) = self.jobs.get_mut(&id) else {
@@ -139,9 +254,12 @@ impl Service {
                 .registry
                 .get(*worker)
                 .map_or_else(|| format!("worker {worker}"), |w| w.name.clone());
-            let blocked = job
+            let mut blocked = job
                 .failures
                 .count(*worker, format!("{name}: {cause}"), after);
+            if blocklist {
+                blocked |= job.failures.blocklist.insert(*worker);
+            }
             let n = job.failures.per_worker.get(worker).copied().unwrap_or(0);
             events.push(format!(
                 "{name} (worker {worker}) failed ({n} of {after}{}): {cause}",
@@ -184,5 +302,44 @@ mod tests {
         f.count(1, "w1: thread panicked".into(), 2);
         assert_eq!(f.summary(), "w1: thread panicked; w2: again");
         assert!(f.blocked_reason(2).contains("w2: again"));
+    }
+
+    fn reports(list: &[(u32, &[u32])]) -> BTreeMap<u32, BTreeSet<u32>> {
+        list.iter()
+            .map(|(r, p)| (*r, p.iter().copied().collect()))
+            .collect()
+    }
+
+    fn dropped(list: &[(u32, &[u32])], members: &[u32]) -> Vec<u32> {
+        partition_verdict(&reports(list), members)
+            .into_iter()
+            .map(|v| v.0)
+            .collect()
+    }
+
+    #[test]
+    fn a_worker_cut_off_from_its_peers_is_the_one_dropped() {
+        let members = [1, 2, 3, 4];
+        // One reporter naming one of three peers: nobody yet.
+        assert!(dropped(&[(1, &[3])], &members).is_empty());
+        // A second reporter names the same peer: that peer goes.
+        assert_eq!(dropped(&[(1, &[3]), (2, &[3])], &members), vec![3]);
+        // The cut-off worker reports first: it cannot reach a majority.
+        assert_eq!(dropped(&[(3, &[1, 2, 4])], &members), vec![3]);
+        assert_eq!(dropped(&[(3, &[1, 2])], &members), vec![3]);
+        // Both views agree: dropped once.
+        assert_eq!(dropped(&[(3, &[1, 2, 4]), (1, &[3]), (2, &[3])], &members), vec![3]);
+        // Two of four peers of five is not a majority; non-members and
+        // self-reports do not count.
+        assert!(dropped(&[(1, &[2, 3, 1, 9])], &[1, 2, 3, 4, 5]).is_empty());
+        // Two workers that cannot reach each other: no verdict (the one
+        // that is really gone loses its lease).
+        assert!(dropped(&[(1, &[2])], &[1, 2]).is_empty());
+        assert!(dropped(&[(1, &[2]), (2, &[1])], &[1, 2]).is_empty());
+        // Three: a reporter cut from both others goes.
+        assert_eq!(dropped(&[(1, &[2, 3])], &[1, 2, 3]), vec![1]);
+        assert!(dropped(&[(1, &[2])], &[1, 2, 3]).is_empty());
+        // A reporter outside the epoch names nobody.
+        assert!(dropped(&[(9, &[3]), (1, &[3])], &members).is_empty());
     }
 }

@@ -36,6 +36,7 @@
 //! - counters arrive only by heartbeat.
 
 pub mod assembly;
+pub mod drain;
 pub mod epoch;
 pub mod failures;
 mod listing;
@@ -104,6 +105,8 @@ pub struct Service {
     plans: std::sync::mpsc::Sender<PlanRequest>,
     plans_rx: Option<std::sync::mpsc::Receiver<PlanRequest>>,
     due_gifs: Vec<GifTask>,
+    /// Workers draining (SIGTERM): no new epochs ([`drain`]).
+    draining: BTreeSet<u32>,
 }
 
 /// The service behind its lock, with the clock the adapters read.
@@ -174,6 +177,7 @@ impl Service {
             plans,
             plans_rx: Some(plans_rx),
             due_gifs: Vec::new(),
+            draining: BTreeSet::new(),
         }
     }
 
@@ -333,6 +337,7 @@ impl Service {
             return false;
         };
         self.streams.remove(&worker);
+        self.draining.remove(&worker);
         tracing::info!(worker, name = %w.name, "worker left (shutting down)");
         self.changes.send_replace(());
         if let Some(id) = self.active_involving(worker) {
@@ -454,6 +459,7 @@ impl Service {
     /// sent once planned ([`Service::epoch_planned`]).
     fn start_epoch(&mut self, id: u64, now_ms: u64) {
         let mut ready: Vec<u32> = self.streams.keys().copied().collect();
+        ready.retain(|n| !self.draining.contains(n));
         ready.sort_unstable();
         let Some(job) = self.jobs.get_mut(&id) else {
             return;
@@ -761,12 +767,13 @@ impl Service {
         job.epochs.done.insert(frame);
         self.metrics.frame_done(job.times.frame_done(now_ms));
         let gif = job.epochs.all_done().then(|| gif_task(job_id, job));
-        let join = job.join_pending && gif.is_none();
+        let join = (job.join_pending || job.epochs.nodes.iter().any(|n| self.draining.contains(n)))
+            && gif.is_none();
         self.notify(job_id, Some(frame));
         if join {
             tracing::info!(
                 job = job_id,
-                "workers joined during the job: a new epoch takes them in"
+                "the membership changes (a worker joined, or one drains): a new epoch at this frame"
             );
             self.start_epoch(job_id, now_ms);
         }
