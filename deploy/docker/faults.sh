@@ -288,25 +288,37 @@ wait_finished() { # JOB TIMEOUT_S
     done
 }
 verify() { # JOB FRAMES
-    local jobid=$1 frames=$2 ref="$work/ref-$2" dir
+    local jobid=$1 frames=$2 out
     reference "$frames"
-    dir=$(sql "SELECT path FROM frames WHERE job_id = $jobid AND frame = 0")
-    dir="$state/$(dirname "${dir#/var/lib/paravol/}")"
-    local rows dups
-    rows=$(sql "SELECT COUNT(*) FROM frames WHERE job_id = $jobid")
-    dups=$(sql "SELECT COUNT(*) FROM (SELECT frame FROM frames WHERE job_id = $jobid GROUP BY frame HAVING COUNT(*) > 1)")
-    [ "$rows" = "$frames" ] || fail "job $jobid has $rows frame rows, not $frames"
-    [ "$dups" = 0 ] || fail "job $jobid has $dups duplicated frame rows"
-    local f name want got
-    for ((f = 0; f < frames; f++)); do
-        name=$(printf 'frame_%04d.png' "$f")
-        [ -s "$dir/$name" ] || fail "job $jobid: $name is not in $dir"
-        cmp -s "$dir/$name" "$ref/$name" || fail "job $jobid: $name differs from paravol render"
-        want=$(sha256sum "$ref/$name" | cut -d' ' -f1)
-        got=$(sql "SELECT sha256 FROM frames WHERE job_id = $jobid AND frame = $f")
-        [ "$got" = "$want" ] || fail "job $jobid: the row of $name has sha256 $got, the reference $want"
-    done
-    say "  $frames frames byte-identical to paravol render; $rows rows, none duplicated"
+    out=$(python3 - "$state" "$jobid" "$frames" "$work/ref-$frames" <<'PY'
+import hashlib, os, sqlite3, sys
+state, job, frames, ref = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+con = sqlite3.connect(f"file:{state}/jobs.sqlite?mode=ro", uri=True, timeout=10)
+rows = con.execute("SELECT frame, path, sha256 FROM frames WHERE job_id = ?", (job,)).fetchall()
+dups = con.execute("SELECT COUNT(*) FROM (SELECT frame FROM frames WHERE job_id = ? GROUP BY frame HAVING COUNT(*) > 1)", (job,)).fetchone()[0]
+bad = []
+if len(rows) != frames:
+    bad.append(f"{len(rows)} frame rows, not {frames}")
+if dups:
+    bad.append(f"{dups} duplicated frame rows")
+if sorted(r[0] for r in rows) != list(range(frames)):
+    bad.append("the rows are not frames 0..n-1 once each")
+for frame, path, sha in rows:
+    name = f"frame_{frame:04d}.png"
+    want = open(os.path.join(ref, name), "rb").read()
+    local = os.path.join(state, os.path.relpath(path, "/var/lib/paravol"))
+    got = open(local, "rb").read() if os.path.exists(local) else None
+    if got != want:
+        bad.append(f"{name} differs from paravol render" if got else f"{name} is missing")
+    if sha != hashlib.sha256(want).hexdigest():
+        bad.append(f"the row of {name} has another sha256 than the reference")
+if bad:
+    print("; ".join(bad[:5]))
+    sys.exit(1)
+print(f"{frames} frames byte-identical to paravol render; {len(rows)} rows, none duplicated")
+PY
+) || fail "job $jobid: $out"
+    say "  $out"
 }
 # The seconds from $1 (a Unix time) to the first coordinator log line after
 # it matching the extended regex $2; waits at most $3 s.
@@ -342,7 +354,7 @@ record() { # SCENARIO DETECT
 LOST='worker lost|partition: dropping|progress watchdog drops'
 
 scenario_kill9() {
-    local frames=16 jobid t0 d
+    local frames=$FRAMES jobid t0 d
     jobid=$(submit $frames kill9)
     wait_frames "$jobid" 2 60
     t0=$(now)
@@ -356,7 +368,7 @@ scenario_kill9() {
 }
 
 scenario_sigstop() {
-    local frames=16 jobid t0 d before after
+    local frames=$FRAMES jobid t0 d before after
     jobid=$(submit $frames sigstop)
     wait_frames "$jobid" 2 60
     before=$(metric '^paravol_tiles_refused_total')
@@ -379,7 +391,7 @@ scenario_sigstop() {
 }
 
 scenario_asym() {
-    local frames=16 jobid t0 d
+    local frames=$FRAMES jobid t0 d
     jobid=$(submit $frames asym)
     wait_frames "$jobid" 2 60
     t0=$(now)
@@ -394,7 +406,7 @@ scenario_asym() {
 }
 
 scenario_partition() {
-    local frames=16 jobid t0 d
+    local frames=$FRAMES jobid t0 d
     jobid=$(submit $frames partition)
     wait_frames "$jobid" 2 60
     t0=$(now)
@@ -418,8 +430,8 @@ scenario_coordinator() {
     jobid=$(submit $frames coordinator)
     wait_frames "$jobid" 1 60
     while [ $kills -lt 20 ] && [ "$(job_state "$jobid")" != finished ]; do
-        # A random point of the job: 0 to 1.2 s after every worker is back.
-        sleep "$(python3 -c 'import random; print(round(random.uniform(0.0, 1.2), 2))')"
+        # A random point of the job: 0 to 0.8 s after every worker is back.
+        sleep "$(python3 -c 'import random; print(round(random.uniform(0.0, 0.8), 2))')"
         docker kill -s KILL "$prefix-coord" >/dev/null
         kills=$((kills + 1))
         docker start "$prefix-coord" >/dev/null
@@ -438,7 +450,7 @@ scenario_coordinator() {
 }
 
 scenario_rolling() {
-    local frames=32 jobid t0 d list=() i code
+    local frames=$FRAMES jobid t0 d list=() i code
     jobid=$(submit $frames rolling)
     wait_frames "$jobid" 2 60
     for i in $(seq 1 $W); do
@@ -460,7 +472,7 @@ scenario_rolling() {
 }
 
 scenario_rogue() {
-    local frames=16 jobid t0 d before after out
+    local frames=$FRAMES jobid t0 d before after out
     jobid=$(submit $frames rogue)
     wait_frames "$jobid" 1 60
     before=$(docker logs "$prefix-coord" 2>&1 | grep -c 'refused' || true)
@@ -486,9 +498,10 @@ scenario_rogue() {
 }
 
 # ---------------------------------------------------------------- runs
-COORD_FRAMES=64
-reference 16
-reference 32
+FRAMES=96
+COORD_FRAMES=240
+say "rendering the references on the host (paravol render --job)"
+reference $FRAMES
 reference $COORD_FRAMES
 failures=0
 for run in $(seq 1 "$runs"); do
