@@ -384,7 +384,7 @@ scenario_sigstop() {
     after=$(metric '^paravol_tiles_refused_total')
     local registered
     registered=$(docker logs "$prefix-w3" 2>&1 | grep -c ' registered worker=' || true)
-    say "  after SIGCONT: $((after - before)) late tiles refused (paravol_tiles_refused_total); w3 registered $registered times"
+    say "  after SIGCONT: $((after - before)) tiles refused since the stop (paravol_tiles_refused_total: stale epoch or registration); w3 registered $registered times"
     [ "$registered" -ge 2 ] || fail "the resumed worker kept its lapsed registration (it registered $registered times)"
     verify "$jobid" $frames
     record sigstop "$d"

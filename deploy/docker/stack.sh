@@ -112,7 +112,7 @@ export PARAVOL_PKI="$work/pki"
 "$here/pki.sh" "$PARAVOL_PKI" --name coordinator --paravol "$paravol" 2>/dev/null || fail "pki.sh failed"
 export PARAVOL_CA="$PARAVOL_PKI/user/ca.pem" PARAVOL_CERT="$PARAVOL_PKI/user/user.pem" \
     PARAVOL_KEY="$PARAVOL_PKI/user/user.key"
-for image in paravol-coordinator:latest paravol-worker:latest; do
+for image in "paravol-coordinator:${PARAVOL_TAG:-latest}" "paravol-worker:${PARAVOL_TAG:-latest}"; do
     docker image inspect "$image" >/dev/null 2>&1 || fail "image $image is missing (run build.sh)"
 done
 
@@ -169,7 +169,10 @@ if ! timeout "$timeout_s" "$paravol" submit "$job" --coordinator "$url" --out "$
 fi
 summary=$(cat "$work/submit.json")
 grep -q '"state":"finished"' <<<"$summary" || fail "the job did not finish: $summary"
-grep -q '"workers":3' <<<"$summary" || fail "the job did not run on 3 workers: $summary"
+# The final event counts the members of an epoch that has ended (0), so
+# the check is: no worker lost, and cells moved between the tasks.
+grep -q '"worker_losses":0' <<<"$summary" || fail "a worker was lost during the job: $summary"
+grep -q '"cells_fetched":0,' <<<"$summary" && fail "no cell moved between the worker tasks: $summary"
 for ((f = 0; f < frames; f++)); do
     name=$(printf 'frame_%04d.png' "$f")
     [ -s "$work/out/$name" ] || fail "$name did not arrive"

@@ -19,7 +19,8 @@
 # come from the images (`paravol health` against the container's own port):
 # a worker is healthy only once it is registered, and the swarm replaces a
 # task that stays unhealthy. The coordinator is published on port
-# PARAVOL_PUBLISH (default 7700) of every node through the routing mesh.
+# PARAVOL_PUBLISH (default 7700) of the node it runs on (host mode; the
+# services use DNS round robin, no virtual IPs).
 #
 # Mutual TLS on every link. The certificates come from deploy/docker/pki.sh
 # (`paravol cert` on the host; PARAVOL_PKI names its directory) and reach
@@ -58,7 +59,12 @@ services:
       - target: 7700
         published: ${PARAVOL_PUBLISH:-7700}
         protocol: tcp
-        mode: ingress
+        # Published on the node that runs the coordinator (the job store
+        # pins it to a manager), not through the routing mesh: with
+        # `endpoint_mode: dnsrr` below, no virtual IP (IPVS) is needed,
+        # which some hosts lack (on this development machine the VIP gave
+        # "No route to host").
+        mode: host
     secrets:
       - { source: paravol_ca, uid: "65534", gid: "65534", mode: 0444 }
       - { source: paravol_ca_key, uid: "65534", gid: "65534", mode: 0400 }
@@ -71,6 +77,7 @@ services:
       - cluster
     stop_grace_period: 20s
     deploy:
+      endpoint_mode: dnsrr
       replicas: 1
       # The job store is SQLite in a local volume: one coordinator, kept on
       # a manager so it comes back on the same node (and volume).
@@ -113,6 +120,7 @@ services:
     # (finishes its epoch until the coordinator releases it), then leaves.
     stop_grace_period: 40s
     deploy:
+      endpoint_mode: dnsrr
       replicas: 3
       restart_policy:
         condition: on-failure
