@@ -124,7 +124,10 @@ async fn main() {
         .await
         .map(|r| r.into_inner().ok)
         .map_err(status);
-    t.check("heartbeat as worker 1", r.and_then(|ok| if ok { Ok(ok) } else { Err("ok = false".into()) }));
+    t.check(
+        "heartbeat as worker 1",
+        r.and_then(|ok| if ok { Ok(ok) } else { Err("ok = false".into()) }),
+    );
 
     // Forged tiles: white pixels for job 1, every early epoch and worker.
     let white: Vec<u8> = [1.0f32; 4]

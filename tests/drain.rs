@@ -127,7 +127,10 @@ fn terminate(child: &mut Child, limit: Duration) -> Duration {
             assert!(exit.success(), "the worker exited with {exit}");
             return t0.elapsed();
         }
-        assert!(t0.elapsed() < limit, "the worker did not exit within {limit:?}");
+        assert!(
+            t0.elapsed() < limit,
+            "the worker did not exit within {limit:?}"
+        );
         std::thread::sleep(Duration::from_millis(20));
     }
 }

@@ -116,10 +116,7 @@ impl Coordinator for Shared {
         if ok {
             auth.unbind(r.worker_id);
         }
-        Ok(Response::new(pb::LeaveReply {
-            ok,
-            released: ok,
-        }))
+        Ok(Response::new(pb::LeaveReply { ok, released: ok }))
     }
 
     type AssignmentsStream = Boxed<pb::Assignment>;

@@ -56,8 +56,8 @@ use tokio_stream::StreamExt;
 use tonic::transport::Channel;
 
 use crate::config::Settings;
-use crate::grpc::{EpochStart, Order};
 use crate::epoch::EpochId;
+use crate::grpc::{EpochStart, Order};
 use crate::net::{PeerWatch, Route, Router, Unreachable};
 use crate::runner::{EpochFailed, Outputs, Runner, TileOut};
 
@@ -318,7 +318,8 @@ impl Worker {
     /// ends). Returns at once when nothing runs here or the coordinator
     /// cannot be told; the tiles not delivered by then are re-dealt.
     async fn drain(&self) {
-        self.draining.store(true, std::sync::atomic::Ordering::SeqCst);
+        self.draining
+            .store(true, std::sync::atomic::Ordering::SeqCst);
         let limit = self.settings.drain_timeout;
         let reg = *self.registered.lock().unwrap_or_else(|e| e.into_inner());
         let mut running = self.running.subscribe();
@@ -353,7 +354,11 @@ impl Worker {
         .await;
         match asked {
             Ok(Some((true, true))) => {
-                tracing::info!(job = epoch.job, epoch = epoch.epoch, "draining: released at once");
+                tracing::info!(
+                    job = epoch.job,
+                    epoch = epoch.epoch,
+                    "draining: released at once"
+                );
                 return;
             }
             Ok(Some((true, false))) => {}
@@ -524,8 +529,12 @@ impl Worker {
                     let mut request = grpc::epoch_failure(failed, reg.id, reg.incarnation);
                     request.unreachable_peers = vec![u.peer.0];
                     match client.report_epoch_failure(deadline(request)).await {
-                        Ok(r) => tracing::info!(job = u.epoch.job, epoch = u.epoch.epoch, peer = %u.peer, accepted = r.get_ref().accepted, "told the coordinator a peer is unreachable"),
-                        Err(e) => tracing::warn!(peer = %u.peer, error = %e, "could not report an unreachable peer"),
+                        Ok(r) => {
+                            tracing::info!(job = u.epoch.job, epoch = u.epoch.epoch, peer = %u.peer, accepted = r.get_ref().accepted, "told the coordinator a peer is unreachable")
+                        }
+                        Err(e) => {
+                            tracing::warn!(peer = %u.peer, error = %e, "could not report an unreachable peer")
+                        }
                     }
                 }
             })

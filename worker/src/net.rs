@@ -506,7 +506,11 @@ struct Lane {
 impl Lane {
     /// Waits out a failed connection attempt, keeping what the driver
     /// sends meanwhile; false when the epoch ended (the driver is gone).
-    async fn backoff(&mut self, delay: Duration, pending: &mut VecDeque<(PeerMessage, bool)>) -> bool {
+    async fn backoff(
+        &mut self,
+        delay: Duration,
+        pending: &mut VecDeque<(PeerMessage, bool)>,
+    ) -> bool {
         let sleep = tokio::time::sleep(delay);
         tokio::pin!(sleep);
         loop {
@@ -564,7 +568,12 @@ async fn grpc_lane(mut lane: Lane) {
             Ok(Ok(c)) => c,
             Ok(Err(e)) => {
                 if down_since.elapsed() >= timeout {
-                    let cause = format!("cannot connect to peer {} at {} for {} ms: {e}", lane.peer.id, lane.peer.grpc, down_since.elapsed().as_millis());
+                    let cause = format!(
+                        "cannot connect to peer {} at {} for {} ms: {e}",
+                        lane.peer.id,
+                        lane.peer.grpc,
+                        down_since.elapsed().as_millis()
+                    );
                     lane.report(&mut reported, cause);
                 }
                 if !lane.backoff(delay, &mut pending).await {
@@ -574,7 +583,12 @@ async fn grpc_lane(mut lane: Lane) {
                 continue;
             }
             Err(_) => {
-                let cause = format!("no connection to peer {} at {} within {} ms", lane.peer.id, lane.peer.grpc, timeout.as_millis());
+                let cause = format!(
+                    "no connection to peer {} at {} within {} ms",
+                    lane.peer.id,
+                    lane.peer.grpc,
+                    timeout.as_millis()
+                );
                 lane.report(&mut reported, cause);
                 if !lane.backoff(delay, &mut pending).await {
                     return;
@@ -614,7 +628,10 @@ async fn grpc_lane(mut lane: Lane) {
             Ok(_) => "the peer ended the stream".to_string(),
             Err(e) => e.to_string(),
         };
-        let cause = format!("the stream to peer {} at {} broke: {why}", lane.peer.id, lane.peer.grpc);
+        let cause = format!(
+            "the stream to peer {} at {} broke: {why}",
+            lane.peer.id, lane.peer.grpc
+        );
         lane.report(&mut reported, cause);
         if !lane.backoff(delay, &mut pending).await {
             return;
@@ -661,7 +678,11 @@ async fn quic_lane(endpoint: quinn::Endpoint, mut lane: Lane) {
                     _ => format!("no answer within {} ms", timeout.as_millis()),
                 };
                 if down_since.elapsed() >= timeout || why.starts_with("no answer") {
-                    let cause = format!("cannot connect to peer {} at {addr} (QUIC) for {} ms: {why}", lane.peer.id, down_since.elapsed().as_millis());
+                    let cause = format!(
+                        "cannot connect to peer {} at {addr} (QUIC) for {} ms: {why}",
+                        lane.peer.id,
+                        down_since.elapsed().as_millis()
+                    );
                     lane.report(&mut reported, cause);
                 }
                 if !lane.backoff(delay, &mut pending).await {
@@ -707,7 +728,10 @@ async fn quic_lane(endpoint: quinn::Endpoint, mut lane: Lane) {
         };
         conn.close(0u32.into(), b"unreachable");
         down_since = Instant::now();
-        let cause = format!("the QUIC connection to peer {} at {addr} broke: {why}", lane.peer.id);
+        let cause = format!(
+            "the QUIC connection to peer {} at {addr} broke: {why}",
+            lane.peer.id
+        );
         lane.report(&mut reported, cause);
         if !lane.backoff(delay, &mut pending).await {
             return;

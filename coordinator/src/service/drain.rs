@@ -47,10 +47,7 @@ impl Service {
         let Some(id) = self.active_involving(worker) else {
             return Some(DrainReply { released: true });
         };
-        let planned = self
-            .jobs
-            .get(&id)
-            .is_some_and(|j| j.epochs.plan.is_some());
+        let planned = self.jobs.get(&id).is_some_and(|j| j.epochs.plan.is_some());
         if first {
             let _ = self.store.add_event(
                 JobId(id),

@@ -328,7 +328,10 @@ mod tests {
         assert_eq!(dropped(&[(3, &[1, 2, 4])], &members), vec![3]);
         assert_eq!(dropped(&[(3, &[1, 2])], &members), vec![3]);
         // Both views agree: dropped once.
-        assert_eq!(dropped(&[(3, &[1, 2, 4]), (1, &[3]), (2, &[3])], &members), vec![3]);
+        assert_eq!(
+            dropped(&[(3, &[1, 2, 4]), (1, &[3]), (2, &[3])], &members),
+            vec![3]
+        );
         // Two of four peers of five is not a majority; non-members and
         // self-reports do not count.
         assert!(dropped(&[(1, &[2, 3, 1, 9])], &[1, 2, 3, 4, 5]).is_empty());
