@@ -25,8 +25,13 @@ use crate::render::kernel::{FrameShading, MarchStats};
 use crate::schedule::cells::Policy;
 use crate::schedule::{
     Action, Ctx, OwnedRay, Phase, PhasePoll, RayOutcome, TileSink, Work, background, frame_params,
-    frame_rays, kernel_params,
+    frame_rays_from, kernel_params,
 };
+use crate::schedule::phase::RAY_UNITS;
+
+/// Rays set up ahead of the ray list: a frame's tiles are set up in bounded
+/// batches while fewer rays than this are runnable.
+const SET_UP_AHEAD: usize = 4096;
 
 /// The ActiveRay state of one phase on one node.
 #[derive(Debug)]
@@ -42,6 +47,8 @@ pub struct ActiveRayPhase {
     reactivated: IdMap<CellId, u32>,
     left: usize,
     pass_left: usize,
+    /// The next of the frame's tiles whose rays to set up.
+    setup_tile: usize,
     frame: Option<(f32, Option<FrameShading>)>,
 }
 
@@ -68,6 +75,7 @@ impl ActiveRayPhase {
             reactivated: IdMap::default(),
             left: 0,
             pass_left: 0,
+            setup_tile: 0,
             frame: None,
         }
     }
@@ -90,7 +98,8 @@ impl ActiveRayPhase {
         }
     }
 
-    /// Advances up to `rays_per_chunk` rays.
+    /// Advances up to `rays_per_chunk` rays within the poll budget, or sets
+    /// up a bounded batch of the frame's tiles.
     pub fn poll(&mut self, ctx: &mut Ctx<'_>, out: &mut Vec<Action>) -> PhasePoll {
         let plan = ctx.plan;
         if self.frame.is_none() {
@@ -99,27 +108,50 @@ impl ActiveRayPhase {
             }
             let f = self.frames[self.frame_i];
             self.frame = Some(frame_params(plan, f));
-            self.rays = frame_rays(
-                plan,
-                f,
-                self.frame_i,
-                &self.tiles,
-                false,
-                None,
-                &mut self.sink,
-            );
-            self.left = self.rays.len();
-            self.runnable = (0..self.rays.len() as u32).map(|r| (r, None)).collect();
-            self.pass_left = self.runnable.len();
+            self.rays.clear();
+            self.runnable.clear();
+            self.left = 0;
+            self.pass_left = 0;
+            self.setup_tile = 0;
             self.waiting.clear();
-            self.sink.flush_empty(Some(self.frame_i), out);
             ctx.stats.ray_list_passes += 1;
+        }
+        if self.setup_tile < self.tiles.len() && self.runnable.len() < SET_UP_AHEAD {
+            // Set up the rays of a bounded batch of tiles; the ray list
+            // starts with them while later tiles wait their turn.
+            let f = self.frames[self.frame_i];
+            let budget = ctx.budget.max(1);
+            let mut regions = Vec::new();
+            let mut est = 0u64;
+            let first = self.setup_tile;
+            while self.setup_tile < self.tiles.len() && (regions.is_empty() || est < budget) {
+                let t = self.tiles[self.setup_tile];
+                est += RAY_UNITS * plan.tiles.tiles[t as usize].n_pixels() as u64;
+                regions.push(t);
+                self.setup_tile += 1;
+            }
+            let mut rays = frame_rays_from(
+                plan,
+                (f, self.frame_i),
+                first,
+                &regions,
+                (false, None),
+                &mut self.sink,
+                out,
+            );
+            let n = rays.len();
+            let base = self.rays.len() as u32;
+            self.rays.append(&mut rays);
+            self.runnable
+                .extend((base..base + n as u32).map(|r| (r, None)));
+            self.left += n;
+            self.pass_left += n;
             return PhasePoll::Worked(Work {
-                rays: self.rays.len() as u64,
+                rays: n as u64,
                 ..Work::default()
             });
         }
-        if self.left == 0 {
+        if self.left == 0 && self.setup_tile >= self.tiles.len() {
             let total = ctx.cells.stats.requested_remote;
             let before: u64 = ctx.stats.fetched_per_frame.iter().sum();
             ctx.stats.fetched_per_frame.push(total - before);
@@ -134,7 +166,11 @@ impl ActiveRayPhase {
         let mut march = MarchStats::default();
         let bg = glam::Vec3::from(plan.settings.background);
         let mut done_any = false;
+        let budget = ctx.budget.max(1);
         for _ in 0..plan.params.rays_per_chunk.max(1) {
+            if march.samples + march.segments >= budget {
+                break;
+            }
             let Some((r, woken_by)) = self.runnable.pop_front() else {
                 break;
             };

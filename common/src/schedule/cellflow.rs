@@ -5,151 +5,432 @@
 //! the view turns about ([`StripeAxis`](crate::schedule::plan::StripeAxis)):
 //! vertical for an orbit about y (the seed's 3-D extrusion, §3.3), so cells
 //! flow between ring neighbours from phase to phase; rows for a turn about
-//! the screen's horizontal axis. A node's
-//! *padding* for a phase is every non-empty cell its stripes' rays enter in
-//! any frame of the phase (computed exactly by walking the rays). During
-//! phase p the node asks its ring neighbours (whose stripes border its own)
-//! for the cells of phase p+1's padding it lacks; a neighbour without the
-//! cell answers MISS and the node asks the cell's home. At the end of the
-//! phase, cells that leave the padding are discarded. A phase that starts
-//! with a jump is not anticipated (as in the seed, the look-ahead follows
-//! smooth motion): its rays fetch missing cells on demand and wait.
+//! the screen's horizontal axis. A node's *padding* for a phase is the
+//! skewed-X cross-section of Fig. 3.3b: every non-empty cell whose
+//! projection meets one of its stripes in some frame of the phase (for
+//! orthographic views: each cell's box is projected
+//! onto the screen, a column of cells at a time so that columns far from
+//! the stripes cost one test; for perspective views, the cells its stripes'
+//! rays enter, by walking them). Both are computed in bounded chunks. During
+//! phase p the node computes phase p+1's padding and asks, paced over the
+//! frames of phase p (the seed sends "some of the requested cells ... at
+//! the end of each frame", §3.4), for the cells it lacks: each from the
+//! ring neighbour whose stripe the cell projects into now (that neighbour
+//! holds it for its own padding), or from the home when neither neighbour
+//! does; a neighbour without the cell answers MISS and the node asks the
+//! home. At the end of the phase, cells that leave the padding are
+//! discarded. A phase that starts with a jump is not anticipated (as in the
+//! seed, the look-ahead follows smooth motion): its rays fetch missing cells
+//! on demand and wait.
 //!
 //! Invariants:
-//! - on a smooth path every cell a ray enters is already held when the ray
-//!   gets there, so no fetch happens inside a phase (tested: the node's
-//!   demand fetches stay 0);
+//! - the padding holds every cell a ray of the node's stripes enters in the
+//!   phase (the projection is conservative: a ray through a pixel centre
+//!   meets a cell only if the centre lies in the cell's projection), so on a
+//!   smooth path no fetch happens inside a phase (tested: the node's demand
+//!   fetches stay 0);
 //! - on any path the images are the same as every other algorithm's.
 
 use std::collections::BTreeSet;
 
+use glam::{UVec3, Vec3};
+
+use crate::camera::Projection;
 use crate::cell::CellId;
 use crate::schedule::cells::Policy;
+use crate::schedule::plan::JobPlan;
 use crate::schedule::{Action, Ctx, InOrderFrames, NodeId, Phase, PhasePoll, Work, walk_cells};
+use crate::tile::TileRect;
 
 /// CellFlow's state for one phase on one node.
 #[derive(Debug)]
 pub struct CellFlowPhase {
     frames: InOrderFrames,
+    n_frames: usize,
+    /// This phase's padding, computed (or prefetched) before it renders.
+    own: PaddingPlan,
     padding: BTreeSet<CellId>,
+    /// Whether the padding was requested (or left to demand fetches).
+    requested: bool,
+    /// A phase entered by a jump fetches on demand.
+    jump: bool,
+    first: bool,
     pinned: Vec<CellId>,
-    next_padding: Option<Vec<CellId>>,
-    setup_work: Option<Work>,
+    /// The next phase's padding, computed during this one.
+    next: Option<PaddingPlan>,
+    /// The next phase's cells not in this padding, with where to ask.
+    to_fetch: Vec<(CellId, Option<NodeId>)>,
+    /// The same cells, to look up.
+    for_next: BTreeSet<CellId>,
+    /// How many of them were asked for.
+    fetch_sent: usize,
+    /// Alternates planning chunks with rendering chunks.
+    plan_turn: bool,
 }
 
-/// The cells a node's stripes need for some frames.
-fn padding_of(
-    ctx: &Ctx<'_>,
-    frames: &[u32],
-    stripes: &[u32],
-    walked: &mut u64,
-) -> BTreeSet<CellId> {
-    let mut cells = BTreeSet::new();
-    for &f in frames {
-        let g = &ctx.plan.frames[f as usize];
-        for &s in stripes {
-            for (x, y) in ctx.plan.stripes.tiles[s as usize].pixels() {
-                if let Some(setup) = g.ray(x, y) {
-                    *walked += walk_cells(&setup, ctx.traversal, g.dt, |id, _| {
-                        cells.insert(id);
-                    });
+/// A padding computed in bounded chunks.
+#[derive(Debug)]
+struct PaddingPlan {
+    frames: Vec<u32>,
+    stripes: Vec<u32>,
+    /// The next frame (projection) or (frame, stripe) pair (walk) to do.
+    cursor: usize,
+    cells: BTreeSet<CellId>,
+    done: bool,
+}
+
+impl PaddingPlan {
+    fn new(frames: Vec<u32>, stripes: Vec<u32>) -> PaddingPlan {
+        PaddingPlan {
+            frames,
+            stripes,
+            cursor: 0,
+            cells: BTreeSet::new(),
+            done: false,
+        }
+    }
+
+    fn ready(cells: Vec<CellId>) -> PaddingPlan {
+        PaddingPlan {
+            frames: Vec::new(),
+            stripes: Vec::new(),
+            cursor: 0,
+            cells: cells.into_iter().collect(),
+            done: true,
+        }
+    }
+
+    /// One bounded chunk: one frame projected, or one (frame, stripe) pair
+    /// walked.
+    fn step(&mut self, ctx: &Ctx<'_>) -> Work {
+        let plan = ctx.plan;
+        let orthographic = self
+            .frames
+            .iter()
+            .all(|&f| plan.frames[f as usize].projection == Projection::Orthographic);
+        let mut walked = 0;
+        if orthographic {
+            if let Some(&f) = self.frames.get(self.cursor) {
+                let rects: Vec<TileRect> = self
+                    .stripes
+                    .iter()
+                    .map(|&s| plan.stripes.tiles[s as usize])
+                    .collect();
+                walked = project_padding(plan, f, &rects, &mut self.cells);
+                self.cursor += 1;
+            }
+            self.done = self.cursor >= self.frames.len();
+        } else {
+            let pairs = self.frames.len() * self.stripes.len();
+            if self.cursor < pairs {
+                let f = self.frames[self.cursor / self.stripes.len()];
+                let s = self.stripes[self.cursor % self.stripes.len()];
+                let g = &plan.frames[f as usize];
+                for (x, y) in plan.stripes.tiles[s as usize].pixels() {
+                    if let Some(setup) = g.ray(x, y) {
+                        walked += walk_cells(&setup, ctx.traversal, g.dt, |id, _| {
+                            self.cells.insert(id);
+                        });
+                    }
+                }
+                self.cursor += 1;
+            }
+            self.done = self.cursor >= pairs;
+        }
+        Work {
+            walked,
+            ..Work::default()
+        }
+    }
+}
+
+/// Pixels and voxels a projected box is widened by, against rounding (the
+/// map below and the frame's rays round differently in the last bits).
+const MARGIN: f32 = 0.05;
+
+/// An orthographic frame's map from voxel space to pixel coordinates (the
+/// ray of pixel (x, y) passes through (x + 0.5, y + 0.5)), the inverse of
+/// `FrameGeometry`'s pixel rays.
+struct Projector {
+    target: Vec3,
+    right: Vec3,
+    up: Vec3,
+    inv_px: f32,
+    half_w: f32,
+    half_h: f32,
+    half_dims: Vec3,
+    spacing: Vec3,
+}
+
+impl Projector {
+    fn new(plan: &JobPlan, frame: u32) -> Projector {
+        let cam = &plan.cameras[frame as usize];
+        let g = &plan.frames[frame as usize];
+        let (_, right, up) = cam.basis();
+        Projector {
+            target: cam.target,
+            right,
+            up,
+            inv_px: g.height as f32 / cam.ortho_height,
+            half_w: g.width as f32 * 0.5,
+            half_h: g.height as f32 * 0.5,
+            half_dims: g.dims.as_vec3() * 0.5,
+            spacing: plan.spacing,
+        }
+    }
+
+    /// Pixel coordinates of a voxel-space point.
+    fn screen(&self, v: Vec3) -> (f32, f32) {
+        let w = (v - self.half_dims) * self.spacing - self.target;
+        (
+            w.dot(self.right) * self.inv_px + self.half_w,
+            self.half_h - w.dot(self.up) * self.inv_px,
+        )
+    }
+
+    /// The screen box of a voxel box, widened by [`MARGIN`] pixels.
+    fn bbox(&self, lo: Vec3, hi: Vec3) -> [f32; 4] {
+        let mut b = [f32::INFINITY, f32::NEG_INFINITY, f32::INFINITY, f32::NEG_INFINITY];
+        for i in 0..8 {
+            let p = Vec3::new(
+                if i & 1 == 0 { lo.x } else { hi.x },
+                if i & 2 == 0 { lo.y } else { hi.y },
+                if i & 4 == 0 { lo.z } else { hi.z },
+            );
+            let (x, y) = self.screen(p);
+            b = [b[0].min(x), b[1].max(x), b[2].min(y), b[3].max(y)];
+        }
+        [b[0] - MARGIN, b[1] + MARGIN, b[2] - MARGIN, b[3] + MARGIN]
+    }
+}
+
+/// Whether a screen box holds the centre of a pixel of `rect`.
+fn meets(b: &[f32; 4], rect: &TileRect) -> bool {
+    let (x0, x1) = (rect.x as f32 + 0.5, (rect.x + rect.w) as f32 - 0.5);
+    let (y0, y1) = (rect.y as f32 + 0.5, (rect.y + rect.h) as f32 - 0.5);
+    x0 <= b[1] && x1 >= b[0] && y0 <= b[3] && y1 >= b[2]
+}
+
+/// Adds to `cells` every non-empty cell whose box (the voxels whose samples
+/// it takes, widened by [`MARGIN`])
+/// projects onto a pixel centre of `rects` in orthographic frame `frame`;
+/// returns the boxes tested. Columns of cells along y are tested first.
+fn project_padding(
+    plan: &JobPlan,
+    frame: u32,
+    rects: &[TileRect],
+    cells: &mut BTreeSet<CellId>,
+) -> u64 {
+    let p = Projector::new(plan, frame);
+    let grid = &plan.grid;
+    let n = grid.counts();
+    let cs = grid.cell_size() as f32;
+    let dims = grid.dims().as_vec3();
+    let mut tests = 0;
+    for cz in 0..n.z {
+        for cx in 0..n.x {
+            let lo = Vec3::new(cx as f32 * cs, 0.0, cz as f32 * cs) - MARGIN;
+            let hi = Vec3::new((cx + 1) as f32 * cs, dims.y, (cz + 1) as f32 * cs) + MARGIN;
+            tests += 1;
+            let column = p.bbox(lo, hi);
+            if !rects.iter().any(|r| meets(&column, r)) {
+                continue;
+            }
+            for cy in 0..n.y {
+                let id = grid.id(UVec3::new(cx, cy, cz));
+                if plan.empty[id.0 as usize] || cells.contains(&id) {
+                    continue;
+                }
+                let lo = Vec3::new(lo.x, cy as f32 * cs - MARGIN, lo.z);
+                let hi = Vec3::new(hi.x, (cy + 1) as f32 * cs + MARGIN, hi.z);
+                tests += 1;
+                let b = p.bbox(lo, hi);
+                if rects.iter().any(|r| meets(&b, r)) {
+                    cells.insert(id);
                 }
             }
         }
     }
-    cells
+    tests
 }
 
 impl CellFlowPhase {
-    /// Sets up the phase: the padding (prefetched during the previous phase
-    /// when the path was smooth), and the prefetch of the next phase.
+    /// Sets up the phase: its padding (prefetched during the previous phase
+    /// when the path was smooth, else computed by the first polls), and the
+    /// plan of the next phase's prefetch.
     pub fn new(
         phase: &Phase,
         next: Option<&Phase>,
         prefetched: Option<Vec<CellId>>,
         ctx: &mut Ctx<'_>,
-        out: &mut Vec<Action>,
+        _out: &mut Vec<Action>,
     ) -> CellFlowPhase {
         ctx.cells.set_policy(Policy::Lru);
         let stripes = ctx.plan.stripes.tiles_of(ctx.me);
-        let mut walked = 0;
-        let padding: BTreeSet<CellId> = match prefetched {
-            Some(cells) => cells.into_iter().collect(),
-            None => padding_of(ctx, &phase.frames, &stripes, &mut walked),
+        let own = match prefetched {
+            Some(cells) => PaddingPlan::ready(cells),
+            None => PaddingPlan::new(phase.frames.clone(), stripes.clone()),
         };
-        // The first phase loads its padding up front (the initial
-        // distribution); later phases find it prefetched. A phase entered by
-        // a jump was not anticipated: its rays fetch on demand.
-        let fits = (ctx.cells.budget() / ctx.cells.cell_bytes().max(1)) as usize;
-        let mut pinned = Vec::new();
-        if phase.index == 0 || !phase.jump {
-            for &id in padding.iter().take(fits) {
-                ctx.cells.pin(id);
-                pinned.push(id);
-                ctx.cells.request(id, false, out);
-            }
-        }
-        // Look ahead: the next phase's padding, from the ring neighbours.
-        let next_padding = next
+        let next = next
             .filter(|p| !p.jump && p.algorithm == phase.algorithm)
-            .map(|p| {
-                let cells = padding_of(ctx, &p.frames, &stripes, &mut walked);
-                let (left, right) = ring_neighbours(&ctx.plan.nodes, ctx.me);
-                for (i, &id) in cells.iter().filter(|id| !padding.contains(id)).enumerate() {
-                    if pinned.len() >= fits {
-                        break;
-                    }
-                    ctx.cells.pin(id);
-                    pinned.push(id);
-                    let neighbour = if i % 2 == 0 { left } else { right };
-                    ctx.cells.request_from_neighbour(id, neighbour, out);
-                }
-                cells.into_iter().collect::<Vec<_>>()
-            });
+            .map(|p| PaddingPlan::new(p.frames.clone(), stripes.clone()));
         CellFlowPhase {
             frames: InOrderFrames::new(phase.frames.clone(), stripes, true, None, ctx.plan),
-            padding,
-            pinned,
-            next_padding,
-            setup_work: Some(Work {
-                walked,
-                ..Work::default()
-            }),
+            n_frames: phase.frames.len(),
+            own,
+            padding: BTreeSet::new(),
+            requested: false,
+            jump: phase.jump,
+            first: phase.index == 0,
+            pinned: Vec::new(),
+            next,
+            to_fetch: Vec::new(),
+            for_next: BTreeSet::new(),
+            fetch_sent: 0,
+            plan_turn: false,
         }
+    }
+
+    /// Whether `id` is a cell asked for the next phase.
+    pub fn fetches_for_next(&self, id: CellId) -> bool {
+        self.for_next.contains(&id)
     }
 
     /// The next phase's padding, prefetched during this one.
     pub fn into_next_padding(self) -> Option<Vec<CellId>> {
-        self.next_padding
+        self.next
+            .filter(|n| n.done)
+            .map(|n| n.cells.into_iter().collect())
     }
 
-    /// Renders rays of the phase's frames; waits only for cells a ray needs
-    /// that were not anticipated.
+    /// Renders rays of the phase's frames, in bounded chunks alternating
+    /// with chunks of the next phase's padding; waits only for cells a ray
+    /// needs that were not anticipated.
     pub fn poll(&mut self, ctx: &mut Ctx<'_>, out: &mut Vec<Action>) -> PhasePoll {
-        if let Some(w) = self.setup_work.take() {
-            return PhasePoll::Worked(w);
+        if !self.own.done {
+            return PhasePoll::Worked(self.own.step(ctx));
         }
-        // The padding must be in place before the phase renders.
-        if !self.frames.started() {
-            let missing = self
-                .pinned
-                .iter()
-                .any(|id| self.padding.contains(id) && !ctx.cells.has(*id));
-            if missing {
-                return PhasePoll::Blocked;
+        let fits = (ctx.cells.budget() / ctx.cells.cell_bytes().max(1)) as usize;
+        if !self.requested {
+            self.requested = true;
+            self.padding = std::mem::take(&mut self.own.cells);
+            // The first phase loads its padding up front (the initial
+            // distribution); later phases find it prefetched. A phase
+            // entered by a jump was not anticipated: its rays fetch on
+            // demand.
+            if self.first || !self.jump {
+                for &id in self.padding.iter().take(fits) {
+                    ctx.cells.pin(id);
+                    self.pinned.push(id);
+                    ctx.cells.request(id, false, out);
+                }
             }
         }
+        // Plan the next phase's padding alongside the rendering.
+        let turn = std::mem::take(&mut self.plan_turn) || self.frames_blocked(ctx);
+        if let Some(next) = self.next.as_mut()
+            && !next.done
+            && turn
+        {
+            let w = next.step(ctx);
+            if next.done {
+                self.plan_fetches(ctx);
+            }
+            return PhasePoll::Worked(w);
+        }
+        self.pace_fetches(ctx, fits, out);
+        // The padding must be in place before the phase renders.
+        if !self.frames.started() && self.frames_blocked(ctx) {
+            return PhasePoll::Blocked;
+        }
         let result = self.frames.poll(ctx, true, out);
-        if result == PhasePoll::Finished {
-            self.finish(ctx);
+        match result {
+            PhasePoll::Finished => self.finish(ctx),
+            PhasePoll::Worked(_) => self.plan_turn = true,
+            PhasePoll::Blocked => {}
         }
         result
+    }
+
+    /// Whether the padding is still on its way (the phase cannot start).
+    fn frames_blocked(&self, ctx: &Ctx<'_>) -> bool {
+        !self.frames.started()
+            && self
+                .pinned
+                .iter()
+                .any(|id| self.padding.contains(id) && !ctx.cells.has(*id))
+    }
+
+    /// The next phase's cells this padding lacks, each with the ring
+    /// neighbour to ask: the one whose stripe the cell's centre projects
+    /// into in this phase's last frame, if either does.
+    fn plan_fetches(&mut self, ctx: &Ctx<'_>) {
+        let Some(next) = self.next.as_ref() else {
+            return;
+        };
+        let plan = ctx.plan;
+        let (left, right) = ring_neighbours(&plan.nodes, ctx.me);
+        let last = self.frames.frames().last().copied();
+        let orthographic =
+            last.is_some_and(|f| plan.frames[f as usize].projection == Projection::Orthographic);
+        let projector = last.filter(|_| orthographic).map(|f| Projector::new(plan, f));
+        let cs = plan.grid.cell_size() as f32;
+        self.to_fetch = next
+            .cells
+            .iter()
+            .filter(|id| !self.padding.contains(id))
+            .map(|&id| {
+                let holder = projector.as_ref().and_then(|p| {
+                    let centre = (plan.grid.coords(id).as_vec3() + 0.5) * cs;
+                    let (x, y) = p.screen(centre);
+                    let (x, y) = (x.floor(), y.floor());
+                    let stripe = plan.stripes.tiles.iter().position(|r| {
+                        x >= r.x as f32
+                            && x < (r.x + r.w) as f32
+                            && y >= r.y as f32
+                            && y < (r.y + r.h) as f32
+                    })?;
+                    let owner = plan.stripes.owners[stripe];
+                    (owner != ctx.me && (owner == left || owner == right)).then_some(owner)
+                });
+                (id, holder)
+            })
+            .collect();
+        self.for_next = self.to_fetch.iter().map(|(id, _)| *id).collect();
+    }
+
+    /// Asks for the next phase's cells, paced over this phase's frames: by
+    /// the start of frame i, (i + 1) / F of them.
+    fn pace_fetches(&mut self, ctx: &mut Ctx<'_>, fits: usize, out: &mut Vec<Action>) {
+        if self.fetch_sent >= self.to_fetch.len() {
+            return;
+        }
+        let frame = self.frames.frame_index().min(self.n_frames.saturating_sub(1));
+        let due = (self.to_fetch.len() * (frame + 1)).div_ceil(self.n_frames.max(1));
+        while self.fetch_sent < due.min(self.to_fetch.len()) && self.pinned.len() < fits {
+            let (id, holder) = self.to_fetch[self.fetch_sent];
+            self.fetch_sent += 1;
+            if ctx.cells.has(id) || ctx.cells.is_requested(id) {
+                continue;
+            }
+            ctx.cells.pin(id);
+            self.pinned.push(id);
+            match holder {
+                Some(n) => ctx.cells.request_from_neighbour(id, n, out),
+                None => ctx.cells.request(id, false, out),
+            }
+        }
     }
 
     /// Releases the padding; cells that leave it are discarded.
     fn finish(&mut self, ctx: &mut Ctx<'_>) {
         self.frames.release(ctx.cells);
-        let keep: BTreeSet<CellId> = self.next_padding.iter().flatten().copied().collect();
+        let keep: BTreeSet<CellId> = self
+            .next
+            .iter()
+            .filter(|n| n.done)
+            .flat_map(|n| n.cells.iter().copied())
+            .collect();
         for id in std::mem::take(&mut self.pinned) {
             ctx.cells.unpin(id);
         }
@@ -189,3 +470,4 @@ mod tests {
         assert_eq!(ring_neighbours(&pair, NodeId(1)), (NodeId(2), NodeId(2)));
     }
 }
+

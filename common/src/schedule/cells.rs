@@ -64,6 +64,13 @@ pub struct CellStats {
     /// Peer messages refused as protocol errors (dropped unhandled).
     #[serde(default)]
     pub refused: u64,
+    /// Cells that arrived from a node other than their home (an untracked
+    /// copy from a ring neighbour, CellFlow).
+    #[serde(default)]
+    pub from_neighbours: u64,
+    /// Neighbour requests answered MISS (then asked of the home).
+    #[serde(default)]
+    pub neighbour_misses: u64,
 }
 
 /// Why a peer's message was refused: the sequence would break an invariant
@@ -458,7 +465,12 @@ impl CellManager {
                     }
                 }
             }
-            Msg::Data { cell, tracked } => self.receive(cell, tracked, out),
+            Msg::Data { cell, tracked } => {
+                if !tracked && from != self.homes.home(cell.id) {
+                    self.stats.from_neighbours += 1;
+                }
+                self.receive(cell, tracked, out)
+            }
             Msg::InvRqst { cell } => {
                 let holders = self.directory.entry(cell).or_default();
                 if holders.contains(&from) && holders.len() > 1 {
@@ -516,6 +528,7 @@ impl CellManager {
                 }
             }
             Msg::Miss { cell } => {
+                self.stats.neighbour_misses += 1;
                 let home = self.homes.home(cell);
                 if home == self.me {
                     self.home_request(cell, self.me, false, out);

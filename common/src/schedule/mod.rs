@@ -46,5 +46,5 @@ pub use plan::{JobPlan, NodeId, Phase};
 pub use protocol::{Action, Event, MSG_KINDS, Msg, MsgKind};
 pub use rays::{
     InOrderEnd, InOrderFrames, InOrderRays, OwnedRay, RayOutcome, TileSink, background,
-    frame_params, frame_rays, kernel_params, tag, untag, walk_cells,
+    frame_params, frame_rays_from, kernel_params, tag, untag, walk_cells,
 };

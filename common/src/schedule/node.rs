@@ -6,6 +6,12 @@
 //! - a node never sleeps, spawns, reads a file or opens a socket: the same
 //!   code runs simulated and for real;
 //! - events are handled between work chunks, and handling never blocks;
+//!   every chunk is bounded by the poll budget ([`Node::set_poll_budget`],
+//!   about 1 ms of work by default), so a node answers within one chunk;
+//! - a RayFront phase that follows the running phase is planned alongside
+//!   it, one bounded planning chunk after each chunk of work (and in place
+//!   of waiting), so it starts with its rays queued and its first cells on
+//!   their way (double-buffered phases);
 //! - a peer message the cell layer refuses is logged with the peer's id and
 //!   counted (`NodeStats::cells.refused`); it never panics the node.
 
@@ -15,7 +21,7 @@ use crate::cell::CellId;
 use crate::render::kernel::Traversal;
 use crate::schedule::cells::CellManager;
 use crate::schedule::params::{SchedulerKind, prepared_cell_bytes};
-use crate::schedule::phase::{Ctx, NodeStats, PhasePoll, Work};
+use crate::schedule::phase::{Ctx, DEFAULT_POLL_WORK, NodeStats, PhasePoll, Work};
 use crate::schedule::plan::{JobPlan, NodeId};
 use crate::schedule::protocol::{Action, Event};
 use crate::schedule::{activeray, baseline, cellflow, rayfront};
@@ -43,6 +49,16 @@ pub struct Node {
     algo: Option<Algo>,
     /// CellFlow's prefetch for the next phase, started during this one.
     next_padding: Option<Vec<CellId>>,
+    /// The next phase when it is RayFront, planned during this one.
+    next_front: Option<rayfront::RayFrontPhase>,
+    /// Whether its cells were requested ahead.
+    next_prefetched: bool,
+    /// Whether the next poll plans the next phase (alternating with work).
+    plan_turn: bool,
+    /// Work units per poll.
+    budget: u64,
+    /// Remote requests when the running phase started.
+    remote_at_start: u64,
 }
 
 impl Node {
@@ -61,7 +77,23 @@ impl Node {
             phase: 0,
             algo: None,
             next_padding: None,
+            next_front: None,
+            next_prefetched: false,
+            plan_turn: false,
+            budget: DEFAULT_POLL_WORK,
+            remote_at_start: 0,
         }
+    }
+
+    /// Sets the work units a poll may do ([`Work::units`]; at least 1). The
+    /// budget changes when messages are handled, never a pixel.
+    pub fn set_poll_budget(&mut self, units: u64) {
+        self.budget = units.max(1);
+    }
+
+    /// The work units a poll may do.
+    pub fn poll_budget(&self) -> u64 {
+        self.budget
     }
 
     /// This node.
@@ -115,12 +147,31 @@ impl Node {
         if arrived.is_empty() {
             return;
         }
+        // Each arrival counts for the phase that asked for it: a cell asked
+        // for ahead (RayFront's next FTBL, CellFlow's next padding) counts
+        // for the next phase.
+        for &id in &arrived {
+            let ahead = match self.algo.as_ref() {
+                Some(Algo::CellFlow(a)) => a.fetches_for_next(id),
+                _ => self
+                    .next_front
+                    .as_ref()
+                    .is_some_and(|f| f.was_prefetched(id)),
+            };
+            let p = self.phase + usize::from(ahead);
+            let counts = &mut self.stats.received_per_phase;
+            if counts.len() <= p {
+                counts.resize(p + 1, 0);
+            }
+            counts[p] += 1;
+        }
         if let Some(Algo::ActiveRay(a)) = self.algo.as_mut() {
             a.cells_arrived(&arrived, &mut self.cells);
         }
     }
 
-    /// Does a bounded chunk of work.
+    /// Does a bounded chunk of work: about the poll budget's worth of one
+    /// algorithm's rendering, or of planning the next phase.
     pub fn poll(&mut self, out: &mut Vec<Action>) -> Poll {
         loop {
             if self.algo.is_none() {
@@ -129,12 +180,19 @@ impl Node {
                 }
                 self.start_phase(out);
             }
+            if std::mem::take(&mut self.plan_turn)
+                && let Some(w) = self.plan_next(out)
+            {
+                self.stats.work.add(&w);
+                return Poll::Worked(w);
+            }
             let mut ctx = Ctx {
                 me: self.me,
                 plan: &self.plan,
                 traversal: &self.traversal,
                 cells: &mut self.cells,
                 stats: &mut self.stats,
+                budget: self.budget,
             };
             let result = match self.algo.as_mut().expect("invariant: a phase is running") {
                 Algo::RayFront(a) => a.poll(&mut ctx, out),
@@ -145,13 +203,27 @@ impl Node {
             match result {
                 PhasePoll::Worked(w) => {
                     self.stats.work.add(&w);
+                    self.plan_turn = true;
                     return Poll::Worked(w);
                 }
-                PhasePoll::Blocked => return Poll::Blocked,
+                PhasePoll::Blocked => {
+                    // Waiting for cells: plan the next phase meanwhile.
+                    if let Some(w) = self.plan_next(out) {
+                        self.stats.work.add(&w);
+                        return Poll::Worked(w);
+                    }
+                    return Poll::Blocked;
+                }
                 PhasePoll::Finished => {
-                    let fetched = self.cells.stats.requested_remote;
-                    let before: u64 = self.stats.fetched_per_phase.iter().sum();
-                    self.stats.fetched_per_phase.push(fetched - before);
+                    let fetched = match self.algo.as_ref() {
+                        Some(Algo::RayFront(a)) => a.fetched(),
+                        _ => self.cells.stats.requested_remote - self.remote_at_start,
+                    };
+                    self.stats.fetched_per_phase.push(fetched);
+                    let n = self.phase + 1;
+                    if self.stats.received_per_phase.len() < n {
+                        self.stats.received_per_phase.resize(n, 0);
+                    }
                     if let Some(Algo::CellFlow(a)) = self.algo.take() {
                         self.next_padding = a.into_next_padding();
                     }
@@ -162,22 +234,64 @@ impl Node {
         }
     }
 
-    fn start_phase(&mut self, out: &mut Vec<Action>) {
-        let phase = self.plan.phases[self.phase].clone();
-        self.stats.algorithms.push(phase.algorithm);
-        let next = self.plan.phases.get(self.phase + 1).cloned();
+    /// One bounded chunk of planning the next phase, if it is RayFront and
+    /// not planned yet; once planned and once the running RayFront phase
+    /// has requested its last cell, the next phase's first missing cells are
+    /// requested (as far as the budget has room). `None` when there is no
+    /// planning to do.
+    fn plan_next(&mut self, out: &mut Vec<Action>) -> Option<Work> {
+        let next = self.plan.phases.get(self.phase + 1)?;
+        if !matches!(next.algorithm, SchedulerKind::RayFront | SchedulerKind::Auto) {
+            return None;
+        }
         let mut ctx = Ctx {
             me: self.me,
             plan: &self.plan,
             traversal: &self.traversal,
             cells: &mut self.cells,
             stats: &mut self.stats,
+            budget: self.budget,
+        };
+        let front = self
+            .next_front
+            .get_or_insert_with(|| rayfront::RayFrontPhase::new(next, &mut ctx));
+        if !front.is_planned() {
+            return Some(front.plan_step(&mut ctx, out));
+        }
+        if !self.next_prefetched
+            && let Some(Algo::RayFront(current)) = self.algo.as_ref()
+            && current.all_requested()
+        {
+            self.next_prefetched = true;
+            let fits = (ctx.cells.budget() / ctx.cells.cell_bytes().max(1)).max(1) as usize;
+            let room = fits.saturating_sub(current.pinned_count());
+            let busy: std::collections::HashSet<CellId> =
+                current.remaining().iter().copied().collect();
+            front.prefetch(&mut ctx, room, |id| busy.contains(&id), out);
+        }
+        None
+    }
+
+    fn start_phase(&mut self, out: &mut Vec<Action>) {
+        let phase = self.plan.phases[self.phase].clone();
+        self.stats.algorithms.push(phase.algorithm);
+        self.remote_at_start = self.cells.stats.requested_remote;
+        let next = self.plan.phases.get(self.phase + 1).cloned();
+        let planned = self.next_front.take();
+        self.next_prefetched = false;
+        let mut ctx = Ctx {
+            me: self.me,
+            plan: &self.plan,
+            traversal: &self.traversal,
+            cells: &mut self.cells,
+            stats: &mut self.stats,
+            budget: self.budget,
         };
         let padding = self.next_padding.take();
         self.algo = Some(match phase.algorithm {
-            SchedulerKind::RayFront | SchedulerKind::Auto => {
-                Algo::RayFront(rayfront::RayFrontPhase::new(&phase, &mut ctx, out))
-            }
+            SchedulerKind::RayFront | SchedulerKind::Auto => Algo::RayFront(
+                planned.unwrap_or_else(|| rayfront::RayFrontPhase::new(&phase, &mut ctx)),
+            ),
             SchedulerKind::ActiveRay => {
                 Algo::ActiveRay(activeray::ActiveRayPhase::new(&phase, &mut ctx, out))
             }

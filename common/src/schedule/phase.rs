@@ -2,8 +2,13 @@
 //! plan, the cell layer, the counters), the [`Work`] a chunk did, and the
 //! per-node counters.
 //!
-//! Invariant: an algorithm reaches cells only through `Ctx::cells`, so the
-//! cell layer's budget and directory hold whatever the algorithm does.
+//! Invariants:
+//! - an algorithm reaches cells only through `Ctx::cells`, so the cell
+//!   layer's budget and directory hold whatever the algorithm does;
+//! - a poll does about `Ctx::budget` units of [`Work::units`] and then
+//!   returns (it may overshoot by one indivisible step: one ray through its
+//!   held cells, one ray group through one cell), so a node handles its
+//!   messages at least once per bounded chunk.
 
 use serde::{Deserialize, Serialize};
 
@@ -11,6 +16,16 @@ use crate::render::kernel::{MarchStats, Traversal};
 use crate::schedule::cells::{CellManager, CellStats};
 use crate::schedule::params::SchedulerKind;
 use crate::schedule::plan::{JobPlan, NodeId};
+
+/// Work units per poll by default: about 1 ms of marching on the
+/// development machine (a composited sample costs ~45 ns, `sim calibrate`).
+pub const DEFAULT_POLL_WORK: u64 = 16_384;
+
+/// Work units one ray set-up counts as (151 ns against ~45 ns a sample).
+pub const RAY_UNITS: u64 = 4;
+
+/// Work units one planning-walk step counts as (93 ns).
+pub const WALK_UNITS: u64 = 2;
 
 /// The work one poll did, for the simulator's cost model.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -24,6 +39,12 @@ pub struct Work {
 }
 
 impl Work {
+    /// The size of this work in budget units (about one sample each): what
+    /// bounds a poll.
+    pub fn units(&self) -> u64 {
+        self.march.samples + self.march.segments + RAY_UNITS * self.rays + WALK_UNITS * self.walked
+    }
+
     /// Adds another amount of work.
     pub fn add(&mut self, o: &Work) {
         self.march.add(&o.march);
@@ -61,6 +82,10 @@ pub struct NodeStats {
     /// Distinct cells (home or not) of each phase's FTBL not held when the
     /// phase started: what it must fetch or load (RayFront).
     pub ftbl_per_phase: Vec<u64>,
+    /// Cells received for each phase (from homes and ring neighbours; a cell
+    /// asked for ahead of its phase counts for that phase).
+    #[serde(default)]
+    pub received_per_phase: Vec<u64>,
     /// Cells fetched on demand inside a phase (CellFlow: must be 0 on a
     /// smooth path).
     pub demand_fetches: u64,
@@ -83,4 +108,6 @@ pub struct Ctx<'a> {
     pub cells: &'a mut CellManager,
     /// Counters.
     pub stats: &'a mut NodeStats,
+    /// Work units a poll may do ([`Work::units`]).
+    pub budget: u64,
 }

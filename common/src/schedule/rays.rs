@@ -10,7 +10,7 @@
 use crate::cell::CellId;
 use crate::render::kernel::{FrameShading, MarchStats, Traversal};
 use crate::schedule::cells::CellManager;
-use crate::schedule::phase::{Ctx, PhasePoll, Work};
+use crate::schedule::phase::{Ctx, PhasePoll, RAY_UNITS, Work};
 use crate::schedule::plan::JobPlan;
 use crate::schedule::protocol::Action;
 
@@ -79,6 +79,14 @@ impl TileSink {
             stripes: self.stripes,
             pixels: std::mem::take(&mut self.buffers[slot]),
         });
+    }
+
+    /// Emits the tile of `slot` if no ray is expected for it any more and it
+    /// has not been emitted (all its rays finished, or it had none).
+    pub fn flush_slot(&mut self, slot: usize, out: &mut Vec<Action>) {
+        if self.remaining[slot] == 0 && !self.buffers[slot].is_empty() {
+            self.emit(slot, out);
+        }
     }
 
     /// Emits every tile of frame `frame_i` (index in the phase) no ray was
@@ -273,7 +281,8 @@ impl InOrderRays {
         }
     }
 
-    /// Advances up to `rays_per_chunk` rays; finished pixels go to `sink`.
+    /// Advances up to `rays_per_chunk` rays within the poll budget; finished
+    /// pixels go to `sink`.
     /// `count_demand` counts requests for cells nobody had asked for yet
     /// (CellFlow's fetches outside its padding).
     #[allow(clippy::too_many_arguments)]
@@ -287,7 +296,11 @@ impl InOrderRays {
         out: &mut Vec<Action>,
     ) -> InOrderEnd {
         let bg = glam::Vec3::from(ctx.plan.settings.background);
+        let budget = ctx.budget.max(1);
         for _ in 0..ctx.plan.params.rays_per_chunk.max(1) {
+            if march.samples + march.segments >= budget {
+                break;
+            }
             let Some(ray) = self.rays.get_mut(self.next) else {
                 return InOrderEnd::FrameDone;
             };
@@ -327,24 +340,27 @@ impl InOrderRays {
     }
 }
 
-/// Sets up the rays of one frame over some regions: returns the rays to
-/// trace and finishes (into `sink`) the tiles no ray of which meets the
-/// volume.
-pub fn frame_rays(
+/// Sets up the rays of a batch of one frame's regions and returns them,
+/// `first` being the
+/// index of `regions[0]` among the sink's regions, (`frame`, `frame_i`) the
+/// frame and its index in the phase and (`stripes`, `order`) the regions'
+/// kind and pixel order; each region no ray of which meets the volume is
+/// emitted at once (all background).
+pub fn frame_rays_from(
     plan: &JobPlan,
-    frame: u32,
-    frame_i: usize,
+    (frame, frame_i): (u32, usize),
+    first: usize,
     regions: &[u32],
-    stripes: bool,
-    order: Option<crate::tile::TileOrder>,
+    (stripes, order): (bool, Option<crate::tile::TileOrder>),
     sink: &mut TileSink,
+    out: &mut Vec<Action>,
 ) -> Vec<OwnedRay> {
     let geometry = &plan.frames[frame as usize];
     let assignment = if stripes { &plan.stripes } else { &plan.tiles };
     let mut rays = Vec::new();
     for (ti, &t) in regions.iter().enumerate() {
         let rect = assignment.tiles[t as usize];
-        let slot = sink.slot(frame_i, ti);
+        let slot = sink.slot(frame_i, first + ti);
         let pixels: Vec<u32> = match order {
             None | Some(crate::tile::TileOrder::Scanline) => (0..rect.n_pixels() as u32).collect(),
             Some(o) => crate::tile::TileGrid::new(rect.w, rect.h, 1)
@@ -360,9 +376,14 @@ pub fn frame_rays(
                 rays.push(OwnedRay::new(setup, slot, p as usize));
             }
         }
+        sink.flush_slot(slot, out);
     }
     rays
 }
+
+/// Rays set up ahead of the next one to render: a frame's regions are set
+/// up in bounded batches while fewer rays than this wait their turn.
+const SET_UP_AHEAD: usize = 4096;
 
 /// A phase's frames over some regions, rendered one after another with
 /// [`InOrderRays`] (CellFlow and the baselines): the shared tail of their
@@ -377,6 +398,8 @@ pub struct InOrderFrames {
     sink: TileSink,
     rays: InOrderRays,
     frame: Option<(f32, Option<FrameShading>)>,
+    /// The next of the frame's regions whose rays to set up.
+    setup_region: usize,
 }
 
 impl InOrderFrames {
@@ -404,7 +427,18 @@ impl InOrderFrames {
             order,
             rays: InOrderRays::default(),
             frame: None,
+            setup_region: 0,
         }
+    }
+
+    /// The frames, in order.
+    pub fn frames(&self) -> &[u32] {
+        &self.frames
+    }
+
+    /// The index (in the phase) of the frame being rendered.
+    pub fn frame_index(&self) -> usize {
+        self.frame_i
     }
 
     /// Whether the first frame's rays are set up.
@@ -422,27 +456,50 @@ impl InOrderFrames {
         out: &mut Vec<Action>,
     ) -> PhasePoll {
         let plan = ctx.plan;
-        let Some((dt, shade)) = self.frame else {
+        if self.frame.is_none() {
             if self.frame_i >= self.frames.len() {
                 return PhasePoll::Finished;
             }
-            let f = self.frames[self.frame_i];
-            self.frame = Some(frame_params(plan, f));
-            self.rays.start(frame_rays(
+            self.frame = Some(frame_params(plan, self.frames[self.frame_i]));
+            self.rays.start(Vec::new());
+            self.setup_region = 0;
+        }
+        let (dt, shade) = self.frame.expect("invariant: a frame is running");
+        let ahead = self.rays.rays.len() - self.rays.next;
+        if self.setup_region < self.regions.len() && ahead < SET_UP_AHEAD {
+            // Set up the rays of a bounded batch of regions; they render in
+            // order after the ones set up before.
+            let budget = ctx.budget.max(1);
+            let regions_of = if self.stripes {
+                &plan.stripes
+            } else {
+                &plan.tiles
+            };
+            let first = self.setup_region;
+            let mut est = 0u64;
+            while self.setup_region < self.regions.len()
+                && (self.setup_region == first || est < budget)
+            {
+                let t = self.regions[self.setup_region];
+                est += RAY_UNITS * regions_of.tiles[t as usize].n_pixels() as u64;
+                self.setup_region += 1;
+            }
+            let mut rays = frame_rays_from(
                 plan,
-                f,
-                self.frame_i,
-                &self.regions,
-                self.stripes,
-                self.order,
+                (self.frames[self.frame_i], self.frame_i),
+                first,
+                &self.regions[first..self.setup_region],
+                (self.stripes, self.order),
                 &mut self.sink,
-            ));
-            self.sink.flush_empty(Some(self.frame_i), out);
+                out,
+            );
+            let n = rays.len() as u64;
+            self.rays.rays.append(&mut rays);
             return PhasePoll::Worked(Work {
-                rays: self.rays.rays.len() as u64,
+                rays: n,
                 ..Work::default()
             });
-        };
+        }
         let params = kernel_params(plan, dt, shade);
         let mut march = MarchStats::default();
         match self
@@ -450,6 +507,7 @@ impl InOrderFrames {
             .advance(ctx, &mut self.sink, &params, count_demand, &mut march, out)
         {
             InOrderEnd::Blocked => return PhasePoll::Blocked,
+            InOrderEnd::FrameDone if self.setup_region < self.regions.len() => {}
             InOrderEnd::FrameDone => {
                 self.frame = None;
                 self.frame_i += 1;

@@ -3,9 +3,10 @@
 //! discrete-event network.
 //!
 //! Each node alternates between handling the messages that reached it
-//! (each costs the start-up time) and one chunk of work from
-//! [`Node::poll`], whose cost comes from a [`CostModel`] calibrated on the
-//! real kernel. Home cells load from the source after `ns_per_cell_load`.
+//! (each costs the start-up time) and one bounded chunk of work from
+//! [`Node::poll`] (the node's poll budget, [`poll_budget`]: about 1 ms of
+//! the simulated node's own time), whose cost comes from a [`CostModel`]
+//! calibrated on the real kernel. Home cells load from the source after `ns_per_cell_load`.
 //! Frames are assembled from the tiles the nodes emit.
 //!
 //! Invariants:
@@ -185,6 +186,13 @@ pub struct NodeReport {
     pub messages_sent: BTreeMap<MsgKind, u64>,
     /// Bytes it sent to each other node (the traffic matrix row).
     pub bytes_to: Vec<u64>,
+    /// Polls that did work.
+    #[serde(default)]
+    pub polls: u64,
+    /// The largest poll, in work units (`Work::units`): the longest a node
+    /// went without handling its messages is this poll's cost.
+    #[serde(default)]
+    pub max_poll_units: u64,
 }
 
 /// One frame's timing.
@@ -348,6 +356,18 @@ enum NodeState {
     Done,
 }
 
+/// The fewest work units a simulated poll does.
+pub const MIN_POLL_WORK: u64 = 32;
+
+/// The work units of one simulated poll: the real default (about 1 ms of
+/// work on this machine) divided by the slowdown, so that a simulated
+/// node's chunk also lasts about 1 ms of its own time and it answers its
+/// messages as often as a real node does.
+pub fn poll_budget(cost: &CostModel) -> u64 {
+    let units = crate::schedule::phase::DEFAULT_POLL_WORK as f64 / cost.slowdown.max(1e-9);
+    (units.round() as u64).max(MIN_POLL_WORK)
+}
+
 /// Runs a job on a simulated cluster of `plan.nodes`.
 pub fn simulate(
     plan: Arc<JobPlan>,
@@ -363,10 +383,15 @@ pub fn simulate(
         .enumerate()
         .map(|(i, n)| (*n, i))
         .collect();
+    let budget = poll_budget(&config.cost);
     let mut nodes: Vec<Node> = plan
         .nodes
         .iter()
-        .map(|&id| Node::new(id, Arc::clone(&plan), Arc::clone(&traversal)))
+        .map(|&id| {
+            let mut node = Node::new(id, Arc::clone(&plan), Arc::clone(&traversal));
+            node.set_poll_budget(budget);
+            node
+        })
         .collect();
     let mut network = Network::new(config.network.clone(), n);
     let mut queue = EventQueue::default();
@@ -386,6 +411,8 @@ pub fn simulate(
             bytes_received: 0,
             messages_sent: MSG_KINDS.iter().map(|k| (*k, 0)).collect(),
             bytes_to: vec![0; n],
+            polls: 0,
+            max_poll_units: 0,
         })
         .collect();
     let mut assembly = Assembly::new(&plan);
@@ -441,7 +468,11 @@ pub fn simulate(
                 }
                 let poll = nodes[i].poll(&mut out);
                 let work_ns = match poll {
-                    Poll::Worked(w) => config.cost.work_ns(&w),
+                    Poll::Worked(w) => {
+                        reports[i].polls += 1;
+                        reports[i].max_poll_units = reports[i].max_poll_units.max(w.units());
+                        config.cost.work_ns(&w)
+                    }
                     _ => 0,
                 };
                 clock += work_ns;

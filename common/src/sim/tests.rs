@@ -499,7 +499,9 @@ fn cellflow_cells_flow_in_every_phase_under_a_y_orbit() {
         kind: SchedulerKind::CellFlow,
         frames_per_phase: 4,
         cache_bytes: 10_000 * cell_bytes(&src),
-        stripe_cyclicity: 1,
+        // Two stripes per node: with one, an edge stripe of this small
+        // capsid can find a phase's skewed X inside the previous one's.
+        stripe_cyclicity: 2,
         ..AlgoParams::default()
     };
     for nodes in [2u32, 4] {
@@ -536,5 +538,133 @@ fn cellflow_cells_flow_in_every_phase_under_a_y_orbit() {
             }
             before = now;
         }
+    }
+}
+
+/// Issue 11: polls are bounded (a small budget keeps every poll within the
+/// budget plus one indivisible step, where a whole cell activation or a
+/// whole phase set-up is far larger), and neither the budget nor the number
+/// of rayon threads changes a bit.
+#[test]
+fn i11_bounded_polls_and_rayon_batches_give_the_same_bits() {
+    let src = source(48, 8);
+    let tf = tf(0.05);
+    let s = settings(0.97);
+    let cams = orbit(&src, Projection::Orthographic, 6, 3.0);
+    let (w, h) = (40, 40);
+    let want = truth(&src, &tf, &s, &cams, w, h);
+    // One indivisible step: a ray group (one 8x8 tile of a frame) through
+    // one 8^3 cell (at most ~14 samples and segments a ray), a tile's ray
+    // set-up, one ray through every cell it holds, one frame's padding.
+    let step = 64 * 2 * 14 + 48 * 3;
+    for kind in [
+        SchedulerKind::RayFront,
+        SchedulerKind::ActiveRay,
+        SchedulerKind::CellFlow,
+    ] {
+        let mut unbounded_max = 0;
+        for (slowdown, threads) in [(1.0, 2), (1e9, 1), (1e9, 2), (100.0, 1)] {
+            let params = AlgoParams {
+                kind,
+                frames_per_phase: 3,
+                cache_bytes: 400 * cell_bytes(&src),
+                ..AlgoParams::default()
+            };
+            let cfg = SimConfig {
+                cost: CostModel {
+                    slowdown,
+                    ..CostModel::default()
+                },
+                ..config(false)
+            };
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let r = pool.install(|| run(&src, &tf, &s, &cams, (w, h), 8, 1, params, &cfg));
+            assert_frames(
+                &r,
+                &want,
+                &format!("{kind:?} slowdown {slowdown} threads {threads}"),
+            );
+            let budget = poll_budget(&cfg.cost);
+            let max = r.per_node.iter().map(|n| n.max_poll_units).max().unwrap();
+            if slowdown == 1.0 {
+                unbounded_max = max;
+            } else {
+                assert!(
+                    max <= budget + step,
+                    "{kind:?}: a poll of {max} units with a budget of {budget}"
+                );
+            }
+        }
+        // The default budget (1 ms) lets polls grow past the small bound:
+        // the bound above is a real constraint.
+        assert!(
+            unbounded_max > MIN_POLL_WORK + step,
+            "{kind:?}: {unbounded_max}"
+        );
+    }
+}
+
+/// Issue 11: under a y orbit CellFlow's cells flow between ring
+/// neighbours: every node receives cells in every phase after the first,
+/// and most of them come from a neighbour rather than the home.
+#[test]
+fn i11_cellflow_receives_cells_from_neighbours_in_every_phase() {
+    let src = source(48, 8);
+    let tf = tf(0.05);
+    let s = settings(0.97);
+    let params = AlgoParams {
+        kind: SchedulerKind::CellFlow,
+        frames_per_phase: 4,
+        cache_bytes: 10_000 * cell_bytes(&src),
+        stripe_cyclicity: 2,
+        ..AlgoParams::default()
+    };
+    let cams = orbit(&src, Projection::Orthographic, 16, 5.0);
+    for nodes in [2u32, 4] {
+        let r = run(
+            &src,
+            &tf,
+            &s,
+            &cams,
+            (32, 32),
+            8,
+            nodes,
+            params.clone(),
+            &config(false),
+        );
+        assert_frames(&r, &truth(&src, &tf, &s, &cams, 32, 32), "cellflow");
+        assert_eq!(r.phases.len(), 4);
+        for n in &r.per_node {
+            assert_eq!(n.stats.received_per_phase.len(), 4, "node {}", n.node);
+            for (p, got) in n.stats.received_per_phase.iter().enumerate().skip(1) {
+                assert!(
+                    *got > 0,
+                    "{nodes} nodes: node {} phase {p}: {:?}",
+                    n.node,
+                    r.per_node
+                        .iter()
+                        .map(|n| (&n.stats.received_per_phase, &n.stats.cells))
+                        .collect::<Vec<_>>()
+                );
+            }
+            assert_eq!(n.stats.demand_fetches, 0, "node {}", n.node);
+        }
+        let from_neighbours: u64 = r
+            .per_node
+            .iter()
+            .map(|n| n.stats.cells.from_neighbours)
+            .sum();
+        let misses: u64 = r
+            .per_node
+            .iter()
+            .map(|n| n.stats.cells.neighbour_misses)
+            .sum();
+        assert!(
+            from_neighbours > 2 * misses,
+            "{nodes} nodes: {from_neighbours} cells from neighbours, {misses} misses"
+        );
     }
 }

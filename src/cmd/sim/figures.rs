@@ -33,6 +33,10 @@ struct Point {
     ray_list_passes_per_node: f64,
     cell_loads: u64,
     bytes_on_wire: u64,
+    /// Per phase, the fewest cells any node received in it.
+    min_received_per_phase: Vec<u64>,
+    /// Cells that came from a ring neighbour, per node.
+    from_neighbours_per_node: f64,
 }
 
 fn measure(sc: &Scenario, cost: &CostModel) -> Result<(Point, SimResult)> {
@@ -54,6 +58,21 @@ fn measure(sc: &Scenario, cost: &CostModel) -> Result<(Point, SimResult)> {
             / n,
         cell_loads: r.cell_loads,
         bytes_on_wire: r.per_node.iter().map(|x| x.bytes_sent).sum(),
+        min_received_per_phase: (0..r.phases.len())
+            .map(|p| {
+                r.per_node
+                    .iter()
+                    .map(|x| x.stats.received_per_phase.get(p).copied().unwrap_or(0))
+                    .min()
+                    .unwrap_or(0)
+            })
+            .collect(),
+        from_neighbours_per_node: r
+            .per_node
+            .iter()
+            .map(|x| x.stats.cells.from_neighbours)
+            .sum::<u64>() as f64
+            / n,
     };
     Ok((p, r))
 }
@@ -219,6 +238,8 @@ fn fig_speedup(
                     "speedup_after_distribution": s_after,
                     "efficiency_after_distribution": s_after / f64::from(p.scenario.nodes),
                     "cells_received_per_node": p.cells_received_per_node,
+                    "min_cells_received_per_phase": p.min_received_per_phase,
+                    "cells_from_neighbours_per_node": p.from_neighbours_per_node,
                     "blocked_fraction": p.blocked_fraction,
                 }));
             }
@@ -228,7 +249,84 @@ fn fig_speedup(
     }
     let v = serde_json::Value::Object(out);
     write_json(&args.out, "speedup", &v)?;
+    let table = speedup_tables(&v);
+    std::fs::write(args.out.join("speedup.md"), &table)
+        .with_context(|| format!("writing {}", args.out.join("speedup.md").display()))?;
+    if let Some(doc) = &args.doc {
+        splice(doc, "speedup", &table)?;
+    }
+    output::line(&table);
     Ok(v)
+}
+
+/// The speedup tables as Markdown, from `speedup.json`'s rows: for each
+/// scene and node count, each algorithm's seconds per frame from t = 0 with
+/// its efficiency, the efficiency after the initial distribution, and for
+/// CellFlow the fewest cells a node received in any phase after the first.
+fn speedup_tables(v: &serde_json::Value) -> String {
+    let mut md = String::new();
+    let algos = ["cellflow", "activeray", "rayfront"];
+    let Some(scenes) = v.as_object() else {
+        return md;
+    };
+    for (scene, rows) in scenes {
+        let rows = rows.as_array().cloned().unwrap_or_default();
+        let get = |a: &str, n: u64| {
+            rows.iter()
+                .find(|r| r["algorithm"] == a && r["nodes"].as_u64() == Some(n))
+                .cloned()
+        };
+        let mut nodes: Vec<u64> = rows.iter().filter_map(|r| r["nodes"].as_u64()).collect();
+        nodes.sort_unstable();
+        nodes.dedup();
+        md += &format!(
+            "**{scene}** (seconds per frame from t = 0 (efficiency) / efficiency after the initial distribution; blocked share; CellFlow: fewest cells a node received in a phase after the first)\n\n"
+        );
+        md += "| nodes | CellFlow | CellFlow min cells/phase | ActiveRay | RayFront |\n";
+        md += "|---:|---:|---:|---:|---:|\n";
+        for n in nodes {
+            let mut line = format!("| {n} |");
+            for a in algos {
+                let Some(r) = get(a, n) else {
+                    line += " – |";
+                    continue;
+                };
+                line += &format!(
+                    " {:.3} ({:.2}) / {:.2}; {:.0}% |",
+                    r["seconds_per_frame"].as_f64().unwrap_or(0.0),
+                    r["efficiency"].as_f64().unwrap_or(0.0),
+                    r["efficiency_after_distribution"].as_f64().unwrap_or(0.0),
+                    100.0 * r["blocked_fraction"].as_f64().unwrap_or(0.0),
+                );
+                if a == "cellflow" {
+                    let later: Vec<u64> = r["min_cells_received_per_phase"]
+                        .as_array()
+                        .map(|p| p.iter().skip(1).filter_map(|x| x.as_u64()).collect())
+                        .unwrap_or_default();
+                    line += &match later.iter().min() {
+                        Some(m) => format!(" {m} |"),
+                        None => " – |".into(),
+                    };
+                }
+            }
+            md += &line;
+            md += "\n";
+        }
+        md += "\n";
+    }
+    md
+}
+
+/// Replaces the text between `<!-- sim:NAME -->` and `<!-- /sim:NAME -->`
+/// in the Markdown file `doc` with `text`.
+fn splice(doc: &Path, name: &str, text: &str) -> Result<()> {
+    let old = std::fs::read_to_string(doc).with_context(|| format!("reading {}", doc.display()))?;
+    let (open, close) = (format!("<!-- sim:{name} -->"), format!("<!-- /sim:{name} -->"));
+    let (Some(a), Some(b)) = (old.find(&open), old.find(&close)) else {
+        anyhow::bail!("{} has no {open} ... {close} section", doc.display());
+    };
+    let new = format!("{}{open}\n{text}{}", &old[..a], &old[b..]);
+    std::fs::write(doc, new).with_context(|| format!("writing {}", doc.display()))
 }
 
 /// Fig. 5.7: RayFront cells received and time vs frames per phase, 30 frames.

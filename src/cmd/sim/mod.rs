@@ -111,6 +111,10 @@ pub struct FiguresArgs {
     /// Only these figures (speedup, fpp, traversal, cache, cellsize, loadbalance, jumps).
     #[arg(long, value_delimiter = ',')]
     pub only: Vec<String>,
+    /// Also write the generated tables into this Markdown file, between its
+    /// `<!-- sim:speedup -->` and `<!-- /sim:speedup -->` markers (e.g. docs/simulation.md).
+    #[arg(long)]
+    pub doc: Option<PathBuf>,
 }
 
 /// Runs `paravol sim`.
@@ -187,10 +191,41 @@ fn run_one(args: &RunArgs) -> Result<()> {
         started.elapsed().as_secs_f64()
     ));
     for p in &r.phases {
+        let got: Vec<u64> = r
+            .per_node
+            .iter()
+            .map(|n| {
+                n.stats
+                    .received_per_phase
+                    .get(p.index as usize)
+                    .copied()
+                    .unwrap_or(0)
+            })
+            .collect();
         output::line(&format!(
-            "  phase {} ({} frames): {} — {}",
-            p.index, p.frames, p.algorithm, p.reason
+            "  phase {} ({} frames): {} — {}; cells received per node {}–{}",
+            p.index,
+            p.frames,
+            p.algorithm,
+            p.reason,
+            got.iter().min().unwrap_or(&0),
+            got.iter().max().unwrap_or(&0)
         ));
     }
+    let from_neighbours: u64 = r.per_node.iter().map(|n| n.stats.cells.from_neighbours).sum();
+    let misses: u64 = r.per_node.iter().map(|n| n.stats.cells.neighbour_misses).sum();
+    let max_poll = r.per_node.iter().map(|n| n.max_poll_units).max().unwrap_or(0);
+    output::line(&format!(
+        "  {from_neighbours} cells from ring neighbours ({misses} neighbour misses); largest poll {max_poll} work units (budget {})",
+        paravol_common::sim::poll_budget(&CostModel {
+            slowdown: args.slowdown,
+            ..cost.clone()
+        })
+    ));
+    output::line(&format!(
+        "  {:.2} ms/frame from t = 0, {:.2} ms/frame after the initial distribution",
+        r.ms_per_frame(),
+        r.ms_per_frame_after_distribution()
+    ));
     Ok(())
 }
