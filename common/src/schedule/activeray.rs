@@ -23,11 +23,11 @@ use crate::cell::CellId;
 use crate::render::cache::IdMap;
 use crate::render::kernel::{FrameShading, MarchStats};
 use crate::schedule::cells::Policy;
+use crate::schedule::phase::RAY_UNITS;
 use crate::schedule::{
     Action, Ctx, OwnedRay, Phase, PhasePoll, RayOutcome, TileSink, Work, background, frame_params,
     frame_rays_from, kernel_params,
 };
-use crate::schedule::phase::RAY_UNITS;
 
 /// Rays set up ahead of the ray list: a frame's tiles are set up in bounded
 /// batches while fewer rays than this are runnable.

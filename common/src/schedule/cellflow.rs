@@ -190,7 +190,12 @@ impl Projector {
 
     /// The screen box of a voxel box, widened by [`MARGIN`] pixels.
     fn bbox(&self, lo: Vec3, hi: Vec3) -> [f32; 4] {
-        let mut b = [f32::INFINITY, f32::NEG_INFINITY, f32::INFINITY, f32::NEG_INFINITY];
+        let mut b = [
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+        ];
         for i in 0..8 {
             let p = Vec3::new(
                 if i & 1 == 0 { lo.x } else { hi.x },
@@ -373,7 +378,9 @@ impl CellFlowPhase {
         let last = self.frames.frames().last().copied();
         let orthographic =
             last.is_some_and(|f| plan.frames[f as usize].projection == Projection::Orthographic);
-        let projector = last.filter(|_| orthographic).map(|f| Projector::new(plan, f));
+        let projector = last
+            .filter(|_| orthographic)
+            .map(|f| Projector::new(plan, f));
         let cs = plan.grid.cell_size() as f32;
         self.to_fetch = next
             .cells
@@ -405,7 +412,10 @@ impl CellFlowPhase {
         if self.fetch_sent >= self.to_fetch.len() {
             return;
         }
-        let frame = self.frames.frame_index().min(self.n_frames.saturating_sub(1));
+        let frame = self
+            .frames
+            .frame_index()
+            .min(self.n_frames.saturating_sub(1));
         let due = (self.to_fetch.len() * (frame + 1)).div_ceil(self.n_frames.max(1));
         while self.fetch_sent < due.min(self.to_fetch.len()) && self.pinned.len() < fits {
             let (id, holder) = self.to_fetch[self.fetch_sent];
@@ -470,4 +480,3 @@ mod tests {
         assert_eq!(ring_neighbours(&pair, NodeId(1)), (NodeId(2), NodeId(2)));
     }
 }
-

@@ -241,7 +241,10 @@ impl Node {
     /// planning to do.
     fn plan_next(&mut self, out: &mut Vec<Action>) -> Option<Work> {
         let next = self.plan.phases.get(self.phase + 1)?;
-        if !matches!(next.algorithm, SchedulerKind::RayFront | SchedulerKind::Auto) {
+        if !matches!(
+            next.algorithm,
+            SchedulerKind::RayFront | SchedulerKind::Auto
+        ) {
             return None;
         }
         let mut ctx = Ctx {

@@ -198,7 +198,8 @@ impl RayFrontPhase {
                 self.setup_next += 1;
             }
             let order = self.order;
-            let (frames, tiles, dt, traversal) = (&self.frames, &self.tiles, self.dt, ctx.traversal);
+            let (frames, tiles, dt, traversal) =
+                (&self.frames, &self.tiles, self.dt, ctx.traversal);
             type Queued = (usize, RayQueues, Vec<usize>, u32, MarchStats);
             let made: Vec<Queued> = batch
                 .par_iter()

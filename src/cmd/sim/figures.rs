@@ -321,7 +321,10 @@ fn speedup_tables(v: &serde_json::Value) -> String {
 /// in the Markdown file `doc` with `text`.
 fn splice(doc: &Path, name: &str, text: &str) -> Result<()> {
     let old = std::fs::read_to_string(doc).with_context(|| format!("reading {}", doc.display()))?;
-    let (open, close) = (format!("<!-- sim:{name} -->"), format!("<!-- /sim:{name} -->"));
+    let (open, close) = (
+        format!("<!-- sim:{name} -->"),
+        format!("<!-- /sim:{name} -->"),
+    );
     let (Some(a), Some(b)) = (old.find(&open), old.find(&close)) else {
         anyhow::bail!("{} has no {open} ... {close} section", doc.display());
     };

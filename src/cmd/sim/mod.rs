@@ -212,9 +212,22 @@ fn run_one(args: &RunArgs) -> Result<()> {
             got.iter().max().unwrap_or(&0)
         ));
     }
-    let from_neighbours: u64 = r.per_node.iter().map(|n| n.stats.cells.from_neighbours).sum();
-    let misses: u64 = r.per_node.iter().map(|n| n.stats.cells.neighbour_misses).sum();
-    let max_poll = r.per_node.iter().map(|n| n.max_poll_units).max().unwrap_or(0);
+    let from_neighbours: u64 = r
+        .per_node
+        .iter()
+        .map(|n| n.stats.cells.from_neighbours)
+        .sum();
+    let misses: u64 = r
+        .per_node
+        .iter()
+        .map(|n| n.stats.cells.neighbour_misses)
+        .sum();
+    let max_poll = r
+        .per_node
+        .iter()
+        .map(|n| n.max_poll_units)
+        .max()
+        .unwrap_or(0);
     output::line(&format!(
         "  {from_neighbours} cells from ring neighbours ({misses} neighbour misses); largest poll {max_poll} work units (budget {})",
         paravol_common::sim::poll_budget(&CostModel {
