@@ -26,6 +26,8 @@ pub enum BenchCommand {
     Cluster(super::bench_cluster::BenchClusterArgs),
     /// Speed against accuracy: every quality knob, PSNR against the reference, the Pareto front.
     Accuracy(super::bench_accuracy::BenchAccuracyArgs),
+    /// Emulated workstations (namespaces, CPU quotas, 10/100 Mbit/s links) against the simulator (root).
+    Cow(super::bench_cow::BenchCowArgs),
 }
 
 /// Arguments of `paravol bench render`.
@@ -162,6 +164,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
         BenchCommand::Render(args) => bench_render(&args),
         BenchCommand::Cluster(args) => super::bench_cluster::run(&args),
         BenchCommand::Accuracy(args) => super::bench_accuracy::run(&args),
+        BenchCommand::Cow(args) => super::bench_cow::run(&args),
     }
 }
 

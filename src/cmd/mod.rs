@@ -4,6 +4,7 @@ mod access;
 mod bench;
 mod bench_accuracy;
 mod bench_cluster;
+mod bench_cow;
 mod cert;
 mod check;
 mod cluster;

@@ -17,6 +17,7 @@
 //! - with `check_invariants`, the directory invariants of `schedule::cells`
 //!   are checked after every event, accounting for messages in flight.
 
+pub mod cow;
 pub mod fit;
 pub mod net;
 pub mod scenario;
