@@ -185,9 +185,9 @@ fn cow_interrupted_mid_job_leaves_nothing_behind() {
             "--scenes",
             "capsid",
             "--size",
-            "64",
+            "128",
         ])
-        .args(["--frames", "400", "--runs", "1"])
+        .args(["--frames", "900", "--runs", "1"])
         .env("PARAVOL_LOG", "warn")
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
@@ -212,7 +212,7 @@ fn cow_interrupted_mid_job_leaves_nothing_behind() {
     assert!(up.iter().any(|l| l.starts_with("namespace")), "{up:?}");
     assert!(up.iter().any(|l| l.starts_with("process")), "{up:?}");
     // Let the workers register and the job start, then interrupt.
-    std::thread::sleep(Duration::from_secs(6));
+    std::thread::sleep(Duration::from_secs(4));
     let status = Command::new("kill")
         .args(["-INT", &pid.to_string()])
         .status()
