@@ -11,21 +11,32 @@
 //! - reads (list, watch, fetch, workers) need the read or submission token,
 //!   or a user certificate, unless the configuration opens them;
 //! - `JoinCluster` needs no certificate but the join token, and signs a
-//!   worker certificate for the requested name with the cluster CA.
+//!   worker certificate for the requested name with the cluster CA; it is
+//!   rate limited ([`JoinLimiter`]: a token bucket per source address and
+//!   one for all), and a call over the limit gets `ResourceExhausted`.
 //!
 //! Invariants:
 //! - with TLS, a call without a verified client certificate gets no more
 //!   than `JoinCluster` and the token-guarded user and read RPCs;
-//! - tokens are compared in constant time (`Secret::matches`) and never
-//!   logged; every refusal is counted and logged with the caller's identity;
+//! - tokens, certificate digests and fencing tokens are compared in
+//!   constant time (`paravol_daemon::secret`) and never logged; every
+//!   refusal is counted (`paravol_messages_refused_total{reason}`) and
+//!   logged with the caller's identity;
+//! - a `JoinCluster` call spends from the buckets before its token is
+//!   looked at, so a wrong token costs exactly what a right one does and
+//!   guessing is bounded by the rate, not by the attacker's bandwidth;
 //! - in `insecure` mode (loopback experiments) no certificate exists, so
 //!   worker RPCs are not checked; tokens still are when configured.
 
 use std::collections::HashMap;
+use std::net::IpAddr;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
 
-use paravol_daemon::secret::Secret;
+use paravol_dashboard::{Metrics, Refusal};
+
+use paravol_daemon::secret::{Secret, same_bytes};
 use paravol_daemon::tls::{Ca, PeerIdentity, Role, identity_of};
 use paravol_proto::pb;
 use sha2::{Digest, Sha256};
@@ -46,6 +57,140 @@ pub struct Auth {
     /// Worker id -> SHA-256 of the certificate that registered it.
     bound: std::sync::Mutex<HashMap<u32, [u8; 32]>>,
     refused: AtomicU64,
+    joins: std::sync::Mutex<JoinLimiter>,
+    metrics: Option<Arc<Metrics>>,
+}
+
+/// A token bucket's shape: `burst` calls at once, refilled at `per_second`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Limit {
+    /// Calls allowed at once (the bucket's size).
+    pub burst: f64,
+    /// Calls the bucket regains per second.
+    pub per_second: f64,
+}
+
+/// `JoinCluster` from one address: 5 at once, then one every 2 s (a
+/// worker joins once in its life; a host that retries after a typo gets
+/// its next try in seconds).
+pub const JOIN_PER_SOURCE: Limit = Limit {
+    burst: 5.0,
+    per_second: 0.5,
+};
+
+/// `JoinCluster` from everyone together: 20 at once, then 5 a second (a
+/// rack of workers joining at once still gets in within seconds).
+pub const JOIN_GLOBAL: Limit = Limit {
+    burst: 20.0,
+    per_second: 5.0,
+};
+
+/// The most source addresses the limiter tracks; past it, a new address
+/// is held to the global bucket alone (memory stays bounded under a flood
+/// from many addresses).
+pub const JOIN_SOURCES_TRACKED: usize = 4096;
+
+#[derive(Debug, Clone, Copy)]
+struct Bucket {
+    tokens: f64,
+    at: Instant,
+}
+
+impl Bucket {
+    fn full(limit: Limit, now: Instant) -> Bucket {
+        Bucket {
+            tokens: limit.burst,
+            at: now,
+        }
+    }
+
+    fn refill(&mut self, limit: Limit, now: Instant) {
+        let secs = now.saturating_duration_since(self.at).as_secs_f64();
+        self.tokens = (self.tokens + secs * limit.per_second).min(limit.burst);
+        self.at = now;
+    }
+}
+
+/// Rate limits of `JoinCluster`: a token bucket per source address and
+/// one for all sources. Time comes in as an argument.
+///
+/// Invariant: a call is admitted only if both its source's bucket and the
+/// global one hold a token, and then spends one from each; a call refused
+/// by its source's bucket spends nothing from the global one, so one noisy
+/// host cannot lock the others out.
+#[derive(Debug)]
+pub struct JoinLimiter {
+    per_source: Limit,
+    global: Limit,
+    sources: HashMap<IpAddr, Bucket>,
+    all: Bucket,
+}
+
+/// Why a call was not admitted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Limited {
+    /// Its source address is over its rate.
+    Source,
+    /// Everyone together is over the global rate.
+    Global,
+}
+
+impl JoinLimiter {
+    /// A limiter with these limits, its buckets full at `now`.
+    pub fn new(per_source: Limit, global: Limit, now: Instant) -> JoinLimiter {
+        JoinLimiter {
+            per_source,
+            global,
+            sources: HashMap::new(),
+            all: Bucket::full(global, now),
+        }
+    }
+
+    /// Admits a call from `source` (unknown: the global bucket alone) at
+    /// `now`, spending a token from each bucket it passes.
+    pub fn admit(&mut self, source: Option<IpAddr>, now: Instant) -> Result<(), Limited> {
+        self.all.refill(self.global, now);
+        let per = self.per_source;
+        if let Some(ip) = source {
+            if !self.sources.contains_key(&ip) && self.sources.len() >= JOIN_SOURCES_TRACKED {
+                // Forget the sources whose buckets have refilled: they are
+                // as if never seen.
+                self.sources.retain(|_, b| {
+                    b.refill(per, now);
+                    b.tokens < per.burst
+                });
+            }
+            if self.sources.contains_key(&ip) || self.sources.len() < JOIN_SOURCES_TRACKED {
+                let b = self.sources.entry(ip).or_insert(Bucket::full(per, now));
+                b.refill(per, now);
+                if b.tokens < 1.0 {
+                    return Err(Limited::Source);
+                }
+                if self.all.tokens < 1.0 {
+                    return Err(Limited::Global);
+                }
+                b.tokens -= 1.0;
+                self.all.tokens -= 1.0;
+                return Ok(());
+            }
+        }
+        if self.all.tokens < 1.0 {
+            return Err(Limited::Global);
+        }
+        self.all.tokens -= 1.0;
+        Ok(())
+    }
+
+    /// How long until `source` may call again (for the refusal's message).
+    pub fn retry_after(&self, source: Option<IpAddr>) -> Duration {
+        let own = source
+            .and_then(|ip| self.sources.get(&ip))
+            .map_or(0.0, |b| {
+                (1.0 - b.tokens).max(0.0) / self.per_source.per_second
+            });
+        let all = (1.0 - self.all.tokens).max(0.0) / self.global.per_second;
+        Duration::from_secs_f64(own.max(all))
+    }
 }
 
 /// A verified caller: its identity and the digest of its certificate.
@@ -69,6 +214,26 @@ impl Auth {
             ca: settings.ca.clone(),
             bound: std::sync::Mutex::new(HashMap::new()),
             refused: AtomicU64::new(0),
+            joins: std::sync::Mutex::new(JoinLimiter::new(
+                JOIN_PER_SOURCE,
+                JOIN_GLOBAL,
+                Instant::now(),
+            )),
+            metrics: None,
+        }
+    }
+
+    /// Counts refusals into `metrics` as well
+    /// (`paravol_messages_refused_total{reason}`).
+    pub fn with_metrics(mut self, metrics: Arc<Metrics>) -> Auth {
+        self.metrics = Some(metrics);
+        self
+    }
+
+    fn count(&self, reason: Refusal) {
+        self.refused.fetch_add(1, Ordering::Relaxed);
+        if let Some(m) = &self.metrics {
+            m.message_refused(reason);
         }
     }
 
@@ -89,7 +254,7 @@ impl Auth {
     }
 
     fn refuse(&self, who: Option<&Caller>, what: &str, why: &str) -> Status {
-        self.refused.fetch_add(1, Ordering::Relaxed);
+        self.count(Refusal::Unauthorized);
         let caller = who.map_or_else(
             || "an unauthenticated client".to_string(),
             |c| c.identity.to_string(),
@@ -99,7 +264,7 @@ impl Auth {
     }
 
     fn unauthenticated(&self, what: &str, why: &str) -> Status {
-        self.refused.fetch_add(1, Ordering::Relaxed);
+        self.count(Refusal::Unauthorized);
         tracing::warn!(
             caller = "an unauthenticated client",
             rpc = what,
@@ -182,7 +347,9 @@ impl Auth {
 
     /// Whether `caller` registered `worker_id` (always, without TLS).
     pub fn speaks_for(&self, caller: &Caller, worker_id: u32) -> bool {
-        self.bound().get(&worker_id) == Some(&caller.digest)
+        self.bound()
+            .get(&worker_id)
+            .is_some_and(|d| same_bytes(d, &caller.digest))
     }
 
     /// A refused tile (counted and logged).
@@ -246,9 +413,36 @@ impl Auth {
         ))
     }
 
-    /// `JoinCluster`: checks the join token and signs a worker certificate
-    /// for the requested name.
-    pub fn join(&self, r: &pb::JoinClusterRequest) -> Result<pb::JoinClusterReply, Status> {
+    /// `JoinCluster` from `source` at `now`: spends from the rate limits
+    /// (before anything else, so every call costs the same), checks the
+    /// join token and signs a worker certificate for the requested name.
+    pub fn join(
+        &self,
+        r: &pb::JoinClusterRequest,
+        source: Option<IpAddr>,
+        now: Instant,
+    ) -> Result<pb::JoinClusterReply, Status> {
+        let admitted = {
+            let mut joins = self.joins.lock().unwrap_or_else(|e| e.into_inner());
+            joins
+                .admit(source, now)
+                .map_err(|why| (why, joins.retry_after(source)))
+        };
+        if let Err((why, retry)) = admitted {
+            self.count(Refusal::RateLimited);
+            let scope = match why {
+                Limited::Source => "from this address",
+                Limited::Global => "in all",
+            };
+            let n = self.refused();
+            if n <= 16 || n.is_power_of_two() {
+                tracing::warn!(source = ?source, rpc = "JoinCluster", limit = scope, "refused: over the rate limit");
+            }
+            return Err(Status::resource_exhausted(format!(
+                "JoinCluster: too many attempts {scope}; try again in {:.1} s",
+                retry.as_secs_f64().max(0.1)
+            )));
+        }
         let (Some(token), Some(ca)) = (&self.join_token, &self.ca) else {
             return Err(self.refuse(
                 None,
@@ -304,5 +498,59 @@ pub fn layer(auth: Arc<Auth>) -> impl FnMut(Request<()>) -> Result<Request<()>, 
     move |mut request: Request<()>| {
         request.extensions_mut().insert(Arc::clone(&auth));
         Ok(request)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_burst_from_one_source_is_limited_and_refills_with_time() {
+        let t0 = Instant::now();
+        let per = Limit {
+            burst: 3.0,
+            per_second: 1.0,
+        };
+        let all = Limit {
+            burst: 5.0,
+            per_second: 1.0,
+        };
+        let mut l = JoinLimiter::new(per, all, t0);
+        let a: Option<IpAddr> = Some("10.0.0.1".parse().unwrap());
+        let b: Option<IpAddr> = Some("10.0.0.2".parse().unwrap());
+        let admitted: Vec<bool> = (0..5).map(|_| l.admit(a, t0).is_ok()).collect();
+        assert_eq!(admitted, [true, true, true, false, false]);
+        assert_eq!(l.admit(a, t0), Err(Limited::Source));
+        assert!(l.retry_after(a) >= Duration::from_millis(999));
+        // Another source still gets in, until the global bucket is empty
+        // (source a's refusals spent none of it).
+        assert_eq!(l.admit(b, t0), Ok(()));
+        assert_eq!(l.admit(b, t0), Ok(()));
+        assert_eq!(l.admit(b, t0), Err(Limited::Global));
+        assert_eq!(l.admit(None, t0), Err(Limited::Global));
+        // One second later one call each is back.
+        let t1 = t0 + Duration::from_secs(1);
+        assert_eq!(l.admit(a, t1), Ok(()));
+        assert_eq!(l.admit(a, t1), Err(Limited::Source));
+    }
+
+    #[test]
+    fn the_sources_tracked_stay_bounded() {
+        let t0 = Instant::now();
+        let lots = Limit {
+            burst: 1e9,
+            per_second: 1e9,
+        };
+        let mut l = JoinLimiter::new(JOIN_PER_SOURCE, lots, t0);
+        for i in 0..(JOIN_SOURCES_TRACKED as u32 + 100) {
+            let ip = IpAddr::from(i.to_be_bytes());
+            assert!(l.admit(Some(ip), t0).is_ok());
+        }
+        assert!(l.sources.len() <= JOIN_SOURCES_TRACKED);
+        // Once their buckets refill they are forgotten to make room.
+        let later = t0 + Duration::from_secs(60);
+        assert!(l.admit(Some("192.0.2.1".parse().unwrap()), later).is_ok());
+        assert!(l.sources.len() < 10, "{}", l.sources.len());
     }
 }

@@ -307,6 +307,8 @@ impl Coordinator for Shared {
         request: Request<pb::JoinClusterRequest>,
     ) -> Result<Response<pb::JoinClusterReply>, Status> {
         let auth = auth::of(&request)?;
-        auth.join(request.get_ref()).map(Response::new)
+        let source = request.remote_addr().map(|a| a.ip());
+        auth.join(request.get_ref(), source, std::time::Instant::now())
+            .map(Response::new)
     }
 }

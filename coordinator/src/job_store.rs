@@ -768,6 +768,9 @@ const MIGRATIONS: &[&str] = &[
          incarnation TEXT NOT NULL CHECK (length(incarnation) = 32),
          registered_ms INTEGER NOT NULL
      );",
+    // Version 3: each registration's paravol version (`paravol workers`
+    // shows each worker's own); older rows get the empty string.
+    "ALTER TABLE workers ADD COLUMN version TEXT NOT NULL DEFAULT '';",
 ];
 
 const JOB_COLUMNS: &str =

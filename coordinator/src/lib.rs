@@ -180,21 +180,21 @@ pub async fn serve(
     let shutdown = async move {
         let _ = stop_rx.await;
     };
+    let auth = Arc::new(auth::Auth::new(&settings).with_metrics(shared.lock().metrics()));
     let service = CoordinatorServer::new(shared)
         .max_decoding_message_size(paravol_proto::MAX_MESSAGE_BYTES)
         .max_encoding_message_size(paravol_proto::MAX_MESSAGE_BYTES);
-    let auth = Arc::new(auth::Auth::new(&settings));
     let service = tonic::service::interceptor::InterceptedService::new(service, auth::layer(auth));
     let mut server = server_builder();
     if let Some(tls) = &settings.tls {
         // Client certificates are verified against the CA when presented,
         // and optional at the handshake: `JoinCluster` and token-carrying
         // users come without one; `auth` decides per RPC.
+        // The chain carries the CA after the leaf, so a worker that has
+        // only the CA's hash (`ca_cert_hash`) can find it and check it.
+        let chain = format!("{}\n{}", tls.cert_pem.trim_end(), tls.ca_pem);
         let config = tonic::transport::ServerTlsConfig::new()
-            .identity(tonic::transport::Identity::from_pem(
-                &tls.cert_pem,
-                tls.key_pem(),
-            ))
+            .identity(tonic::transport::Identity::from_pem(chain, tls.key_pem()))
             .client_ca_root(tonic::transport::Certificate::from_pem(&tls.ca_pem))
             .client_auth_optional(true);
         server = server

@@ -13,11 +13,13 @@
 //!   the caller allocates both (ids from the job store, so they are never
 //!   reused across coordinator restarts either; incarnations are random
 //!   128-bit tokens, see [`new_incarnation`]), and the registry refuses an
-//!   id it already holds.
+//!   id it already holds; incarnations are compared in constant time
+//!   (`secret::same_u128`), so timing tells a forger nothing of a token.
 
 use std::collections::BTreeMap;
 
 use paravol_daemon::counters::WorkerCounters;
+use paravol_daemon::secret::same_u128;
 
 /// One registered worker.
 #[derive(Debug, Clone)]
@@ -159,7 +161,7 @@ impl Registry {
         now_ms: u64,
     ) -> bool {
         match self.workers.get_mut(&id) {
-            Some(w) if w.incarnation == incarnation => {
+            Some(w) if same_u128(w.incarnation, incarnation) => {
                 w.last_seen_ms = now_ms;
                 if let Some(c) = counters {
                     w.counters = c;
@@ -174,7 +176,7 @@ impl Registry {
     pub fn is_live(&self, id: u32, incarnation: u128) -> bool {
         self.workers
             .get(&id)
-            .is_some_and(|w| w.incarnation == incarnation)
+            .is_some_and(|w| same_u128(w.incarnation, incarnation))
     }
 
     /// Removes and returns the workers whose lease lapsed.

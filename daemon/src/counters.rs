@@ -3,10 +3,17 @@
 //! worker) and sums them into job statistics. Heartbeats are the only way
 //! counters travel.
 //!
-//! Invariant: within an epoch every counter only grows, so of two reports
-//! the one with the larger [`WorkerCounters::progress`] is the later.
+//! Invariants:
+//! - within an epoch every counter only grows, so of two reports the one
+//!   with the larger [`WorkerCounters::progress`] is the later;
+//! - the counters named `*_lifetime` count since the worker process
+//!   started, not per epoch ([`PeerRefusals`] holds them): they never go
+//!   down while the process lives, and restart from zero with it. The
+//!   refusal counters are not part of `progress` (a flood of refused
+//!   messages is no progress of the epoch).
 
 use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 /// Counters of one worker in one job epoch.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
@@ -43,6 +50,17 @@ pub struct WorkerCounters {
     pub bytes_to: BTreeMap<u32, u64>,
     /// Samples taken.
     pub samples: u64,
+    /// Peer messages the cell layer refused as protocol errors in this
+    /// epoch (`CellStats::refused`: a sequence that would break an
+    /// invariant of the directory).
+    pub cells_refused: u64,
+    /// Cell-service calls refused at the gate since the process started
+    /// (no certificate, or not a worker's).
+    pub gate_refused_lifetime: u64,
+    /// Peer messages the worker's router refused since the process
+    /// started (malformed, oversized, for an epoch that is not the next,
+    /// over the early-message bounds). A slot for `net::Router`'s count.
+    pub router_refused_lifetime: u64,
 }
 
 impl WorkerCounters {
@@ -61,6 +79,41 @@ impl WorkerCounters {
         ]
         .iter()
         .fold(0u64, |a, b| a.saturating_add(*b))
+    }
+
+    /// Every refused peer message this report counts (the epoch's
+    /// protocol errors and the process's gate and router refusals).
+    pub fn refused(&self) -> u64 {
+        self.cells_refused
+            .saturating_add(self.gate_refused_lifetime)
+            .saturating_add(self.router_refused_lifetime)
+    }
+}
+
+/// A worker process's refusals of peer traffic outside any epoch's cell
+/// layer, shared by the cell-service gate, the router and the heartbeat.
+#[derive(Debug, Default)]
+pub struct PeerRefusals {
+    gate: AtomicU64,
+    router: AtomicU64,
+}
+
+impl PeerRefusals {
+    /// The gate refused a cell-service call; returns the count so far.
+    pub fn gate_refused(&self) -> u64 {
+        self.gate.fetch_add(1, Ordering::Relaxed) + 1
+    }
+
+    /// The router's refusals so far (it keeps its own count; the worker
+    /// copies it here before each heartbeat).
+    pub fn set_router_refused(&self, n: u64) {
+        self.router.fetch_max(n, Ordering::Relaxed);
+    }
+
+    /// Writes the lifetime counts into a report.
+    pub fn stamp(&self, c: &mut WorkerCounters) {
+        c.gate_refused_lifetime = self.gate.load(Ordering::Relaxed);
+        c.router_refused_lifetime = self.router.load(Ordering::Relaxed);
     }
 }
 
@@ -87,5 +140,23 @@ mod tests {
             ..Default::default()
         };
         assert_eq!(huge.progress(), u64::MAX);
+    }
+
+    #[test]
+    fn refusals_are_stamped_and_summed_but_are_no_progress() {
+        let r = PeerRefusals::default();
+        assert_eq!(r.gate_refused(), 1);
+        assert_eq!(r.gate_refused(), 2);
+        r.set_router_refused(5);
+        r.set_router_refused(3); // the router's count never goes down
+        let mut c = WorkerCounters {
+            cells_refused: 4,
+            ..Default::default()
+        };
+        let before = c.progress();
+        r.stamp(&mut c);
+        assert_eq!((c.gate_refused_lifetime, c.router_refused_lifetime), (2, 5));
+        assert_eq!(c.refused(), 11);
+        assert_eq!(c.progress(), before);
     }
 }

@@ -19,6 +19,7 @@ pub mod backoff;
 pub mod config;
 pub mod counters;
 pub mod data_root;
+pub mod pin;
 pub mod secret;
 pub mod signal;
 pub mod systemd;

@@ -7,8 +7,11 @@
 //!   space (a trailing newline) is dropped and an empty file is an error;
 //! - a [`Secret`] never prints its value (`Debug` and `Display` show
 //!   `<secret>`), so logging a configuration cannot leak it;
-//! - [`Secret::matches`] compares in constant time for equal lengths
-//!   (`subtle`); a length mismatch is refused without looking at bytes.
+//! - [`Secret::matches`] and every other comparison of secret values in
+//!   the daemons ([`same_bytes`], [`same_str`], [`same_u128`]: tokens,
+//!   certificate digests, fencing tokens) run in constant time (`subtle`):
+//!   strings are compared by their SHA-256 digests, so neither the bytes
+//!   nor the length of a secret leaks through timing.
 
 use std::path::{Path, PathBuf};
 
@@ -47,11 +50,33 @@ impl Secret {
         &self.0
     }
 
-    /// Whether `candidate` is this token, in constant time.
+    /// Whether `candidate` is this token, in constant time (also over
+    /// the length: see [`same_str`]).
     pub fn matches(&self, candidate: &str) -> bool {
-        let (a, b) = (self.0.as_bytes(), candidate.as_bytes());
-        a.len() == b.len() && bool::from(a.ct_eq(b))
+        same_str(&self.0, candidate)
     }
+}
+
+/// Whether two secret strings are equal, in time independent of their
+/// bytes and of where they differ: both are hashed (SHA-256, whose time
+/// depends only on the length) and the digests compared with `subtle`, so
+/// a wrong guess of any length costs the same as a right one.
+pub fn same_str(a: &str, b: &str) -> bool {
+    use sha2::{Digest, Sha256};
+    let (da, db) = (Sha256::digest(a.as_bytes()), Sha256::digest(b.as_bytes()));
+    bool::from(da.as_slice().ct_eq(db.as_slice()))
+}
+
+/// Whether two equal-length secret byte strings (digests) are equal, in
+/// constant time; different lengths are unequal without looking at bytes
+/// (the lengths of digests are public).
+pub fn same_bytes(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && bool::from(a.ct_eq(b))
+}
+
+/// Whether two fencing tokens are equal, in constant time.
+pub fn same_u128(a: u128, b: u128) -> bool {
+    same_bytes(&a.to_le_bytes(), &b.to_le_bytes())
 }
 
 /// Reads a token from `file`.
@@ -131,5 +156,21 @@ mod tests {
         std::fs::write(dir.join("short"), "abc").unwrap();
         assert!(from_file(&dir.join("short")).unwrap_err().contains("8"));
         assert!(from_file(&dir.join("nope")).unwrap_err().contains("nope"));
+    }
+
+    #[test]
+    fn constant_time_comparisons_tell_equal_from_unequal() {
+        assert!(same_str("join-token-1234", "join-token-1234"));
+        assert!(!same_str("join-token-1234", "join-token-1235"));
+        assert!(!same_str("join-token-1234", "join-token-12345"));
+        assert!(!same_str("", "x"));
+        assert!(same_str("", ""));
+        assert!(same_bytes(&[1, 2, 3], &[1, 2, 3]));
+        assert!(!same_bytes(&[1, 2, 3], &[1, 2, 4]));
+        assert!(!same_bytes(&[1, 2, 3], &[1, 2]));
+        let t = 0xfeed_beef_0000_0001_2345_6789_abcd_ef01u128;
+        assert!(same_u128(t, t));
+        assert!(!same_u128(t, t ^ (1 << 127)));
+        assert!(!same_u128(t, t ^ 1));
     }
 }

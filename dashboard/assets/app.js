@@ -89,12 +89,14 @@ function renderWorkers(workers) {
   body.replaceChildren();
   for (const w of workers) {
     const tr = el("tr", { id: "worker-" + w.id, "data-state": w.state });
-    tr.append(el("td", {}, w.name + " (" + w.id + ")"), el("td", { class: "state" }, w.state),
+    tr.append(el("td", {}, w.name + " (" + w.id + ")"), el("td", { class: "version" }, w.version || "?"),
+      el("td", { class: "state" }, w.state),
       el("td", { class: "num" }, String(w.threads)),
       el("td", { class: "hit-rate num", title: w.cache_hits + " hits, " + w.cache_misses + " misses, " +
         w.cache_evictions + " evictions" }, pct(w.cache_hit_rate)),
       el("td", { class: "blocked num" }, pct(w.blocked_share)),
-      el("td", { class: "cells-per-s num" }, w.cells_per_s.toFixed(0)));
+      el("td", { class: "cells-per-s num" }, w.cells_per_s.toFixed(0)),
+      el("td", { class: "refused num", title: "peer messages refused" }, String(w.refused)));
     body.append(tr);
   }
 }

@@ -114,6 +114,8 @@ impl Backend for Simulated {
                 cache_evictions: (t * 20.0) as u64,
                 blocked_share: 0.1 * f64::from(id),
                 cells_done: frames_done * 200 * u64::from(id),
+                version: env!("CARGO_PKG_VERSION").into(),
+                refused: 0,
             })
             .collect();
         // Worker i sends to worker j at (i + 2j) kB/s; nobody sends to itself.

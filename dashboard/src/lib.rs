@@ -25,7 +25,9 @@ mod view;
 mod tests;
 
 pub use auth::{COOKIE_NAME, tokens_match};
-pub use metrics::{CONTENT_TYPE as METRICS_CONTENT_TYPE, Failure, Metrics, Refusal, WorkerTotals};
+pub use metrics::{
+    CONTENT_TYPE as METRICS_CONTENT_TYPE, Failure, Metrics, Refusal, RefusalTotals, WorkerTotals,
+};
 pub use model::{
     ActionError, Backend, JobId, JobState, JobView, PhaseView, Snapshot, TrafficMatrix, WorkerId,
     WorkerState, WorkerView,

@@ -67,6 +67,8 @@ pub enum Refusal {
     NotDealt,
     /// A tile of a job that is not running (cancelled, failed, unknown).
     NotRunning,
+    /// Over a rate limit (`JoinCluster` from one address, or in all).
+    RateLimited,
 }
 
 impl Refusal {
@@ -78,6 +80,7 @@ impl Refusal {
             Refusal::Oversized => "oversized",
             Refusal::NotDealt => "not_dealt",
             Refusal::NotRunning => "not_running",
+            Refusal::RateLimited => "rate_limited",
         }
     }
 }
@@ -100,6 +103,25 @@ pub struct WorkerTotals {
     pub blocked_ms: u64,
     /// Bytes sent to each peer, by the peer's label (its name).
     pub bytes_to: Vec<(String, u64)>,
+}
+
+/// A worker's refused peer messages, as its heartbeat reports them, for
+/// `paravol_messages_refused_total{reason, worker}`.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct RefusalTotals {
+    /// The job of the report.
+    pub job: u64,
+    /// Its epoch (`protocol` restarts from zero in each).
+    pub epoch: u64,
+    /// Protocol errors of the cell layer in this epoch
+    /// (`reason="peer_protocol"`).
+    pub protocol: u64,
+    /// Cell-service calls refused at the gate since the worker started
+    /// (`reason="peer_gate"`).
+    pub gate: u64,
+    /// Peer messages the router refused since the worker started
+    /// (`reason="peer_router"`).
+    pub router: u64,
 }
 
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
@@ -143,9 +165,12 @@ pub struct Metrics {
     lease_renewals: Counter,
     epochs: Counter,
     failures: Family<KindLabels, Counter>,
-    messages_refused: Family<ReasonLabels, Counter>,
+    /// Labels `reason`, and `worker` for what a worker refused (a label
+    /// set of its own per source, hence pairs rather than a struct).
+    messages_refused: Family<Vec<(&'static str, String)>, Counter>,
     tiles_refused: Family<ReasonLabels, Counter>,
     last_reports: Mutex<HashMap<String, WorkerTotals>>,
+    last_refusals: Mutex<HashMap<String, RefusalTotals>>,
 }
 
 impl Default for Metrics {
@@ -271,6 +296,7 @@ impl Metrics {
             failures,
             messages_refused,
             last_reports: Mutex::new(HashMap::new()),
+            last_refusals: Mutex::new(HashMap::new()),
         }
     }
 
@@ -360,10 +386,35 @@ impl Metrics {
     /// A message was refused.
     pub fn message_refused(&self, reason: Refusal) {
         self.messages_refused
-            .get_or_create(&ReasonLabels {
-                reason: reason.label().into(),
-            })
+            .get_or_create(&vec![("reason", reason.label().to_string())])
             .inc();
+    }
+
+    /// A worker's heartbeat reported `totals`: adds what rose since its
+    /// previous report to `paravol_messages_refused_total{reason, worker}`.
+    /// The protocol count restarts with each (job, epoch); the gate and
+    /// router counts with the worker process (a count that went down is a
+    /// restarted worker: all of it is new).
+    pub fn worker_refusals(&self, worker: &str, totals: &RefusalTotals) {
+        let mut last = self.last_refusals.lock().unwrap_or_else(|e| e.into_inner());
+        let before = last.get(worker).cloned().unwrap_or_default();
+        let rise = |now: u64, then: u64| if now >= then { now - then } else { now };
+        let same_epoch = (before.job, before.epoch) == (totals.job, totals.epoch);
+        let protocol_before = if same_epoch { before.protocol } else { 0 };
+        for (reason, n) in [
+            ("peer_protocol", rise(totals.protocol, protocol_before)),
+            ("peer_gate", rise(totals.gate, before.gate)),
+            ("peer_router", rise(totals.router, before.router)),
+        ] {
+            let labels = vec![
+                ("reason", reason.to_string()),
+                ("worker", worker.to_string()),
+            ];
+            // Created at zero too, so a scrape shows the series before the
+            // first refusal.
+            self.messages_refused.get_or_create(&labels).inc_by(n);
+        }
+        last.insert(worker.to_string(), totals.clone());
     }
 
     /// A worker's heartbeat reported `totals` (cumulative for its epoch):
@@ -422,5 +473,50 @@ fn peer(from: &str, to: &str) -> PeerLabels {
 fn worker_labels(worker: &str) -> WorkerLabels {
     WorkerLabels {
         worker: worker.into(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn refused_line(m: &Metrics, reason: &str, worker: &str) -> Option<u64> {
+        let want =
+            format!("paravol_messages_refused_total{{reason=\"{reason}\",worker=\"{worker}\"}} ");
+        m.encode()
+            .lines()
+            .find_map(|l| l.strip_prefix(&want).map(|v| v.parse().unwrap()))
+    }
+
+    #[test]
+    fn worker_refusals_rise_by_increments_per_epoch_and_per_process() {
+        let m = Metrics::new();
+        let t = |epoch, protocol, gate| RefusalTotals {
+            job: 1,
+            epoch,
+            protocol,
+            gate,
+            router: 0,
+        };
+        m.worker_refusals("w1", &t(1, 2, 3));
+        m.worker_refusals("w1", &t(1, 5, 3));
+        assert_eq!(refused_line(&m, "peer_protocol", "w1"), Some(5));
+        assert_eq!(refused_line(&m, "peer_gate", "w1"), Some(3));
+        assert_eq!(refused_line(&m, "peer_router", "w1"), Some(0));
+        // A new epoch: the protocol count starts again; the gate's goes on.
+        m.worker_refusals("w1", &t(2, 1, 4));
+        assert_eq!(refused_line(&m, "peer_protocol", "w1"), Some(6));
+        assert_eq!(refused_line(&m, "peer_gate", "w1"), Some(4));
+        // A restarted worker process: its gate count starts again.
+        m.worker_refusals("w1", &t(2, 1, 2));
+        assert_eq!(refused_line(&m, "peer_gate", "w1"), Some(6));
+        // The coordinator's own refusals keep their one label.
+        m.message_refused(Refusal::RateLimited);
+        assert!(
+            m.encode()
+                .contains("paravol_messages_refused_total{reason=\"rate_limited\"} 1"),
+            "{}",
+            m.encode()
+        );
     }
 }

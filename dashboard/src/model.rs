@@ -93,6 +93,12 @@ pub struct WorkerView {
     /// Cells processed (ray segments marched through a cell), cumulative;
     /// the page shows the rate.
     pub cells_done: u64,
+    /// The paravol version it registered with (its own, not the
+    /// coordinator's).
+    pub version: String,
+    /// Peer messages it refused (protocol errors of its epoch, and its
+    /// gate's and router's refusals since it started).
+    pub refused: u64,
 }
 
 /// The worker × worker byte counters: `bytes[i][j]` is what `workers[i]`

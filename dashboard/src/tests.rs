@@ -63,6 +63,8 @@ impl Backend for FakeBackend {
                 cache_evictions: 0,
                 blocked_share: 0.25,
                 cells_done: 500,
+                version: "9.9.9-w1".into(),
+                refused: 7,
             }],
             traffic: TrafficMatrix {
                 since_unix_ms: 1_000_000,
@@ -393,8 +395,10 @@ async fn snapshot_json_has_the_shape_the_page_reads() {
               "cells_per_s": 0.0,
               "id": 1,
               "name": "w1",
+              "refused": 7,
               "state": "busy",
-              "threads": 2
+              "threads": 2,
+              "version": "9.9.9-w1"
             }
           ]
         }"#]]

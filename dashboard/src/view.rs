@@ -362,6 +362,8 @@ mod tests {
             cache_evictions: 0,
             blocked_share: 0.0,
             cells_done,
+            version: "0.1.0".into(),
+            refused: 0,
         };
         let t = RateTracker::default();
         assert_eq!(t.cell_rates(1000, &[worker(50)]).get(&4), Some(&0.0));

@@ -295,6 +295,9 @@ pub fn counters_from_wire(c: pb::WorkerCounters) -> WorkerCounters {
         postponed_rays: c.postponed_rays,
         bytes_to: c.bytes_to.into_iter().collect(),
         samples: c.samples,
+        cells_refused: c.cells_refused,
+        gate_refused_lifetime: c.gate_refused_lifetime,
+        router_refused_lifetime: c.router_refused_lifetime,
     }
 }
 
@@ -317,6 +320,9 @@ pub fn counters_to_wire(c: WorkerCounters) -> pb::WorkerCounters {
         postponed_rays: c.postponed_rays,
         bytes_to: c.bytes_to.into_iter().collect(),
         samples: c.samples,
+        cells_refused: c.cells_refused,
+        gate_refused_lifetime: c.gate_refused_lifetime,
+        router_refused_lifetime: c.router_refused_lifetime,
     }
 }
 
@@ -453,6 +459,9 @@ mod tests {
             postponed_rays: 12,
             bytes_to: [(1, 13), (4, 14)].into(),
             samples: 15,
+            cells_refused: 16,
+            gate_refused_lifetime: 17,
+            router_refused_lifetime: 18,
         };
         assert_eq!(counters_from_wire(counters_to_wire(c.clone())), c);
     }

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
+use paravol_daemon::pin::CaPin;
 use paravol_daemon::tls::{CA_CERT, CA_KEY, Ca, Role};
 
 use crate::output;
@@ -16,6 +17,16 @@ pub enum CertCommand {
     Init(InitArgs),
     /// Issue a node certificate signed by the cluster CA: OUT/NAME.pem and OUT/NAME.key.
     Issue(IssueArgs),
+    /// Print the CA's hash (sha256:…, of its public key) that workers pin with --ca-cert-hash.
+    Hash(HashArgs),
+}
+
+/// Arguments of `paravol cert hash`.
+#[derive(Debug, Args)]
+pub struct HashArgs {
+    /// The CA directory (its ca.pem), or a CA certificate file.
+    #[arg(long)]
+    pub ca: PathBuf,
 }
 
 /// Arguments of `paravol cert init`.
@@ -52,12 +63,28 @@ pub struct IssueArgs {
 pub fn run(cmd: CertCommand) -> Result<()> {
     match cmd {
         CertCommand::Init(a) => {
-            Ca::init(&a.dir).context("making the cluster CA")?;
+            let ca = Ca::init(&a.dir).context("making the cluster CA")?;
+            let pin = CaPin::of_pem(ca.cert_pem()).map_err(anyhow::Error::msg)?;
             output::line(&format!(
                 "cluster CA: {} (copy to every node) and {} (secret: keep it on the coordinator or offline)",
                 a.dir.join(CA_CERT).display(),
                 a.dir.join(CA_KEY).display()
             ));
+            output::line(&format!("CA hash: {pin}"));
+            output::line(&format!(
+                "join a worker without copying ca.pem: paravol worker --coordinator https://COORDINATOR:7700 --join-token-file TOKEN_FILE --ca-cert-hash {pin}"
+            ));
+        }
+        CertCommand::Hash(a) => {
+            let file = if a.ca.is_dir() {
+                a.ca.join(CA_CERT)
+            } else {
+                a.ca.clone()
+            };
+            let pem = paravol_daemon::tls::read(&file)?;
+            let pin =
+                CaPin::of_pem(&pem).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
+            output::line(&pin.to_string());
         }
         CertCommand::Issue(a) => {
             let role = Role::parse(&a.role)?;

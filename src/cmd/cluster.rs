@@ -50,6 +50,10 @@ pub struct WorkerArgs {
     /// A file holding the join token: joins the cluster when there is no certificate yet.
     #[arg(long)]
     pub join_token_file: Option<PathBuf>,
+    /// The cluster CA's hash (sha256:…, from `paravol cert init`): without
+    /// --ca-file, trust the coordinator's CA only if its key hashes to this.
+    #[arg(long)]
+    pub ca_cert_hash: Option<String>,
     /// Where a joined worker keeps its certificate and key.
     #[arg(long)]
     pub state_dir: Option<PathBuf>,
@@ -223,6 +227,7 @@ pub fn worker(args: WorkerArgs) -> Result<()> {
     set("LISTEN_HTTP", args.listen_http);
     let path = |p: Option<PathBuf>| p.map(|p| p.to_string_lossy().into_owned());
     set("JOIN_TOKEN_FILE", path(args.join_token_file));
+    set("CA_CERT_HASH", args.ca_cert_hash);
     set("STATE_DIR", path(args.state_dir));
     let insecure = args.tls.insecure;
     args.tls.set(&mut env);

@@ -47,7 +47,11 @@ fn json_row(w: &pb::WorkerInfo) -> serde_json::Value {
         "cache_misses": c.cache_misses, "postponed_rays": c.postponed_rays,
         "samples": c.samples, "bytes_sent": c.bytes_sent,
         "bytes_received": c.bytes_received, "blocked_ms": c.blocked_ms,
-        "busy_ms": c.busy_ms, "bytes_to": c.bytes_to})
+        "busy_ms": c.busy_ms, "bytes_to": c.bytes_to,
+        "cells_refused": c.cells_refused, "gate_refused": c.gate_refused_lifetime,
+        "router_refused": c.router_refused_lifetime,
+        "refused": c.cells_refused.saturating_add(c.gate_refused_lifetime)
+            .saturating_add(c.router_refused_lifetime)})
 }
 
 fn mib(bytes: f64) -> String {
@@ -74,7 +78,7 @@ fn table(workers: &[pb::WorkerInfo], before: Option<(&[pb::WorkerInfo], f64)>) -
         })
     };
     out.push_str(&format!(
-        "{:>3} {:<14} {:<7} {:<8} {:>3} {:>9} {:>9} {:>9} {:>9} {:>9} {:>8} {:>9}\n",
+        "{:>3} {:<14} {:<7} {:<8} {:>3} {:>9} {:>9} {:>9} {:>9} {:>9} {:>8} {:>9} {:>7}\n",
         "id",
         "name",
         "state",
@@ -86,7 +90,8 @@ fn table(workers: &[pb::WorkerInfo], before: Option<(&[pb::WorkerInfo], f64)>) -
         "postponed",
         "hit rate",
         "blocked",
-        "cells/s"
+        "cells/s",
+        "refused"
     ));
     for w in workers {
         let c = w.counters.clone().unwrap_or_default();
@@ -98,7 +103,7 @@ fn table(workers: &[pb::WorkerInfo], before: Option<(&[pb::WorkerInfo], f64)>) -
             _ => "-".into(),
         };
         out.push_str(&format!(
-            "{:>3} {:<14} {:<7} {:<8} {:>3} {:>9} {:>9} {:>9} {:>9} {:>9} {:>8} {:>9}\n",
+            "{:>3} {:<14} {:<7} {:<8} {:>3} {:>9} {:>9} {:>9} {:>9} {:>9} {:>8} {:>9} {:>7}\n",
             w.worker_id,
             w.name,
             if w.ready { "ready" } else { "joining" },
@@ -114,7 +119,10 @@ fn table(workers: &[pb::WorkerInfo], before: Option<(&[pb::WorkerInfo], f64)>) -
             c.postponed_rays,
             percent(c.cache_hits, c.cache_hits + c.cache_misses),
             percent(c.blocked_ms, c.blocked_ms + c.busy_ms),
-            rate
+            rate,
+            c.cells_refused
+                .saturating_add(c.gate_refused_lifetime)
+                .saturating_add(c.router_refused_lifetime)
         ));
     }
     // The byte matrix: row = sender, column = receiver, MiB sent this
@@ -227,4 +235,45 @@ pub fn run(args: WorkersArgs) -> Result<()> {
             }
         }
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn worker(id: u32, version: &str, refused: u64) -> pb::WorkerInfo {
+        pb::WorkerInfo {
+            worker_id: id,
+            name: format!("w{id}"),
+            version: version.into(),
+            ready: true,
+            counters: Some(pb::WorkerCounters {
+                cells_refused: refused,
+                gate_refused_lifetime: 1,
+                ..Default::default()
+            }),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn each_row_shows_the_workers_own_version_and_its_refusals() {
+        let ws = [worker(1, "0.1.0", 2), worker(2, "9.9.9", 0)];
+        let text = table(&ws, None);
+        let rows: Vec<&str> = text.lines().skip(1).take(2).collect();
+        assert!(
+            rows[0].contains(" 0.1.0 ") && rows[0].ends_with(" 3"),
+            "{text}"
+        );
+        assert!(
+            rows[1].contains(" 9.9.9 ") && rows[1].ends_with(" 1"),
+            "{text}"
+        );
+        let j = json_row(&ws[1]);
+        assert_eq!(j["version"], "9.9.9");
+        assert_eq!(
+            (j["refused"].as_u64(), j["gate_refused"].as_u64()),
+            (Some(1), Some(1))
+        );
+    }
 }

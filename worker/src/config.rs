@@ -29,6 +29,7 @@ const FIELDS: &[&str] = &[
     "insecure",
     "allow_insecure_remote",
     "ca_file",
+    "ca_cert_hash",
     "cert_file",
     "key_file",
     "join_token_file",
@@ -75,6 +76,11 @@ pub struct WorkerConfig {
     /// The cluster CA certificate (PEM): the coordinator and peers are
     /// verified against it.
     pub ca_file: Option<PathBuf>,
+    /// The cluster CA's hash (`sha256:` and 64 hex digits, as `paravol
+    /// cert init` prints it): without `ca_file`, the worker finds the CA in
+    /// the coordinator's TLS chain and trusts it only if its key hashes to
+    /// this; with `ca_file`, the file must match it.
+    pub ca_cert_hash: Option<String>,
     /// This worker's certificate (PEM; default: `state_dir/worker.pem`,
     /// made by joining).
     pub cert_file: Option<PathBuf>,
@@ -104,6 +110,7 @@ impl Default for WorkerConfig {
             insecure: false,
             allow_insecure_remote: false,
             ca_file: None,
+            ca_cert_hash: None,
             cert_file: None,
             key_file: None,
             join_token_file: None,
@@ -238,8 +245,12 @@ impl WorkerConfig {
                     ),
                 ));
             }
-            if self.ca_file.is_none() {
-                return Err(field("ca_file", "TLS needs the cluster CA certificate (or set insecure for a loopback experiment)".into()));
+            if let Some(pin) = &self.ca_cert_hash {
+                pin.parse::<paravol_daemon::pin::CaPin>()
+                    .map_err(|e| field("ca_cert_hash", e))?;
+            }
+            if self.ca_file.is_none() && self.ca_cert_hash.is_none() {
+                return Err(field("ca_file", "TLS needs the cluster CA certificate, or ca_cert_hash to find it (or set insecure for a loopback experiment)".into()));
             }
         }
         Ok(Settings {

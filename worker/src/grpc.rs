@@ -126,6 +126,17 @@ pub fn heartbeat(worker: u32, incarnation: u128, counters: WorkerCounters) -> pb
     }
 }
 
+/// The refusals of a report, as this worker's own metrics count them.
+pub fn refusal_totals(c: &WorkerCounters) -> paravol_dashboard::RefusalTotals {
+    paravol_dashboard::RefusalTotals {
+        job: c.job,
+        epoch: c.epoch,
+        protocol: c.cells_refused,
+        gate: c.gate_refused_lifetime,
+        router: c.router_refused_lifetime,
+    }
+}
+
 /// Why this worker cannot run an epoch, for the coordinator.
 pub fn epoch_failure(f: EpochFailed, worker: u32, incarnation: u128) -> pb::EpochFailureReport {
     let (incarnation, incarnation_hi) = paravol_proto::incarnation_to_wire(incarnation);

@@ -103,6 +103,7 @@ pub async fn run(
     }
     let links = links::Links::establish(&settings).await?;
     let router = Arc::new(Router::default());
+    let refusals = Arc::new(paravol_daemon::counters::PeerRefusals::default());
     // The gRPC cell service: TLS callers must hold a worker certificate,
     // whose identity the handler finds in the request's extensions.
     let listener = tokio::net::TcpListener::bind(settings.grpc)
@@ -112,7 +113,7 @@ pub async fn run(
     let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
     let service = tonic::service::interceptor::InterceptedService::new(
         net::grpc_service(Arc::clone(&router)),
-        links::cell_service_gate(matches!(links, links::Links::Tls(_))),
+        links::cell_service_gate(matches!(links, links::Links::Tls(_)), Arc::clone(&refusals)),
     );
     let mut server = tonic::transport::Server::builder();
     if let Some(tls) = links.grpc_server_tls() {
@@ -200,6 +201,7 @@ pub async fn run(
         registered: std::sync::Mutex::new(None),
         metrics,
         health,
+        refusals,
     };
     tokio::select! {
         r = worker.serve() => r,
@@ -224,6 +226,8 @@ struct Worker {
     metrics: Arc<paravol_dashboard::Metrics>,
     /// Its gRPC health statuses and systemd readiness.
     health: health::Health,
+    /// Peer traffic refused outside the cell layer (heartbeat counters).
+    refusals: Arc<paravol_daemon::counters::PeerRefusals>,
 }
 
 /// The registration of this worker.
@@ -355,10 +359,13 @@ impl Worker {
             let every = self.settings.heartbeat;
             let metrics = Arc::clone(&self.metrics);
             let name = self.settings.config.name.clone();
+            let refusals = Arc::clone(&self.refusals);
             tokio::spawn(async move {
                 loop {
-                    let counters = current.counters();
+                    let mut counters = current.counters();
+                    refusals.stamp(&mut counters);
                     metrics.worker_report(&name, &totals(&counters));
+                    metrics.worker_refusals(&name, &grpc::refusal_totals(&counters));
                     let request = grpc::heartbeat(reg.id, reg.incarnation, counters);
                     match client.heartbeat(deadline(request)).await {
                         Ok(r) if r.get_ref().ok => metrics.lease_renewal(),

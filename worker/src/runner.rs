@@ -380,6 +380,10 @@ pub fn counters(epoch: EpochId, live: &Live, traffic: &Traffic) -> WorkerCounter
         samples: s.work.march.samples,
         cache_misses: s.cells.requested,
         cache_hits: s.work.march.segments.saturating_sub(s.cells.requested),
+        cells_refused: s.cells.refused,
+        // Lifetime counts: stamped by the worker (`PeerRefusals::stamp`).
+        gate_refused_lifetime: 0,
+        router_refused_lifetime: 0,
     }
 }
 

@@ -147,6 +147,34 @@ impl ResolvedJob {
         self.cameras.len() as u32
     }
 
+    /// The job restricted to job frames `frames`, in that order: frame `i`
+    /// of the result has the camera of job frame `frames[i]`, and every
+    /// other value (settings, transfer function, parameters) is this job's.
+    /// An epoch plans and renders exactly this (its frames still to
+    /// render), so the coordinator and every worker make the same plan.
+    /// A frame past the job's last is an error naming it.
+    pub fn for_frames(&self, frames: &[u32]) -> Result<ResolvedJob, JobError> {
+        let cameras = frames
+            .iter()
+            .map(|&f| {
+                self.cameras
+                    .get(f as usize)
+                    .copied()
+                    .ok_or_else(|| JobError::Invalid {
+                        field: "frames".into(),
+                        reason: format!(
+                            "frame {f} is beyond the job's {} frames",
+                            self.cameras.len()
+                        ),
+                    })
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(ResolvedJob {
+            cameras,
+            ..self.clone()
+        })
+    }
+
     /// Opens the dataset's cells: the scene cut into `cell_size` cells, or
     /// the store (header and index only). A store that no longer matches what
     /// was resolved (dims, spacing, cell size) is an error.
@@ -386,5 +414,32 @@ impl JobSpec {
         let default_tf =
             preset("soft", store.value_range()).map_err(|e| tf_error("transfer_function", e))?;
         Ok((DatasetRef::Store { path }, Arc::new(store), default_tf))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn for_frames_keeps_exactly_the_cameras_asked_for_in_order() {
+        let job = super::super::demo_spec().resolve(&ScenesOnly).unwrap();
+        let part = job.for_frames(&[7, 2, 119]).unwrap();
+        assert_eq!(part.frames(), 3);
+        assert_eq!(
+            part.cameras,
+            vec![job.cameras[7], job.cameras[2], job.cameras[119]]
+        );
+        // Everything else is the job's own.
+        assert_eq!(
+            ResolvedJob {
+                cameras: job.cameras.clone(),
+                ..part.clone()
+            },
+            job
+        );
+        assert_eq!(job.for_frames(&[]).unwrap().frames(), 0);
+        let e = job.for_frames(&[3, 120]).unwrap_err().to_string();
+        assert_eq!(e, "frames: frame 120 is beyond the job's 120 frames");
     }
 }

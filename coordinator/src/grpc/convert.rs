@@ -170,9 +170,8 @@ pub fn workers(list: Vec<WorkerInfo>) -> pb::ListWorkersReply {
                 last_seen_ms_ago: w.last_seen_ms_ago,
                 counters: Some(counters_to_wire(w.counters)),
                 ready: w.ready,
-                // Registration admits only this coordinator's version
-                // (`registry::check_version`), so it is every listed worker's.
-                version: env!("CARGO_PKG_VERSION").into(),
+                // The version the worker itself registered with.
+                version: w.version,
             })
             .collect(),
     }

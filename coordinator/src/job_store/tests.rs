@@ -409,7 +409,7 @@ fn refuses_files_that_are_not_job_stores() {
     assert_eq!(
         err.to_string(),
         format!(
-            "job store {}: schema version 99 is newer than the version 2 this build knows; upgrade paravol",
+            "job store {}: schema version 99 is newer than the version 3 this build knows; upgrade paravol",
             newer.display()
         )
     );

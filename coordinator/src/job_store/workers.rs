@@ -10,12 +10,13 @@ use rusqlite::params;
 use super::{JobStore, JobStoreError};
 
 impl JobStore {
-    /// Records a new registration of `name` with fencing token
-    /// `incarnation`; returns its worker id, never returned before by this
-    /// database.
+    /// Records a new registration of `name`, running paravol `version`,
+    /// with fencing token `incarnation`; returns its worker id, never
+    /// returned before by this database.
     pub fn register_worker(
         &self,
         name: &str,
+        version: &str,
         incarnation: u128,
         now_ms: u64,
     ) -> Result<u32, JobStoreError> {
@@ -23,8 +24,8 @@ impl JobStore {
         let now = self.time(op, now_ms)?;
         let tx = self.write(op)?;
         tx.execute(
-            "INSERT INTO workers (name, incarnation, registered_ms) VALUES (?1, ?2, ?3)",
-            params![name, format!("{incarnation:032x}"), now],
+            "INSERT INTO workers (name, incarnation, registered_ms, version) VALUES (?1, ?2, ?3, ?4)",
+            params![name, format!("{incarnation:032x}"), now, version],
         )
         .map_err(|e| self.error(op, e))?;
         let rowid = tx.last_insert_rowid();
@@ -32,6 +33,22 @@ impl JobStore {
             .map_err(|_| self.invalid(op, format!("worker id {rowid} is beyond u32")))?;
         self.commit(tx, op)?;
         Ok(id)
+    }
+
+    /// The paravol version worker `id` registered with (empty for a
+    /// registration recorded before versions were kept), if it registered
+    /// here.
+    pub fn worker_version(&self, id: u32) -> Result<Option<String>, JobStoreError> {
+        use rusqlite::OptionalExtension;
+        let op = format!("reading worker {id}");
+        self.conn
+            .query_row(
+                "SELECT version FROM workers WHERE id = ?1",
+                [i64::from(id)],
+                |row| row.get(0),
+            )
+            .optional()
+            .map_err(|e| self.error(&op, e))
     }
 
     /// The fencing token recorded for worker `id`, if it registered here.
@@ -68,16 +85,57 @@ mod tests {
         let token = 0xfeed_beef_0000_0001_2345_6789_abcd_ef01u128;
         let (a, b) = {
             let s = JobStore::open(&db).unwrap();
-            let a = s.register_worker("a", token, 1).unwrap();
-            let b = s.register_worker("b", 7, 2).unwrap();
+            let a = s.register_worker("a", "0.1.0", token, 1).unwrap();
+            let b = s.register_worker("b", "0.2.0", 7, 2).unwrap();
             (a, b)
         };
         assert!(b > a);
         let s = JobStore::open(&db).unwrap();
-        let c = s.register_worker("a", 9, 3).unwrap();
+        let c = s.register_worker("a", "0.1.0", 9, 3).unwrap();
         assert!(c > b, "an id after a restart is new: {c} after {b}");
         assert_eq!(s.worker_incarnation(a).unwrap(), Some(token));
         assert_eq!(s.worker_incarnation(c + 100).unwrap(), None);
+        assert_eq!(s.worker_version(b).unwrap().as_deref(), Some("0.2.0"));
+        assert_eq!(s.worker_version(c + 100).unwrap(), None);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_version_2_database_migrates_and_keeps_its_workers() {
+        let dir = std::env::temp_dir().join(format!("paravol-workers-v2-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let db = dir.join("jobs.sqlite");
+        {
+            // A database as schema version 2 left it.
+            let conn = rusqlite::Connection::open(&db).unwrap();
+            conn.execute_batch(
+                "CREATE TABLE schema_version (version INTEGER NOT NULL);
+                 INSERT INTO schema_version (version) VALUES (0);",
+            )
+            .unwrap();
+            for sql in &super::super::MIGRATIONS[..2] {
+                conn.execute_batch(sql).unwrap();
+            }
+            conn.execute("UPDATE schema_version SET version = 2", [])
+                .unwrap();
+            conn.execute(
+                "INSERT INTO workers (name, incarnation, registered_ms) VALUES ('old', ?1, 5)",
+                [format!("{:032x}", 42u128)],
+            )
+            .unwrap();
+        }
+        let s = JobStore::open(&db).unwrap();
+        assert_eq!(s.worker_incarnation(1).unwrap(), Some(42));
+        assert_eq!(s.worker_version(1).unwrap().as_deref(), Some(""));
+        let id = s.register_worker("new", "0.1.0", 7, 6).unwrap();
+        assert_eq!(id, 2);
+        assert_eq!(s.worker_version(id).unwrap().as_deref(), Some("0.1.0"));
+        let v: i64 = s
+            .conn
+            .query_row("SELECT version FROM schema_version", [], |r| r.get(0))
+            .unwrap();
+        assert_eq!(v, super::super::SCHEMA_VERSION);
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -89,6 +89,7 @@ impl Service {
                 threads: w.threads,
                 last_seen_ms_ago: now_ms.saturating_sub(w.last_seen_ms),
                 counters: w.counters,
+                version: w.version,
             })
             .collect()
     }
@@ -101,5 +102,50 @@ impl Service {
     /// The data root.
     pub fn data_root(&self) -> &Path {
         &self.data_root
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::job_store::JobStore;
+    use crate::registry::WorkerHello;
+
+    #[test]
+    fn each_worker_is_listed_with_the_version_it_registered_with() {
+        let store = JobStore::open_in_memory().unwrap();
+        let dir = std::env::temp_dir();
+        let mut s = Service::new(store, dir.clone(), dir, 1000, None);
+        for (name, version) in [("a", "0.1.0"), ("b", "7.7.7-next")] {
+            s.register(
+                &WorkerHello {
+                    name: name.into(),
+                    version: version.into(),
+                    ..Default::default()
+                },
+                5,
+            )
+            .unwrap();
+        }
+        let listed: Vec<(String, String)> = s
+            .list_workers(10)
+            .into_iter()
+            .map(|w| (w.name, w.version))
+            .collect();
+        assert_eq!(
+            listed,
+            [
+                ("a".to_string(), "0.1.0".to_string()),
+                ("b".to_string(), "7.7.7-next".to_string())
+            ]
+        );
+        let shown: Vec<String> = s
+            .dashboard_snapshot(0, 10)
+            .unwrap()
+            .workers
+            .into_iter()
+            .map(|w| w.version)
+            .collect();
+        assert_eq!(shown, ["0.1.0", "7.7.7-next"]);
     }
 }

@@ -256,7 +256,7 @@ impl Service {
             crate::registry::new_incarnation().map_err(|e| ServiceError::Random(e.to_string()))?;
         let id = self
             .store
-            .register_worker(&hello.name, incarnation, now_ms)?;
+            .register_worker(&hello.name, &hello.version, incarnation, now_ms)?;
         let w = self
             .registry
             .register(hello, id, incarnation, now_ms)
@@ -650,7 +650,7 @@ impl Service {
     /// the lock with [`check_submission`]).
     pub fn authorize(&self, token: &str) -> Result<(), ServiceError> {
         match &self.token {
-            Some(t) if t != token => {
+            Some(t) if !paravol_daemon::secret::same_str(t, token) => {
                 self.metrics.message_refused(Refusal::Unauthorized);
                 Err(ServiceError::Unauthorized)
             }

@@ -19,7 +19,7 @@ use std::sync::Arc;
 
 use paravol_daemon::counters::WorkerCounters;
 use paravol_dashboard as dash;
-use paravol_dashboard::{Metrics, WorkerTotals};
+use paravol_dashboard::{Metrics, RefusalTotals, WorkerTotals};
 
 use super::{LiveJob, Service, ServiceError, frame_name};
 use crate::job_store::{JobId, JobState};
@@ -126,7 +126,7 @@ impl Service {
                 } else {
                     dash::WorkerState::Idle
                 };
-                worker_view(w.id, w.name, w.threads, state, &w.counters)
+                worker_view(w, state)
             })
             .collect();
         Ok(dash::Snapshot {
@@ -217,22 +217,27 @@ impl Service {
             bytes_to: c.bytes_to.iter().map(|(to, b)| (name(*to), *b)).collect(),
         };
         self.metrics.worker_report(&name(worker), &totals);
+        self.metrics.worker_refusals(
+            &name(worker),
+            &RefusalTotals {
+                job: c.job,
+                epoch: c.epoch,
+                protocol: c.cells_refused,
+                gate: c.gate_refused_lifetime,
+                router: c.router_refused_lifetime,
+            },
+        );
     }
 }
 
-fn worker_view(
-    id: u32,
-    name: String,
-    threads: u32,
-    state: dash::WorkerState,
-    c: &WorkerCounters,
-) -> dash::WorkerView {
+fn worker_view(w: crate::registry::WorkerEntry, state: dash::WorkerState) -> dash::WorkerView {
+    let c = &w.counters;
     let worked = c.busy_ms + c.blocked_ms;
     dash::WorkerView {
-        id,
-        name,
+        id: w.id,
         state,
-        threads,
+        threads: w.threads,
+        refused: c.refused(),
         cache_hits: c.cache_hits,
         cache_misses: c.cache_misses,
         cache_evictions: c.cells_evicted,
@@ -242,6 +247,8 @@ fn worker_view(
             (c.blocked_ms as f64 / worked as f64).clamp(0.0, 1.0)
         },
         cells_done: c.cache_hits + c.cache_misses,
+        name: w.name,
+        version: w.version,
     }
 }
 

@@ -292,6 +292,8 @@ pub struct WorkerInfo {
     pub counters: WorkerCounters,
     /// Its assignment stream is open (it can take work).
     pub ready: bool,
+    /// The paravol version it registered with (its own).
+    pub version: String,
 }
 
 /// A frame ready to be written.
