@@ -12,6 +12,9 @@ import platform
 import subprocess
 
 CASE = "capsid256 a0.01 trilinear+shading"
+# The same case with `[sampling] quality = "preclassified"` (issue 12): a
+# second paravol row when bench render printed it.
+PRE_CASE = CASE + " preclassified"
 TARGETS = {"vtk": 10.0, "volpack": 3.0}
 
 
@@ -86,6 +89,20 @@ def main():
             "normals_ms": vp["normals_ms"],
         },
     ]
+    pre = next((c for c in cases if c["case"]["name"] == PRE_CASE), None)
+    if pre is not None:
+        pre_ms = pre["ms_per_frame"]
+        rows.insert(
+            1,
+            {
+                "renderer": "paravol-pre",
+                "method": "paravol bench render, case " + PRE_CASE,
+                "threads": pre["threads"],
+                "frames": pre_ms["n"],
+                "ms_per_frame": {k: pre_ms[k] for k in ("median", "p10", "p90", "min", "max")},
+                "samples_per_frame": pre["samples_per_frame"],
+            },
+        )
     base = pv_ms["median"]
     for r in rows:
         r["paravol_speedup"] = r["ms_per_frame"]["median"] / base
@@ -123,13 +140,23 @@ def main():
         f.write("\n")
 
     print()
-    print(f"{'renderer':<10} {'threads':>7} {'ms/frame median (p10-p90)':>28} {'paravol speed-up':>17} {'target':>7}")
+    print(f"{'renderer':<12} {'threads':>7} {'ms/frame median (p10-p90)':>28} {'paravol speed-up':>17} {'target':>7}")
     for r in rows:
         m = r["ms_per_frame"]
         spread = f"{m['median']:.2f} ({m['p10']:.2f}-{m['p90']:.2f})"
         target = f">= {r['target_speedup']:g}x" if "target_speedup" in r else ""
         speed = "1.00x" if r["renderer"] == "paravol" else f"{r['paravol_speedup']:.2f}x"
-        print(f"{r['renderer']:<10} {r['threads']:>7} {spread:>28} {speed:>17} {target:>7}")
+        print(f"{r['renderer']:<12} {r['threads']:>7} {spread:>28} {speed:>17} {target:>7}")
+    if pre is not None:
+        fast = pre_ms["median"]
+        for r in rows:
+            if r["renderer"] in TARGETS:
+                r["paravol_pre_speedup"] = r["ms_per_frame"]["median"] / fast
+                r["target_met_pre"] = r["paravol_pre_speedup"] >= TARGETS[r["renderer"]]
+        print(
+            "with preclassified: "
+            + ", ".join(f"{r['renderer']} {r['paravol_pre_speedup']:.2f}x" for r in rows if r["renderer"] in TARGETS)
+        )
     busy = " (busy machine: timings are not final)" if result["machine"]["busy"] else ""
     print(
         f"\n{result['machine']['cpu']}, {ncpu} cpus, load {args.load_before} before, {args.load_after} after{busy}; "

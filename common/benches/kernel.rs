@@ -16,7 +16,7 @@ use paravol_common::camera::{Axis, Camera, Framing, Projection, ViewPath};
 use paravol_common::cell::{CellId, DEFAULT_CELL_SIZE};
 use paravol_common::render::kernel::Shading;
 use paravol_common::render::sample::PreparedCell;
-use paravol_common::render::{FrameRenderer, RenderSettings};
+use paravol_common::render::{FrameRenderer, Quality, RenderSettings};
 use paravol_common::scene::{SceneSource, make_scene};
 use paravol_common::source::CellSource;
 use paravol_common::tf::{Lut, TransferFunction, preset};
@@ -32,7 +32,12 @@ fn main() {
         .ok()
         .and_then(|s| s.parse::<usize>().ok())
     {
-        let frame = frame_setup();
+        // `PARAVOL_PROFILE_QUALITY=preclassified` profiles that setting.
+        let quality = std::env::var("PARAVOL_PROFILE_QUALITY")
+            .ok()
+            .and_then(|q| Quality::from_name(&q))
+            .unwrap_or_default();
+        let frame = frame_setup(quality);
         for cam in &frame.cameras {
             frame
                 .renderer
@@ -84,13 +89,14 @@ struct Frame {
     side: u32,
 }
 
-fn frame_setup() -> Frame {
+fn frame_setup(quality: Quality) -> Frame {
     let side = size();
     let scene = make_scene("capsid", side).expect("capsid scene");
     let source: Arc<dyn CellSource> =
         Arc::new(SceneSource::new(scene, DEFAULT_CELL_SIZE).expect("scene source"));
     let settings = RenderSettings {
         shading: Some(Shading::default()),
+        quality,
         ..RenderSettings::default()
     };
     let renderer = FrameRenderer::new(Arc::clone(&source), &seed_tf(0.01), settings, 16, 1 << 30)
@@ -118,10 +124,11 @@ fn frame_setup() -> Frame {
     }
 }
 
-/// One whole frame (all threads), cells cached after the first frame.
-#[divan::bench(sample_count = 10, sample_size = 1)]
-fn frame_capsid(bencher: divan::Bencher) {
-    let frame = frame_setup();
+/// One whole frame (all threads), cells cached after the first frame, for
+/// each quality setting.
+#[divan::bench(sample_count = 10, sample_size = 1, args = ["exact", "preclassified"])]
+fn frame_capsid(bencher: divan::Bencher, quality: &str) {
+    let frame = frame_setup(Quality::from_name(quality).expect("a quality setting"));
     let mut i = 0usize;
     for cam in &frame.cameras {
         frame
@@ -163,11 +170,15 @@ fn lut_lookup(bencher: divan::Bencher, kind: &str) {
 /// for the table): what a cache miss costs besides the load. The cell is
 /// the non-empty cell of capsid 256³ with the widest value range, loaded
 /// once outside the timing.
-#[divan::bench(sample_count = 20)]
-fn prepare_cell(bencher: divan::Bencher) {
+#[divan::bench(sample_count = 20, args = ["exact", "preclassified"])]
+fn prepare_cell(bencher: divan::Bencher, quality: &str) {
     let scene = make_scene("capsid", size()).expect("capsid scene");
     let source = SceneSource::new(scene, DEFAULT_CELL_SIZE).expect("scene source");
-    let lut = Lut::new(&seed_tf(0.01), 1.0);
+    let settings = RenderSettings {
+        quality: Quality::from_name(quality).expect("a quality setting"),
+        ..RenderSettings::default()
+    };
+    let lut = Lut::for_settings(&seed_tf(0.01), &settings);
     let grid = source.grid();
     let id = (0..grid.n_cells())
         .map(CellId)

@@ -16,6 +16,7 @@ use glam::Vec4;
 use serde::{Deserialize, Serialize};
 use wide::f32x4;
 
+use crate::render::{Quality, RenderSettings};
 use crate::volume::ValueRange;
 
 /// Entries of a lookup table.
@@ -238,6 +239,10 @@ pub struct Lut {
     /// Smallest interval at or after `i` with non-zero opacity at either
     /// end (or `LUT_SIZE`).
     next_opaque: Vec<u32>,
+    /// The quality setting the table was built for: it decides what a
+    /// prepared cell stores and how the kernel classifies, so every node
+    /// of a job, preparing cells with the job's table, does the same.
+    quality: Quality,
 }
 
 /// The knot grid of a table: first knot, spacing and its reciprocal, in f64.
@@ -302,7 +307,22 @@ fn step_grid(lo: f64, hi: f64, step_at_lo: bool, step_at_hi: bool) -> Option<(f6
 }
 
 impl Lut {
-    /// Samples `tf` for a step of `step_voxels` voxel lengths.
+    /// The table of a render: `tf` for `settings`' step and quality.
+    pub fn for_settings(tf: &TransferFunction, settings: &RenderSettings) -> Lut {
+        Lut {
+            quality: settings.quality,
+            ..Lut::new(tf, settings.step_voxels)
+        }
+    }
+
+    /// The quality setting the table serves ([`Quality::Exact`] unless
+    /// built by [`Lut::for_settings`]).
+    pub fn quality(&self) -> Quality {
+        self.quality
+    }
+
+    /// Samples `tf` for a step of `step_voxels` voxel lengths, for the
+    /// exact quality setting.
     pub fn new(tf: &TransferFunction, step_voxels: f32) -> Lut {
         let (start, step, inv_step) = grid(tf);
         let exponent = f64::from(step_voxels);
@@ -348,6 +368,7 @@ impl Lut {
             inv_step: inv_step as f32,
             segments,
             next_opaque,
+            quality: Quality::Exact,
         }
     }
 

@@ -21,9 +21,9 @@ use paravol_common::job::{
     MAX_FRAMES_PER_PHASE, MAX_IMAGE_SIDE, MAX_NAME_CHARS, MAX_PREFETCH_WINDOW, MAX_SCENE_SIZE,
     MAX_TILE_SIZE, ResolvedJob,
 };
-use paravol_common::render::RenderSettings;
 use paravol_common::render::kernel::Shading;
 use paravol_common::render::sample::Interp;
+use paravol_common::render::{Quality, RenderSettings};
 use paravol_common::schedule::{AlgoParams, SchedulerKind};
 use paravol_common::tf::TransferFunction;
 
@@ -121,6 +121,10 @@ pub fn job_to_wire(job: &ResolvedJob) -> Result<pb::ResolvedJob, WireError> {
             }),
             early_termination: s.early_termination.to_bits(),
             background: s.background.iter().map(|x| x.to_bits()).collect(),
+            quality: match s.quality {
+                Quality::Exact => 0,
+                Quality::Preclassified => 1,
+            },
         }),
         cameras: job.cameras.iter().map(camera_to_wire).collect(),
         width: job.width,
@@ -345,6 +349,16 @@ fn settings_from_wire(s: Option<pb::Sampling>) -> Result<RenderSettings, WireErr
         shading,
         early_termination: step[1],
         background,
+        quality: match s.quality {
+            0 => Quality::Exact,
+            1 => Quality::Preclassified,
+            q => {
+                return Err(bad(
+                    "sampling.quality",
+                    format!("{q} is not a quality setting"),
+                ));
+            }
+        },
     };
     settings
         .validate()

@@ -8,8 +8,8 @@ use paravol_common::camera::{Axis, DEFAULT_ORBIT_DISTANCE, Projection, ViewPath}
 use paravol_common::job::{
     CameraSpec, DatasetSpec, ExecutionSpec, ImageSpec, JobSpec, SamplingSpec, TfSpec,
 };
-use paravol_common::render::FrameRenderer;
 use paravol_common::render::sample::Interp;
+use paravol_common::render::{FrameRenderer, Quality};
 use paravol_common::sim::scenario::ONE_PIXEL_PER_VOXEL_ZOOM;
 use serde::Serialize;
 
@@ -52,6 +52,7 @@ struct Case {
     alpha: f32,
     interp: Interp,
     shading: bool,
+    quality: Quality,
 }
 
 /// The figures of one case.
@@ -104,6 +105,7 @@ fn case_spec(case: &Case, frames: u32) -> JobSpec {
         sampling: SamplingSpec {
             interp: case.interp,
             shading: case.shading,
+            quality: case.quality,
             ..SamplingSpec::default()
         },
         execution: ExecutionSpec {
@@ -174,9 +176,19 @@ fn bench_render(args: &BenchRenderArgs) -> Result<()> {
         alpha,
         interp: Interp::Trilinear,
         shading: true,
+        quality: Quality::Exact,
     };
     let cases = [
         case("capsid256 a0.01 trilinear+shading", "capsid", 256, 0.01),
+        Case {
+            quality: Quality::Preclassified,
+            ..case(
+                "capsid256 a0.01 trilinear+shading preclassified",
+                "capsid",
+                256,
+                0.01,
+            )
+        },
         case("capsid256 a1.0 trilinear+shading", "capsid", 256, 1.0),
         case("simple128 a0.01 trilinear+shading", "simple", 128, 0.01),
     ];
@@ -190,12 +202,12 @@ fn bench_render(args: &BenchRenderArgs) -> Result<()> {
         return Ok(());
     }
     output::line(&format!(
-        "{:<36} {:>9} {:>9} {:>9} {:>12} {:>10}",
+        "{:<50} {:>9} {:>9} {:>9} {:>12} {:>10}",
         "case (image = volume side)", "median ms", "p10 ms", "p90 ms", "Msamples/fr", "Msamples/s"
     ));
     for r in &results {
         output::line(&format!(
-            "{:<36} {:>9.2} {:>9.2} {:>9.2} {:>12.2} {:>10.1}",
+            "{:<50} {:>9.2} {:>9.2} {:>9.2} {:>12.2} {:>10.1}",
             r.case.name,
             r.ms_per_frame.median,
             r.ms_per_frame.p10,

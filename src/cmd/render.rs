@@ -26,7 +26,7 @@ use paravol_common::job::{
     ByteSize, DEFAULT_SCENE, DatasetSpec, JobSpec, MAX_IMAGE_SIDE, ResolvedJob, TfSpec,
 };
 use paravol_common::render::sample::Interp;
-use paravol_common::render::{FrameRenderer, FrameStats};
+use paravol_common::render::{FrameRenderer, FrameStats, Quality};
 use paravol_common::schedule::SchedulerKind;
 use paravol_common::source::CellSource;
 use paravol_common::stats::Spread;
@@ -52,6 +52,15 @@ pub enum InterpArg {
     Nearest,
     /// Trilinear.
     Trilinear,
+}
+
+/// `--quality` values (see `render::Quality`).
+#[derive(Debug, Clone, Copy, ValueEnum, PartialEq, Eq)]
+pub enum QualityArg {
+    /// Interpolate values, then classify and shade.
+    Exact,
+    /// Classify voxels once, interpolate their colour and opacity.
+    Preclassified,
 }
 
 /// On or off.
@@ -137,6 +146,10 @@ pub struct SamplingArgs {
     /// Early ray termination threshold (1.0 turns it off) [default: 0.99].
     #[arg(long)]
     pub early_termination: Option<f32>,
+    /// Quality setting: exact, or preclassified (voxels classified once,
+    /// classified colour and opacity interpolated; faster) [default: exact].
+    #[arg(long, value_enum)]
+    pub quality: Option<QualityArg>,
     /// Transfer function: a preset (simple, capsid, density, head, bone, soft, labels) or a TOML file.
     #[arg(long)]
     pub tf: Option<String>,
@@ -192,7 +205,7 @@ pub struct RenderArgs {
 }
 
 /// The flags that change the job, so conflict with `--job`.
-const JOB_FLAGS: [&str; 24] = [
+const JOB_FLAGS: [&str; 25] = [
     "scene",
     "input",
     "size",
@@ -211,6 +224,7 @@ const JOB_FLAGS: [&str; 24] = [
     "step",
     "shading",
     "early_termination",
+    "quality",
     "tf",
     "tile",
     "memory",
@@ -332,6 +346,12 @@ impl RenderArgs {
             &mut spec.sampling.early_termination,
             sampling.early_termination,
         );
+        if let Some(quality) = sampling.quality {
+            spec.sampling.quality = match quality {
+                QualityArg::Exact => Quality::Exact,
+                QualityArg::Preclassified => Quality::Preclassified,
+            };
+        }
         if let Some(tf) = &sampling.tf {
             spec.transfer_function = Some(tf_spec(tf)?);
         }

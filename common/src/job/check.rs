@@ -21,8 +21,9 @@ use super::{
     MAX_SPEC_BYTES, MAX_TILE_SIZE, MAX_ZOOM, dims_text, invalid, prepared_cell_bytes_for,
 };
 use crate::camera::{CameraError, ViewPath};
-use crate::cell::DEFAULT_CELL_SIZE;
+use crate::cell::{APRON, DEFAULT_CELL_SIZE};
 use crate::format::FileFormat;
+use crate::render::Quality;
 use crate::scene::SCENES;
 use crate::tf::{PRESETS, TfError, TransferFunction};
 
@@ -102,6 +103,7 @@ impl JobSpec {
         };
         if let Some(cell) = cell {
             check_cache(ex.cache_per_worker, cell)?;
+            check_quality_cache(self.sampling.quality, ex.cache_per_worker, cell)?;
         }
         Ok(())
     }
@@ -299,6 +301,36 @@ pub(super) fn check_cache(cache: ByteSize, cell_size: u32) -> Result<(), JobErro
             "execution.cache_per_worker",
             format!(
                 "{cache} cannot hold one cell (one {cell_size}³ cell needs {})",
+                ByteSize(needed)
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Bytes of the preclassified records a prepared cell of `cell_size` holds
+/// besides its values ([`Quality::Preclassified`]: 32 per block voxel).
+pub(super) fn quality_record_bytes(quality: Quality, cell_size: u32) -> u64 {
+    match quality {
+        Quality::Exact => 0,
+        Quality::Preclassified => (u64::from(cell_size) + 2 * u64::from(APRON)).pow(3) * 32,
+    }
+}
+
+/// A preclassified cell is about nine times the size of an exact one; the
+/// cache must still hold one.
+pub(super) fn check_quality_cache(
+    quality: Quality,
+    cache: ByteSize,
+    cell_size: u32,
+) -> Result<(), JobError> {
+    let needed = prepared_cell_bytes_for(cell_size) + quality_record_bytes(quality, cell_size);
+    if cache.0 < needed {
+        return Err(invalid(
+            "sampling.quality",
+            format!(
+                "{} cells need {} each (one {cell_size}³ cell); execution.cache_per_worker {cache} cannot hold one",
+                quality.name(),
                 ByteSize(needed)
             ),
         ));

@@ -278,6 +278,7 @@ impl JobSpec {
             shading: self.sampling.shading.then(Shading::default),
             early_termination: self.sampling.early_termination,
             background: [0.0, 0.0, 0.0],
+            quality: self.sampling.quality,
         };
         settings
             .validate()

@@ -17,6 +17,7 @@ use super::{
     DEFAULT_ORBIT_STEP_DEG, DEFAULT_SCENE, DEFAULT_SCENE_SIZE, DEFAULT_TILE_SIZE,
 };
 use crate::camera::{Axis, Framing, Projection, ViewPath};
+use crate::render::Quality;
 use crate::render::sample::Interp;
 use crate::schedule::params::{AlgoParams, SchedulerKind};
 
@@ -194,6 +195,16 @@ pub struct SamplingSpec {
     pub shading: bool,
     /// Early ray termination threshold (1 or more turns it off); default 0.99.
     pub early_termination: f32,
+    /// How samples are classified: `"exact"` (default) or
+    /// `"preclassified"` (classify voxels once per job, interpolate the
+    /// classified colour and opacity; faster, changes pixels where the
+    /// transfer function bends). See docs/conventions.md.
+    #[serde(skip_serializing_if = "is_default_quality")]
+    pub quality: Quality,
+}
+
+fn is_default_quality(quality: &Quality) -> bool {
+    *quality == Quality::default()
 }
 
 impl Default for SamplingSpec {
@@ -203,6 +214,7 @@ impl Default for SamplingSpec {
             step: crate::render::DEFAULT_STEP,
             shading: true,
             early_termination: crate::render::DEFAULT_EARLY_TERMINATION,
+            quality: Quality::Exact,
         }
     }
 }

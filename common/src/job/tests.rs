@@ -656,6 +656,20 @@ fn rejects_bad_cache_sizes() {
         ],
     );
     check(
+        &format!(
+            "{BASE}[sampling]\nquality = \"preclassified\"\n[execution]\ncache_per_worker = \"1MiB\"\n"
+        ),
+        expect![
+            "sampling.quality: preclassified cells need 1.6 MiB each (one 32³ cell); execution.cache_per_worker 1 MiB cannot hold one"
+        ],
+    );
+    check(
+        &format!(
+            "{BASE}[sampling]\nquality = \"preclassified\"\n[execution]\ncache_per_worker = \"2MiB\"\n"
+        ),
+        expect![[r#"ok: "simple 32" 4 frames 256x256 cell 32 cache 2 MiB Auto grpc"#]],
+    );
+    check(
         &with("\"2TiB\""),
         expect![[r#"execution.cache_per_worker: 2 TiB is more than 1 TiB"#]],
     );
@@ -717,6 +731,12 @@ fn rejects_unknown_names() {
         &with("[sampling]\ninterp = \"cubic\""),
         expect![[
             r#"sampling.interp: unknown variant `cubic`, expected `nearest` or `trilinear` (line 13, column 10)"#
+        ]],
+    );
+    check(
+        &with("[sampling]\nquality = \"best\""),
+        expect![[
+            r#"sampling.quality: unknown variant `best`, expected `exact` or `preclassified` (line 13, column 11)"#
         ]],
     );
     check(
@@ -872,7 +892,7 @@ fn rejects_unknown_fields_naming_the_key() {
     check(
         &format!("{BASE}[sampling]\nshade = true\n"),
         expect![[
-            r#"sampling.shade: unknown field `shade`, expected one of `interp`, `step`, `shading`, `early_termination` (line 13, column 1)"#
+            r#"sampling.shade: unknown field `shade`, expected one of `interp`, `step`, `shading`, `early_termination`, `quality` (line 13, column 1)"#
         ]],
     );
     check(

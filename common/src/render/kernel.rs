@@ -29,6 +29,7 @@ use wide::f32x4;
 
 use crate::camera::{FrameGeometry, RaySetup};
 use crate::cell::{CellGrid, CellId};
+use crate::render::Quality;
 use crate::render::sample::{FLAT, Interp, OCCUPIED, PreparedCell, floor_i32};
 use crate::tf::Lut;
 
@@ -586,18 +587,36 @@ pub fn march(
     stats.segments += 1;
     let start = ray.k;
     let bounds = traversal.cell_bounds(c);
-    let (end, terminated_at) = match (&params.shade, params.interp) {
-        (None, Interp::Trilinear) => {
-            composite::<false, true>(ray, setup, cell, &bounds, params, None, stats)
+    // Nearest sampling classifies one voxel, so preclassification changes
+    // nothing there and the exact path serves it.
+    let pre = params.lut.quality() == Quality::Preclassified && params.interp == Interp::Trilinear;
+    let owned;
+    let cell = if pre && !cell.has_records() {
+        // A cell prepared without the job's table (never on the renderers'
+        // paths, which prepare with it): build the same records here.
+        owned = cell.with_records(params.lut);
+        &owned
+    } else {
+        cell
+    };
+    let (end, terminated_at) = match (&params.shade, params.interp, pre) {
+        (None, Interp::Trilinear, false) => {
+            composite::<false, true, false>(ray, setup, cell, &bounds, params, None, stats)
         }
-        (None, Interp::Nearest) => {
-            composite::<false, false>(ray, setup, cell, &bounds, params, None, stats)
+        (None, Interp::Trilinear, true) => {
+            composite::<false, true, true>(ray, setup, cell, &bounds, params, None, stats)
         }
-        (Some(shade), Interp::Trilinear) => {
-            composite::<true, true>(ray, setup, cell, &bounds, params, Some(shade), stats)
+        (None, Interp::Nearest, _) => {
+            composite::<false, false, false>(ray, setup, cell, &bounds, params, None, stats)
         }
-        (Some(shade), Interp::Nearest) => {
-            composite::<true, false>(ray, setup, cell, &bounds, params, Some(shade), stats)
+        (Some(shade), Interp::Trilinear, false) => {
+            composite::<true, true, false>(ray, setup, cell, &bounds, params, Some(shade), stats)
+        }
+        (Some(shade), Interp::Trilinear, true) => {
+            composite::<true, true, true>(ray, setup, cell, &bounds, params, Some(shade), stats)
+        }
+        (Some(shade), Interp::Nearest, _) => {
+            composite::<true, false, false>(ray, setup, cell, &bounds, params, Some(shade), stats)
         }
     };
     stats.samples += u64::from(terminated_at.unwrap_or(end) - start);
@@ -658,7 +677,9 @@ fn float_index(side: u32) -> bool {
 
 /// Composites the samples of one cell from `ray.k` on, four sample
 /// positions at a time, shading them when `SHADE` (then `shade` must be
-/// `Some`) and interpolating trilinearly when `TRILINEAR` (else nearest).
+/// `Some`), interpolating trilinearly when `TRILINEAR` (else nearest), and
+/// interpolating the cell's preclassified records when `PRE` (with
+/// `TRILINEAR`; the cell must hold them).
 /// Returns one past the cell's last sample and, if the ray terminated, one
 /// past the terminating sample.
 ///
@@ -666,7 +687,7 @@ fn float_index(side: u32) -> bool {
 /// (the predicate of [`Traversal::cell_at`]); sample `ray.k` is always
 /// taken, as the caller found it in the cell.
 #[inline(always)]
-fn composite<const SHADE: bool, const TRILINEAR: bool>(
+fn composite<const SHADE: bool, const TRILINEAR: bool, const PRE: bool>(
     ray: &mut RayState,
     setup: &RaySetup,
     cell: &PreparedCell,
@@ -763,12 +784,16 @@ fn composite<const SHADE: bool, const TRILINEAR: bool>(
                 read += 1;
                 let f = Vec3::new(f[0][i], f[1][i], f[2][i]);
                 let pos = Vec3::new(p[0][i], p[1][i], p[2][i]);
-                let value = if TRILINEAR {
-                    cell.trilinear_value_at(idx[i], f)
+                let e = if PRE {
+                    cell.classified_at(idx[i], f)
                 } else {
-                    cell.value(pos, Interp::Nearest)
+                    let value = if TRILINEAR {
+                        cell.trilinear_value_at(idx[i], f)
+                    } else {
+                        cell.value(pos, Interp::Nearest)
+                    };
+                    params.lut.lookup_vec4(value)
                 };
-                let e = params.lut.lookup_vec4(value);
                 if e.w <= 0.0 {
                     continue;
                 }
@@ -779,7 +804,9 @@ fn composite<const SHADE: bool, const TRILINEAR: bool>(
                     // shades as the zero vector.
                     Some(shade) if SHADE && flat => shade.shade(base, Vec3::ZERO),
                     Some(shade) if SHADE => {
-                        let g = if TRILINEAR {
+                        let g = if PRE {
+                            cell.stored_gradient_at(idx[i], f)
+                        } else if TRILINEAR {
                             cell.trilinear_gradient_at(idx[i], f)
                         } else {
                             cell.gradient(pos, Interp::Nearest)
@@ -862,6 +889,75 @@ mod tests {
             }
         }
         ray
+    }
+
+    /// A preclassified table with cells prepared without it (no records,
+    /// no occupancy) renders the same bits as with cells prepared for it.
+    #[test]
+    fn i12_preclassified_cells_without_records_march_alike() {
+        let scene = make_scene("capsid", 24).unwrap();
+        let volume = Arc::new(scene_volume(scene.as_ref()));
+        let tf = preset("capsid", ValueRange::new(0.0, 255.0)).unwrap();
+        let tf = TransferFunction {
+            opacity: tf
+                .opacity
+                .iter()
+                .map(|p| [p[0], (p[1] * 20.0).min(1.0)])
+                .collect(),
+            ..tf
+        };
+        let settings = crate::render::RenderSettings {
+            quality: Quality::Preclassified,
+            ..crate::render::RenderSettings::default()
+        };
+        let lut = Lut::for_settings(&tf, &settings);
+        let dims = volume.dims();
+        let grid = CellGrid::new(dims, 8).unwrap();
+        let prepare = |lut: Option<&Lut>| -> Vec<Arc<PreparedCell>> {
+            grid.ids()
+                .map(|id| Arc::new(PreparedCell::new(&cut_cell(&volume, &grid, id), lut)))
+                .collect()
+        };
+        let (with, without) = (prepare(Some(&lut)), prepare(None));
+        assert!(with.iter().all(|c| c.has_records()));
+        assert!(!without.iter().any(|c| c.has_records()));
+        let empty = with.iter().map(|c| lut.is_transparent(c.range)).collect();
+        let traversal = Traversal::new(grid, empty);
+        let camera = ViewPath::orbit(Axis::Y, 23.0, 1.0, 1).cameras(
+            dims,
+            Vec3::ONE,
+            Projection::Perspective,
+            1.2,
+        )[0];
+        let geometry = FrameGeometry::new(&camera, 23, 21, dims, Vec3::ONE, 1.0).unwrap();
+        let params = KernelParams {
+            lut: &lut,
+            dt: geometry.dt,
+            interp: Interp::Trilinear,
+            threshold: 0.95,
+            shade: Some(FrameShading::new(&Shading::default(), &geometry, Vec3::ONE)),
+        };
+        let mut visible = 0;
+        for y in 0..geometry.height {
+            for x in 0..geometry.width {
+                let Some(setup) = geometry.ray(x, y) else {
+                    continue;
+                };
+                let run = |cells: &[Arc<PreparedCell>]| {
+                    let mut ray = RayState::start(&setup);
+                    let mut stats = MarchStats::default();
+                    cast::<()>(&mut ray, &setup, &traversal, &params, &mut stats, |id| {
+                        Ok(Arc::clone(&cells[id.0 as usize]))
+                    })
+                    .unwrap();
+                    [ray.rgb.x, ray.rgb.y, ray.rgb.z, ray.alpha].map(f32::to_bits)
+                };
+                let a = run(&with);
+                assert_eq!(a, run(&without), "({x}, {y})");
+                visible += usize::from(f32::from_bits(a[3]) > 0.0);
+            }
+        }
+        assert!(visible > 50, "{visible} visible rays");
     }
 
     /// `cast` equals whole-volume sampling bit for bit, with float and

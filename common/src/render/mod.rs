@@ -57,6 +57,50 @@ pub struct RenderSettings {
     /// Background colour.
     #[serde(default)]
     pub background: [f32; 3],
+    /// How samples are classified and shaded (see [`Quality`]).
+    #[serde(default)]
+    pub quality: Quality,
+}
+
+/// How samples are classified: the quality setting (job key
+/// `[sampling] quality`, flag `--quality`; docs/conventions.md). A setting
+/// changes pixels, so it is part of what determines a frame; for a given
+/// setting frames stay bit-identical across tiles, cells, cache, threads
+/// and workers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Quality {
+    /// Interpolate the voxel values, then classify the sample (the lookup
+    /// table) and shade it with its interpolated gradient.
+    #[default]
+    Exact,
+    /// Classify each voxel once per job (the table at the voxel's value:
+    /// colour and corrected opacity, stored in the prepared cell beside the
+    /// voxel's gradient), then interpolate the classified colour and
+    /// opacity trilinearly: one interpolation of stored records per sample
+    /// instead of value, table and gradient. Differs from `exact` only
+    /// where the transfer function is not linear between a sample's
+    /// voxels. Nearest sampling classifies one voxel either way, so there
+    /// it renders exactly as `exact`.
+    Preclassified,
+}
+
+impl Quality {
+    /// Every setting, default first.
+    pub const ALL: [Quality; 2] = [Quality::Exact, Quality::Preclassified];
+
+    /// The lowercase name (the job key's value).
+    pub fn name(self) -> &'static str {
+        match self {
+            Quality::Exact => "exact",
+            Quality::Preclassified => "preclassified",
+        }
+    }
+
+    /// The setting named `name`.
+    pub fn from_name(name: &str) -> Option<Quality> {
+        Quality::ALL.into_iter().find(|q| q.name() == name)
+    }
 }
 
 fn default_step() -> f32 {
@@ -75,6 +119,7 @@ impl Default for RenderSettings {
             shading: Some(Shading::default()),
             early_termination: DEFAULT_EARLY_TERMINATION,
             background: [0.0, 0.0, 0.0],
+            quality: Quality::Exact,
         }
     }
 }
@@ -229,7 +274,7 @@ impl FrameRenderer {
     ) -> Result<FrameRenderer, RenderError> {
         tf.validate()?;
         settings.validate()?;
-        let lut = Arc::new(Lut::new(tf, settings.step_voxels));
+        let lut = Arc::new(Lut::for_settings(tf, &settings));
         let cache = CellCache::new(cache_bytes, Some(Arc::clone(&lut)));
         let traversal = Traversal::new(source.grid(), empty_cells(source.as_ref(), &lut));
         Ok(FrameRenderer {

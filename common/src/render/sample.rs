@@ -21,6 +21,7 @@ use glam::{IVec3, UVec3, Vec3, Vec3A, Vec4};
 use serde::{Deserialize, Serialize};
 
 use crate::cell::{APRON, CellData, CellId};
+use crate::render::Quality;
 use crate::tf::Lut;
 use crate::volume::{ValueRange, Volume};
 
@@ -117,6 +118,12 @@ pub struct PreparedCell {
     /// lower trilinear corner is that voxel is transparent. Only corners in
     /// `1..=side-3` are ever looked up (see [`corner_occupancy`]).
     occupancy: Vec<u8>,
+    /// For [`Quality::Preclassified`] (empty otherwise): per block voxel
+    /// its classification (`Lut::lookup` of its value: colour and
+    /// corrected opacity) and its central-difference gradient
+    /// `(gx, gy, gz, 0)` (0 on the block's outer layer, which no corner
+    /// reads), interleaved so a corner's x neighbour is in the same line.
+    records: Vec<[Vec4; 2]>,
 }
 
 impl PreparedCell {
@@ -128,7 +135,17 @@ impl PreparedCell {
         let values: Vec<f32> = (0..n).map(|i| cell.voxels.get_f32(i)).collect();
         let occupancy = match lut {
             None => vec![OCCUPIED; n],
-            Some(lut) => corner_occupancy(&values, side as usize, lut),
+            Some(lut) => {
+                let mut occupancy = corner_occupancy(&values, side as usize, lut);
+                add_leap_radii(&mut occupancy, side as usize);
+                occupancy
+            }
+        };
+        let records = match lut {
+            Some(lut) if lut.quality() == Quality::Preclassified => {
+                classified_records(&values, side as usize, lut)
+            }
+            _ => Vec::new(),
         };
         let origin = cell.origin();
         PreparedCell {
@@ -140,12 +157,51 @@ impl PreparedCell {
             range: cell.range,
             values,
             occupancy,
+            records,
         }
     }
 
     /// Bytes held.
     pub fn size_bytes(&self) -> usize {
-        std::mem::size_of::<PreparedCell>() + self.values.len() * 4 + self.occupancy.len()
+        std::mem::size_of::<PreparedCell>()
+            + self.values.len() * 4
+            + self.occupancy.len()
+            + self.records.len() * std::mem::size_of::<[Vec4; 2]>()
+    }
+
+    /// Whether the cell holds the preclassified records of
+    /// [`Quality::Preclassified`].
+    pub fn has_records(&self) -> bool {
+        !self.records.is_empty()
+    }
+
+    /// This cell with the preclassified records for `lut` (the same records
+    /// [`PreparedCell::new`] stores for a preclassified table).
+    pub fn with_records(&self, lut: &Lut) -> PreparedCell {
+        PreparedCell {
+            records: classified_records(&self.values, self.side as usize, lut),
+            ..self.clone()
+        }
+    }
+
+    /// Trilinear interpolation of the stored classifications (colour and
+    /// corrected opacity) from the corner with block index `base`.
+    #[inline(always)]
+    pub(crate) fn classified_at(&self, base: usize, f: Vec3) -> Vec4 {
+        let s = self.side as usize;
+        let c = &self.records[base..base + s * s + s + 2];
+        trilinear(|dx, dy, dz| c[dz * s * s + dy * s + dx][0], f)
+    }
+
+    /// Trilinear interpolation of the stored gradients from the corner with
+    /// block index `base`: the bits of
+    /// [`PreparedCell::trilinear_gradient_at`] (the same differences and
+    /// the same lerps, lane by lane).
+    #[inline(always)]
+    pub(crate) fn stored_gradient_at(&self, base: usize, f: Vec3) -> Vec3 {
+        let s = self.side as usize;
+        let c = &self.records[base..base + s * s + s + 2];
+        trilinear(|dx, dy, dz| c[dz * s * s + dy * s + dx][1], f).truncate()
     }
 
     /// The block-local lower trilinear corner and the fractions at `pos`,
@@ -312,6 +368,18 @@ pub(crate) const OCCUPIED: u8 = 1;
 /// length 0, for trilinear and nearest sampling alike.
 pub(crate) const FLAT: u8 = 2;
 
+/// Bits `LEAP_SHIFT..8` of a transparent corner's occupancy byte: its leap
+/// radius `R`, at most [`MAX_LEAP`]: every corner within Chebyshev
+/// distance `R` of it is transparent and lies in `2..=side-4` on every
+/// axis (the corners of positions inside the cell's core). A position
+/// within `R` (exclusive) of a position with this corner has its corner
+/// within `R` (`|floor(a) - floor(b)| <= floor(|a - b|) + 1`), so it is
+/// in the cell and transparent.
+pub(crate) const LEAP_SHIFT: u32 = 2;
+
+/// The largest leap radius an occupancy byte holds.
+pub(crate) const MAX_LEAP: u32 = 63;
+
 /// Per block voxel `l`, [`OCCUPIED`] unless the footprint of a sample with
 /// lower corner `l` (voxels `l..=l+1` on each axis: all a trilinear sample
 /// reads, and the voxel a nearest sample reads) maps to zero opacity, and
@@ -359,6 +427,99 @@ fn corner_occupancy(values: &[f32], s: usize, lut: &Lut) -> Vec<u8> {
         }
     }
     occupancy
+}
+
+/// The records of [`PreparedCell::records`] for a block of side `s`.
+fn classified_records(values: &[f32], s: usize, lut: &Lut) -> Vec<[Vec4; 2]> {
+    let mut records: Vec<[Vec4; 2]> = values
+        .iter()
+        .map(|&v| [lut.lookup_vec4(v), Vec4::ZERO])
+        .collect();
+    for z in 1..s.saturating_sub(1) {
+        for y in 1..s - 1 {
+            for x in 1..s - 1 {
+                let i = (z * s + y) * s + x;
+                records[i][1] = corner_gradient(values, i, s, s * s).extend(0.0);
+            }
+        }
+    }
+    records
+}
+
+/// Adds the leap radii ([`LEAP_SHIFT`]) to a block's occupancy bytes:
+/// per transparent corner `c`, `R = min(d - 1, f)` with `d` the Chebyshev
+/// distance to the nearest occupied corner (capped) and `f` the distance
+/// to the faces of the core's corners `2..=side-4`. Blocks wider than 64
+/// keep no radii (rows are bit masks); so does a block too small to leap in.
+fn add_leap_radii(occupancy: &mut [u8], s: usize) {
+    if !(8..=64).contains(&s) {
+        return;
+    }
+    let core = s - 4;
+    // The largest face distance, plus one: distances beyond it never matter.
+    let levels = (core / 2 + 1).min(MAX_LEAP as usize + 1);
+    let full = if s == 64 { u64::MAX } else { (1u64 << s) - 1 };
+    let mut covered: Vec<u64> = (0..s * s)
+        .map(|row| {
+            let bytes = &occupancy[row * s..row * s + s];
+            bytes
+                .iter()
+                .enumerate()
+                .fold(0u64, |m, (x, &b)| m | (u64::from(b & OCCUPIED) << x))
+        })
+        .collect();
+    let mut distance = vec![u8::MAX; s * s * s];
+    let mut grown = vec![0u64; s * s];
+    let mut tmp = vec![0u64; s * s];
+    for r in 1..=levels {
+        // Dilate by one along x, then y, then z (a 3x3x3 cube).
+        for (t, &m) in tmp.iter_mut().zip(&covered) {
+            *t = (m | m << 1 | m >> 1) & full;
+        }
+        for z in 0..s {
+            for y in 0..s {
+                let row = z * s + y;
+                let lo = if y > 0 { tmp[row - 1] } else { 0 };
+                let hi = if y + 1 < s { tmp[row + 1] } else { 0 };
+                grown[row] = tmp[row] | lo | hi;
+            }
+        }
+        for z in 0..s {
+            for y in 0..s {
+                let row = z * s + y;
+                let lo = if z > 0 { grown[row - s] } else { 0 };
+                let hi = if z + 1 < s { grown[row + s] } else { 0 };
+                tmp[row] = grown[row] | lo | hi;
+            }
+        }
+        for (row, (&now, &before)) in tmp.iter().zip(&covered).enumerate() {
+            let mut new = now & !before;
+            while new != 0 {
+                let x = new.trailing_zeros() as usize;
+                new &= new - 1;
+                distance[row * s + x] = r as u8;
+            }
+        }
+        std::mem::swap(&mut covered, &mut tmp);
+    }
+    for z in 3..core {
+        for y in 3..core {
+            for x in 3..core {
+                let i = (z * s + y) * s + x;
+                if occupancy[i] & OCCUPIED != 0 {
+                    continue;
+                }
+                let face = [x, y, z]
+                    .iter()
+                    .map(|&c| (c - 2).min(core - c))
+                    .min()
+                    .unwrap_or(0);
+                let d = usize::from(distance[i]);
+                let radius = d.saturating_sub(1).min(face).min(MAX_LEAP as usize);
+                occupancy[i] |= (radius as u8) << LEAP_SHIFT;
+            }
+        }
+    }
 }
 
 /// `out[i] = f(a[i], a[i + offset])` wherever both exist (the rest of `out`
@@ -485,6 +646,45 @@ mod tests {
                             let b = sample_volume(&vol, pos, interp, gradients);
                             let bits = |v: Vec4| v.to_array().map(f32::to_bits);
                             prop_assert_eq!(bits(a), bits(b), "cell {:?} pos {} {:?}", coords, pos, interp);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// The stored gradients of a preclassified cell interpolate to the bits
+    /// of the gradients computed on the fly, at every corner, and the
+    /// stored classification is the table at each voxel.
+    #[test]
+    fn i12_stored_gradients_equal_computed_ones() {
+        let dims = UVec3::new(13, 11, 9);
+        let vol = random_volume(dims, 0, 77);
+        let tf = crate::tf::TransferFunction::ramp(20.0, 200.0, 0.3, [0.2, 0.5, 0.9]);
+        let settings = crate::render::RenderSettings {
+            quality: Quality::Preclassified,
+            ..crate::render::RenderSettings::default()
+        };
+        let lut = Lut::for_settings(&tf, &settings);
+        let grid = CellGrid::new(dims, 5).unwrap();
+        for id in grid.ids() {
+            let cell = PreparedCell::new(&cut_cell(&vol, &grid, id), Some(&lut));
+            assert!(cell.has_records());
+            let s = cell.side as i32;
+            for (i, &v) in cell.values.iter().enumerate() {
+                assert_eq!(cell.records[i][0], lut.lookup_vec4(v));
+            }
+            for z in 1..=s - 3 {
+                for y in 1..=s - 3 {
+                    for x in 1..=s - 3 {
+                        let base = cell.index(IVec3::new(x, y, z));
+                        for f in [Vec3::new(0.3, 0.7, 0.1), Vec3::ZERO, Vec3::splat(0.999)] {
+                            let a = cell.stored_gradient_at(base, f);
+                            let b = cell.trilinear_gradient_at(base, f);
+                            assert_eq!(
+                                a.to_array().map(f32::to_bits),
+                                b.to_array().map(f32::to_bits)
+                            );
                         }
                     }
                 }

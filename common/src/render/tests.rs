@@ -73,7 +73,13 @@ fn render_whole_volume(
                 for k in setup.k_first..setup.k_end {
                     let pos = setup.position(k, geometry.dt);
                     let r = sample_volume(volume, pos, settings.interp, shade.is_some());
-                    let e = lut.lookup(r.x);
+                    let e = if settings.quality == Quality::Preclassified
+                        && settings.interp == Interp::Trilinear
+                    {
+                        classified_whole_volume(volume, &lut, pos).to_array()
+                    } else {
+                        lut.lookup(r.x)
+                    };
                     if e[3] <= 0.0 {
                         continue;
                     }
@@ -94,6 +100,19 @@ fn render_whole_volume(
         }
     }
     img
+}
+
+/// The definition of [`Quality::Preclassified`]'s classification: the
+/// trilinear interpolation of the table at the eight voxels around `pos`.
+fn classified_whole_volume(volume: &Volume, lut: &Lut, pos: Vec3) -> glam::Vec4 {
+    let (i, f) = super::sample::split(pos);
+    super::sample::trilinear(
+        |dx, dy, dz| {
+            let v = i + glam::IVec3::new(dx as i32, dy as i32, dz as i32);
+            lut.lookup_vec4(volume.value_clamped(i64::from(v.x), i64::from(v.y), i64::from(v.z)))
+        },
+        f,
+    )
 }
 
 fn render_with(
@@ -156,6 +175,74 @@ fn frames_do_not_depend_on_tile_or_cell_size() {
                             );
                         }
                     }
+                }
+            }
+        }
+    }
+}
+
+/// Each quality setting is deterministic: the same frames bit for bit for
+/// tile sizes 1, 7, 16, 64 and cell sizes 8, 13, 32, from a scene or a
+/// volume, both projections, shaded or not, and they equal the setting's
+/// whole-volume definition; preclassified differs from exact, except with
+/// nearest sampling, where it is the same image.
+#[test]
+fn i12_quality_settings_do_not_depend_on_tile_or_cell_size() {
+    let scene = make_scene("capsid", 36).unwrap();
+    let volume = Arc::new(scene_volume(scene.as_ref()));
+    let tf = preset("capsid", ValueRange::new(0.0, 255.0)).unwrap();
+    let tf = TransferFunction {
+        opacity: tf
+            .opacity
+            .iter()
+            .map(|p| [p[0], (p[1] * 30.0).min(1.0)])
+            .collect(),
+        ..tf
+    };
+    let (w, h) = (33, 27);
+    for projection in [Projection::Orthographic, Projection::Perspective] {
+        let cam = cameras(volume.dims(), projection, 1)[0];
+        for (interp, shaded) in [
+            (Interp::Trilinear, true),
+            (Interp::Trilinear, false),
+            (Interp::Nearest, true),
+        ] {
+            let exact = settings(interp, shaded);
+            let s = RenderSettings {
+                quality: Quality::Preclassified,
+                ..exact.clone()
+            };
+            let truth = render_whole_volume(&volume, &tf, &s, &cam, w, h);
+            let exact_truth = render_whole_volume(&volume, &tf, &exact, &cam, w, h);
+            assert!(truth.pixels.iter().any(|p| p[3] > 0.1));
+            if interp == Interp::Nearest {
+                assert_eq!(truth.bits(), exact_truth.bits());
+            } else {
+                assert_ne!(truth.bits(), exact_truth.bits(), "{projection:?} {shaded}");
+                let e = compare(&truth, &exact_truth).unwrap();
+                assert!(
+                    e.psnr_db > 30.0,
+                    "preclassified is {:.1} dB from exact",
+                    e.psnr_db
+                );
+            }
+            for cell in [8, 13, 32] {
+                let from_scene: Arc<dyn CellSource> =
+                    Arc::new(SceneSource::new(scene.clone(), cell).unwrap());
+                let from_volume: Arc<dyn CellSource> =
+                    Arc::new(VolumeSource::new(volume.clone(), cell, "v").unwrap());
+                for tile in [1, 7, 16, 64] {
+                    let src = if tile % 2 == 0 {
+                        &from_scene
+                    } else {
+                        &from_volume
+                    };
+                    let img = render_with(src.clone(), &tf, &s, tile, &cam, w, h);
+                    assert_eq!(
+                        img.bits(),
+                        truth.bits(),
+                        "{projection:?} {interp:?} shaded {shaded} cell {cell} tile {tile}"
+                    );
                 }
             }
         }

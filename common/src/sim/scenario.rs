@@ -213,6 +213,7 @@ impl Scenario {
                 step: DEFAULT_STEP,
                 shading: self.shading,
                 early_termination: DEFAULT_EARLY_TERMINATION,
+                quality: crate::render::Quality::Exact,
             },
             execution: ExecutionSpec {
                 algorithm: self.algorithm,

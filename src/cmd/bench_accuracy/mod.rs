@@ -194,6 +194,7 @@ impl Scene {
                 step: s.render.step_voxels,
                 shading: s.render.shading.is_some(),
                 early_termination: s.render.early_termination,
+                quality: s.render.quality,
             },
             execution: ExecutionSpec {
                 tile_size: s.tile,

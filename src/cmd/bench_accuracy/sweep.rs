@@ -5,8 +5,8 @@
 //! each knob setting differs from the default in exactly one knob (tested).
 
 use paravol_common::cell::DEFAULT_CELL_SIZE;
-use paravol_common::render::RenderSettings;
 use paravol_common::render::sample::Interp;
+use paravol_common::render::{Quality, RenderSettings};
 use paravol_common::tile::DEFAULT_TILE_SIZE;
 use serde::Serialize;
 
@@ -52,11 +52,17 @@ impl Setting {
         self.render == other.render && self.cell == other.cell && self.tile == other.tile
     }
 
-    /// "trilinear, step 1, shading, ET 0.99, cell 16, tile 16".
+    /// "trilinear, step 1, shading, ET 0.99, cell 16, tile 16" (and the
+    /// quality when it is not exact).
     pub(super) fn describe(&self) -> String {
         let r = &self.render;
         format!(
-            "{}, step {}, {}, ET {}, cell {}, tile {}",
+            "{}{}, step {}, {}, ET {}, cell {}, tile {}",
+            if r.quality == Quality::Exact {
+                String::new()
+            } else {
+                format!("{}, ", r.quality.name())
+            },
             interp_name(r.interp),
             r.step_voxels,
             if r.shading.is_some() {
@@ -122,15 +128,21 @@ pub(super) fn sweep() -> Vec<Setting> {
             s.render.early_termination = threshold;
         });
     }
+    for quality in Quality::ALL {
+        add(Kind::Knob, quality.name().into(), &|s| {
+            s.render.quality = quality;
+        });
+    }
     for cell in [8u32, 16, 32] {
         add(Kind::Knob, format!("cell {cell}"), &|s| s.cell = cell);
     }
     for tile in [8u32, 16, 32] {
         add(Kind::Knob, format!("tile {tile}"), &|s| s.tile = tile);
     }
-    let corner = |interp, step, shade: bool, threshold| {
+    let corner = |interp, step, shade: bool, threshold, quality| {
         let shading = shading.clone();
         move |s: &mut Setting| {
+            s.render.quality = quality;
             s.render.interp = interp;
             s.render.step_voxels = step;
             s.render.shading = shade.then(|| shading.clone());
@@ -140,23 +152,31 @@ pub(super) fn sweep() -> Vec<Setting> {
     let corners = [
         (
             "fastest: nearest, step 2, no shading, ET 0.95",
-            corner(Interp::Nearest, 2.0, false, 0.95),
+            corner(Interp::Nearest, 2.0, false, 0.95, Quality::Exact),
         ),
         (
             "fast: nearest, step 2, ET 0.95",
-            corner(Interp::Nearest, 2.0, true, 0.95),
+            corner(Interp::Nearest, 2.0, true, 0.95, Quality::Exact),
         ),
         (
             "fast: step 2, ET 0.95",
-            corner(Interp::Trilinear, 2.0, true, 0.95),
+            corner(Interp::Trilinear, 2.0, true, 0.95, Quality::Exact),
+        ),
+        (
+            "fast preclassified: step 2, ET 0.95",
+            corner(Interp::Trilinear, 2.0, true, 0.95, Quality::Preclassified),
         ),
         (
             "accurate: step 0.5, ET off",
-            corner(Interp::Trilinear, 0.5, true, 1.0),
+            corner(Interp::Trilinear, 0.5, true, 1.0, Quality::Exact),
+        ),
+        (
+            "accurate preclassified: step 0.5, ET off",
+            corner(Interp::Trilinear, 0.5, true, 1.0, Quality::Preclassified),
         ),
         (
             "accurate: step 0.25, ET off",
-            corner(Interp::Trilinear, 0.25, true, 1.0),
+            corner(Interp::Trilinear, 0.25, true, 1.0, Quality::Exact),
         ),
     ];
     for (name, change) in &corners {

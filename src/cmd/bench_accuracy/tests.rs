@@ -25,6 +25,7 @@ fn sweep_varies_one_knob_at_a_time() {
                 r.step_voxels != d.step_voxels,
                 r.shading != d.shading,
                 r.early_termination != d.early_termination,
+                r.quality != d.quality,
                 s.cell != base.cell,
                 s.tile != base.tile,
             ];
@@ -38,6 +39,7 @@ fn sweep_varies_one_knob_at_a_time() {
         "nearest",
         "no shading",
         "ET 0.95",
+        "preclassified",
         "cell 8",
     ] {
         assert!(names.contains(&want), "{want} missing from {names:?}");
