@@ -18,7 +18,10 @@
 //!   multiply-add), so vector and scalar code give the same bits;
 //! - an empty cell's samples have opacity exactly 0 (see `tf`), and so do the
 //!   samples of a corner the cell marks transparent, so skipping them leaves
-//!   the ray's state bit-identical;
+//!   the ray's state bit-identical; a group whose last corner carries a leap
+//!   radius `R` skips the next `floor((R - 2 LEAP_MARGIN) / step)` samples
+//!   (`step` the largest per-sample move on an axis), which lie within `R`
+//!   of it and so are in the cell and transparent (see `sample::LEAP_SHIFT`);
 //! - compositing is front to back in f32: `w = (1 - A) a; C += w c; A += w`,
 //!   stopping at the first sample where `A >= threshold` (a threshold of 1 or
 //!   more never stops early).
@@ -30,7 +33,11 @@ use wide::f32x4;
 use crate::camera::{FrameGeometry, RaySetup};
 use crate::cell::{CellGrid, CellId};
 use crate::render::Quality;
-use crate::render::sample::{FLAT, Interp, OCCUPIED, PreparedCell, floor_i32};
+use crate::render::sample::{FLAT, Interp, LEAP_SHIFT, OCCUPIED, PreparedCell, floor_i32};
+
+/// The margin, in voxels, a leap keeps from its radius for the rounding of
+/// positions (far below it for coordinates under 2^16).
+const LEAP_MARGIN: f32 = 1.0 / 32.0;
 use crate::tf::Lut;
 
 /// Phong shading with up to three directional lights.
@@ -715,6 +722,8 @@ fn composite<const SHADE: bool, const TRILINEAR: bool, const PRE: bool>(
     // clamped corners are only read as occupancy bytes.)
     let interior = (bounds.lo.simd_gt(f32x4::NEG_INFINITY).to_bitmask() & 0b111) == 0b111;
     let s = cell.side as usize;
+    // Samples per voxel of Chebyshev distance, for leaps.
+    let inv_step = 1.0 / (setup.dir.abs().max_element() * params.dt);
 
     let (mut rgb, mut alpha) = (ray.rgb, ray.alpha);
     let mut k = ray.k;
@@ -831,6 +840,20 @@ fn composite<const SHADE: bool, const TRILINEAR: bool, const PRE: bool>(
             break;
         }
         k += 4;
+        // Lane 3's corner is transparent with a leap radius: the samples
+        // within it are in the cell and transparent (`LEAP_SHIFT`).
+        let radius = bytes >> (24 + LEAP_SHIFT);
+        if radius != 0 {
+            let n = ((radius as f32 - 2.0 * LEAP_MARGIN) * inv_step) as u32;
+            if n > 0 {
+                k = k.saturating_add(n).min(setup.k_end);
+                if k >= setup.k_end {
+                    break;
+                }
+                kf = f32x4::splat(k as f32) + lanes;
+                continue;
+            }
+        }
         kf += f32x4::splat(4.0);
         if k >= setup.k_end {
             break;

@@ -692,6 +692,54 @@ mod tests {
         }
     }
 
+    /// Every leap radius keeps its promise: each corner within Chebyshev
+    /// distance `R` of a corner with radius `R` is transparent and lies in
+    /// `2..=side-4`; and radii are not all zero on a sparse cell.
+    #[test]
+    fn leap_radii_are_safe() {
+        let scene = crate::scene::make_scene("capsid", 64).unwrap();
+        let volume = crate::scene::scene_volume(scene.as_ref());
+        let tf = crate::tf::TransferFunction {
+            opacity: vec![[0.0, 0.0], [40.0, 0.0], [128.0, 0.01], [255.0, 0.01]],
+            color: vec![[0.0, 0.5, 0.7, 0.9]],
+        };
+        let lut = Lut::new(&tf, 1.0);
+        let mut leaps = 0usize;
+        for cell_size in [8u32, 16, 32] {
+            let grid = CellGrid::new(volume.dims(), cell_size).unwrap();
+            for id in grid.ids() {
+                let cell = PreparedCell::new(&cut_cell(&volume, &grid, id), Some(&lut));
+                let s = cell.side as i32;
+                for z in 1..=s - 3 {
+                    for y in 1..=s - 3 {
+                        for x in 1..=s - 3 {
+                            let byte = cell.occupancy_at(cell.index(IVec3::new(x, y, z)));
+                            let r = i32::from(byte >> LEAP_SHIFT);
+                            if r == 0 {
+                                continue;
+                            }
+                            leaps += 1;
+                            assert_eq!(byte & OCCUPIED, 0);
+                            for dz in -r..=r {
+                                for dy in -r..=r {
+                                    for dx in -r..=r {
+                                        let c = IVec3::new(x + dx, y + dy, z + dz);
+                                        assert!(c.min_element() >= 2 && c.max_element() <= s - 4);
+                                        assert!(
+                                            !cell.occupied(c),
+                                            "corner {c} within {r} of ({x}, {y}, {z})"
+                                        );
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        assert!(leaps > 1000, "{leaps} corners with a leap radius");
+    }
+
     #[test]
     fn floor_matches_libm() {
         for x in [
