@@ -743,7 +743,7 @@ async fn forged_tiles_from_a_registered_client_are_refused_and_a_late_worker_joi
         assert!(a == b, "frame {f} differs");
     }
     let log = cluster.log("coordinator-0.log");
-    assert!(log.contains("workers joined during the job"), "{log}");
+    assert!(log.contains("a worker joined"), "{log}");
     assert!(
         cluster.log("worker-1.log").contains("job epoch assigned"),
         "the late worker got no work"

@@ -16,7 +16,6 @@ use glam::Vec4;
 use serde::{Deserialize, Serialize};
 use wide::f32x4;
 
-use crate::render::{Quality, RenderSettings};
 use crate::volume::ValueRange;
 
 /// Entries of a lookup table.
@@ -306,17 +305,56 @@ fn step_grid(lo: f64, hi: f64, step_at_lo: bool, step_at_hi: bool) -> Option<(f6
     }
 }
 
-impl Lut {
-    /// The table of a render: `tf` for `settings`' step and quality.
-    pub fn for_settings(tf: &TransferFunction, settings: &RenderSettings) -> Lut {
-        Lut {
-            quality: settings.quality,
-            ..Lut::new(tf, settings.step_voxels)
+/// How samples are classified: the quality setting (job key
+/// `[sampling] quality`, flag `--quality`; docs/conventions.md). A setting
+/// changes pixels, so it is part of what determines a frame; for a given
+/// setting frames stay bit-identical across tiles, cells, cache, threads
+/// and workers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Quality {
+    /// Interpolate the voxel values, then classify the sample (the lookup
+    /// table) and shade it with its interpolated gradient.
+    #[default]
+    Exact,
+    /// Classify each voxel once per job (the table at the voxel's value:
+    /// colour and corrected opacity, stored in the prepared cell beside the
+    /// voxel's gradient), then interpolate the classified colour and
+    /// opacity trilinearly: one interpolation of stored records per sample
+    /// instead of value, table and gradient. Differs from `exact` only
+    /// where the transfer function is not linear between a sample's
+    /// voxels. Nearest sampling classifies one voxel either way, so there
+    /// it renders exactly as `exact`.
+    Preclassified,
+}
+
+impl Quality {
+    /// Every setting, default first.
+    pub const ALL: [Quality; 2] = [Quality::Exact, Quality::Preclassified];
+
+    /// The lowercase name (the job key's value).
+    pub fn name(self) -> &'static str {
+        match self {
+            Quality::Exact => "exact",
+            Quality::Preclassified => "preclassified",
         }
     }
 
+    /// The setting named `name`.
+    pub fn from_name(name: &str) -> Option<Quality> {
+        Quality::ALL.into_iter().find(|q| q.name() == name)
+    }
+}
+
+impl Lut {
+    /// This table, serving `quality` (see `render::Lut::for_settings`,
+    /// which builds the table of a render's settings).
+    pub fn with_quality(self, quality: Quality) -> Lut {
+        Lut { quality, ..self }
+    }
+
     /// The quality setting the table serves ([`Quality::Exact`] unless
-    /// built by [`Lut::for_settings`]).
+    /// given by [`Lut::with_quality`]).
     pub fn quality(&self) -> Quality {
         self.quality
     }

@@ -45,7 +45,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
-use paravol_common::job::{ResolvedJob, Transport};
+use paravol_common::job::Transport;
 use paravol_common::schedule::{JobPlan, NodeId};
 use paravol_daemon::backoff::{Backoff, connect_forever};
 use paravol_daemon::counters::WorkerCounters;
@@ -471,9 +471,11 @@ impl Worker {
             let metrics = Arc::clone(&self.metrics);
             let name = self.settings.config.name.clone();
             let refusals = Arc::clone(&self.refusals);
+            let router = Arc::clone(&self.router);
             tokio::spawn(async move {
                 loop {
                     let mut counters = current.counters();
+                    refusals.set_router_refused(router.counters().refused);
                     refusals.stamp(&mut counters);
                     metrics.worker_report(&name, &totals(&counters));
                     metrics.worker_refusals(&name, &grpc::refusal_totals(&counters));
@@ -668,21 +670,10 @@ impl Worker {
         if !nodes.contains(&me) {
             bail!("this worker ({me}) is not among the epoch's nodes");
         }
-        let mut cameras = Vec::with_capacity(start.frames.len());
-        for &f in &start.frames {
-            let cam = resolved.cameras.get(f as usize).with_context(|| {
-                format!(
-                    "frame {f} is beyond the job's {} frames",
-                    resolved.cameras.len()
-                )
-            })?;
-            cameras.push(*cam);
-        }
         // This epoch plans the frames still to render only.
-        let epoch_job = ResolvedJob {
-            cameras,
-            ..ResolvedJob::clone(resolved)
-        };
+        let epoch_job = resolved
+            .for_frames(&start.frames)
+            .context("the epoch's frames")?;
         let plan =
             JobPlan::for_job(&epoch_job, source.as_ref(), &nodes).context("planning the job")?;
         let layout = (plan.tiles.tiles.len(), plan.stripes.tiles.len());

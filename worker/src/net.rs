@@ -698,10 +698,7 @@ async fn quic_lane(endpoint: quinn::Endpoint, mut lane: Lane) {
             let next = match pending.pop_front() {
                 Some(m) => Some(m),
                 None => tokio::select! {
-                    m = lane.rx.recv() => match m {
-                        Some(m) => Some(m),
-                        None => None,
-                    },
+                    m = lane.rx.recv() => m,
                     e = conn.closed() => break 'connected e.to_string(),
                 },
             };

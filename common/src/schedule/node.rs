@@ -312,6 +312,10 @@ impl Node {
     }
 }
 
+#[expect(
+    clippy::large_enum_variant,
+    reason = "a node holds one phase at a time; boxing would buy nothing"
+)]
 enum Algo {
     RayFront(rayfront::RayFrontPhase),
     ActiveRay(activeray::ActiveRayPhase),

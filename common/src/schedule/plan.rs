@@ -324,7 +324,7 @@ impl JobPlan {
                 "a job needs at least one node".into(),
             ));
         }
-        let lut = Arc::new(Lut::new(tf, settings.step_voxels));
+        let lut = Arc::new(Lut::for_settings(tf, settings));
         let empty: Vec<bool> = grid
             .ids()
             .map(|id| lut.is_transparent(cell_range(id)))

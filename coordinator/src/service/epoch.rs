@@ -259,20 +259,7 @@ pub fn plan_epoch(
     nodes: &[u32],
 ) -> Result<EpochPlan, String> {
     let node_ids: Vec<NodeId> = nodes.iter().map(|n| NodeId(*n)).collect();
-    let mut cameras = Vec::with_capacity(frames.len());
-    for &f in frames {
-        let cam = resolved.cameras.get(f as usize).ok_or_else(|| {
-            format!(
-                "frame {f} is beyond the job's {} frames",
-                resolved.cameras.len()
-            )
-        })?;
-        cameras.push(*cam);
-    }
-    let epoch_job = ResolvedJob {
-        cameras,
-        ..resolved.clone()
-    };
+    let epoch_job = resolved.for_frames(frames).map_err(|e| e.to_string())?;
     let source = epoch_job
         .open_source()
         .map_err(|e| format!("opening the dataset: {e}"))?;

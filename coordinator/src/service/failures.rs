@@ -208,6 +208,22 @@ impl Service {
             return true;
         }
         tracing::warn!(job = f.job, epoch = f.epoch, workers = ?verdict, "partition: dropping the cut-off workers");
+        // A worker dropped because its peers cannot reach it is lost to
+        // the job as surely as one whose lease lapsed (a kill -9 is found
+        // this way first, within the peer timeout): count it, with the time
+        // since its last heartbeat as the time to detect.
+        let silent: Vec<u64> = verdict
+            .iter()
+            .map(|(w, _)| {
+                self.registry
+                    .get(*w)
+                    .map_or(0, |e| now_ms.saturating_sub(e.last_seen_ms))
+            })
+            .collect();
+        if let Some(job) = self.jobs.get_mut(&f.job) {
+            job.worker_losses += silent.len() as u64;
+            job.detect_ms.extend(silent);
+        }
         self.drop_members(f.job, &verdict, true, now_ms);
         true
     }
