@@ -9,16 +9,12 @@
 
 mod support;
 
-use std::path::Path;
 use std::process::{Child, Command};
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use paravol_common::job::JobSpec;
-use paravol_common::render::FrameRenderer;
 use paravol_proto::pb;
 use paravol_proto::pb::coordinator_client::CoordinatorClient;
-use support::{Cluster, frames_of, start_worker, wait_job};
+use support::{Cluster, expected_pngs, frames_of, start_worker, wait_job};
 use tonic::transport::Channel;
 
 fn spec(frames: u32) -> String {
@@ -46,34 +42,6 @@ frames_per_phase = 1
 transport = "grpc"
 "#
     )
-}
-
-/// The single-process frames of a spec, as PNG bytes.
-fn expected_pngs(spec_text: &str, dir: &Path) -> Vec<Vec<u8>> {
-    let resolved = JobSpec::from_toml(spec_text)
-        .unwrap()
-        .resolve(&paravol_daemon::DataRoot::new(dir))
-        .unwrap();
-    let source = resolved.open_source().unwrap();
-    let r = FrameRenderer::new(
-        Arc::clone(&source),
-        &resolved.tf,
-        resolved.settings.clone(),
-        16,
-        1 << 28,
-    )
-    .unwrap();
-    resolved
-        .cameras
-        .iter()
-        .map(|c| {
-            r.render(c, resolved.width, resolved.height)
-                .unwrap()
-                .0
-                .to_png()
-                .unwrap()
-        })
-        .collect()
 }
 
 async fn submit(client: &mut CoordinatorClient<Channel>, text: &str) -> u64 {

@@ -9,13 +9,11 @@ mod support;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use paravol_common::job::JobSpec;
-use paravol_common::render::FrameRenderer;
 use paravol_proto::pb;
 use paravol_proto::pb::coordinator_client::CoordinatorClient;
 use paravol_proto::pb::worker_client::WorkerClient;
 use support::tls::{self, Enrol, Pki};
-use support::{Cluster, frames_of, paravol, run_job};
+use support::{Cluster, expected_pngs, frames_of, paravol, run_job};
 use tonic::transport::Channel;
 
 fn spec(transport: &str) -> String {
@@ -43,30 +41,6 @@ cache_per_worker = "1MiB"
 transport = "{transport}"
 "#
     )
-}
-
-fn expected_pngs(text: &str, dir: &std::path::Path) -> Vec<Vec<u8>> {
-    let resolved = JobSpec::from_toml(text)
-        .unwrap()
-        .resolve(&paravol_daemon::DataRoot::new(dir))
-        .unwrap();
-    let source = resolved.open_source().unwrap();
-    let r = FrameRenderer::new(
-        Arc::clone(&source),
-        &resolved.tf,
-        resolved.settings.clone(),
-        16,
-        1 << 28,
-    )
-    .unwrap();
-    resolved
-        .cameras
-        .iter()
-        .map(|c| {
-            let (image, _) = r.render(c, resolved.width, resolved.height).unwrap();
-            image.to_png().unwrap()
-        })
-        .collect()
 }
 
 async fn ready_workers(client: &mut CoordinatorClient<Channel>, n: usize) -> Vec<pb::WorkerInfo> {

@@ -170,7 +170,7 @@ height = 128
 kind = "orbit"
 axis = "y"
 start_deg = 0.0
-step_deg = 6.0
+step_deg = 1.0
 frames = $1
 distance = 2.5
 elevation_deg = 20.0
@@ -498,7 +498,11 @@ scenario_rogue() {
 }
 
 # ---------------------------------------------------------------- runs
-FRAMES=96
+# Jobs long enough that a fault hits mid-job on a quiet machine too: 96
+# frames took 2.5 s on 4 idle workers, so the asymmetric cut (detected in
+# about 3 s) came after the last tile; 360 frames (a full turn) take about
+# 10 s there and longer under load.
+FRAMES=360
 COORD_FRAMES=240
 say "rendering the references on the host (paravol render --job)"
 reference $FRAMES

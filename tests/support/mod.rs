@@ -278,3 +278,29 @@ pub fn pngs_in(dir: &Path) -> Vec<Vec<u8>> {
     names.sort();
     names.iter().map(|p| std::fs::read(p).unwrap()).collect()
 }
+
+/// The single-process frames of a job (TOML text) resolved against `dir`,
+/// as PNG bytes: what every cluster run must reproduce byte for byte.
+pub fn expected_pngs(text: &str, dir: &Path) -> Vec<Vec<u8>> {
+    let resolved = paravol_common::job::JobSpec::from_toml(text)
+        .unwrap()
+        .resolve(&paravol_daemon::DataRoot::new(dir))
+        .unwrap();
+    let source = resolved.open_source().unwrap();
+    let r = paravol_common::render::FrameRenderer::new(
+        std::sync::Arc::clone(&source),
+        &resolved.tf,
+        resolved.settings.clone(),
+        16,
+        1 << 28,
+    )
+    .unwrap();
+    resolved
+        .cameras
+        .iter()
+        .map(|c| {
+            let (image, _) = r.render(c, resolved.width, resolved.height).unwrap();
+            image.to_png().unwrap()
+        })
+        .collect()
+}
