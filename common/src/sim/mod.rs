@@ -241,6 +241,17 @@ pub struct PhaseReport {
 }
 
 impl SimResult {
+    /// CellFlow's neighbour traffic over all nodes: (cells received from a
+    /// ring neighbour, requests a neighbour could not answer).
+    pub fn neighbour_totals(&self) -> (u64, u64) {
+        self.per_node.iter().fold((0, 0), |(f, m), n| {
+            (
+                f + n.stats.cells.from_neighbours,
+                m + n.stats.cells.neighbour_misses,
+            )
+        })
+    }
+
     /// Mean time per frame, ms.
     pub fn ms_per_frame(&self) -> f64 {
         self.total_ns as f64 / 1e6 / self.frames.len().max(1) as f64

@@ -652,16 +652,7 @@ fn i11_cellflow_receives_cells_from_neighbours_in_every_phase() {
             }
             assert_eq!(n.stats.demand_fetches, 0, "node {}", n.node);
         }
-        let from_neighbours: u64 = r
-            .per_node
-            .iter()
-            .map(|n| n.stats.cells.from_neighbours)
-            .sum();
-        let misses: u64 = r
-            .per_node
-            .iter()
-            .map(|n| n.stats.cells.neighbour_misses)
-            .sum();
+        let (from_neighbours, misses) = r.neighbour_totals();
         assert!(
             from_neighbours > 2 * misses,
             "{nodes} nodes: {from_neighbours} cells from neighbours, {misses} misses"

@@ -212,16 +212,7 @@ fn run_one(args: &RunArgs) -> Result<()> {
             got.iter().max().unwrap_or(&0)
         ));
     }
-    let from_neighbours: u64 = r
-        .per_node
-        .iter()
-        .map(|n| n.stats.cells.from_neighbours)
-        .sum();
-    let misses: u64 = r
-        .per_node
-        .iter()
-        .map(|n| n.stats.cells.neighbour_misses)
-        .sum();
+    let (from_neighbours, misses) = r.neighbour_totals();
     let max_poll = r
         .per_node
         .iter()
