@@ -408,3 +408,107 @@ fn the_dashboard_shows_a_real_job_its_traffic_and_metrics_and_cancels_it() {
         "the job ran to its end before the cancel"
     );
 }
+
+/// `paravol demo --hold`: the demo prints its dashboard's URL, runs its
+/// job, says it holds, and the dashboard keeps serving the finished job
+/// until Ctrl-C, which ends the demo with status 0 and stops the cluster.
+#[test]
+fn demo_hold_keeps_the_dashboard_serving_until_ctrl_c() {
+    let dir = support::temp_dir("demo-hold");
+    let mut demo = Command::new(support::exe())
+        .args(["demo", "--workers", "2", "--frames", "3", "--size", "32"])
+        .args(["--compare-frames", "0", "--hold", "--out"])
+        .arg(dir.join("out"))
+        .env("PARAVOL_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(std::fs::File::create(dir.join("demo.err")).unwrap())
+        .spawn()
+        .unwrap();
+    // Read stdout on a thread so a demo that never holds fails the test
+    // instead of hanging it.
+    let (tx, rx) = std::sync::mpsc::channel();
+    let stdout = demo.stdout.take().unwrap();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines() {
+            let Ok(line) = line else { break };
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    let mut seen = Vec::new();
+    let mut url = None;
+    while !seen.iter().any(|l: &String| l.starts_with("holding: ")) {
+        let line = rx
+            .recv_timeout(Duration::from_secs(240))
+            .unwrap_or_else(|_| {
+                let _ = demo.kill();
+                panic!(
+                    "the demo never said it holds; stdout so far:\n{}\nstderr:\n{}",
+                    seen.join("\n"),
+                    std::fs::read_to_string(dir.join("demo.err")).unwrap_or_default()
+                )
+            });
+        if let Some(rest) = line.strip_prefix("dashboard: ") {
+            url = rest.split_whitespace().next().map(str::to_string);
+        }
+        seen.push(line);
+    }
+    let url = url.unwrap_or_else(|| panic!("no dashboard line in\n{}", seen.join("\n")));
+    let http: SocketAddr = url
+        .strip_prefix("http://")
+        .and_then(|a| a.trim_end_matches('/').parse().ok())
+        .unwrap_or_else(|| panic!("not an http:// address: {url}"));
+    assert!(
+        seen.last().unwrap().contains(&url),
+        "the hold line names the dashboard: {seen:?}"
+    );
+
+    // Still serving after the job, and again a moment later.
+    for _ in 0..2 {
+        let (status, page) = request(http, "GET", "/", "");
+        assert_eq!(status, 200);
+        assert!(page.contains("<html"), "{page}");
+        let (status, body) = request(http, "GET", "/api/snapshot", "");
+        assert_eq!(status, 200, "{body}");
+        let s: Value = serde_json::from_str(&body).unwrap();
+        let jobs = s["jobs"].as_array().unwrap();
+        assert!(
+            jobs.iter()
+                .any(|j| j["state"] == "finished" && j["frames_done"] == 3),
+            "the finished demo job is on the dashboard: {s}"
+        );
+        std::thread::sleep(Duration::from_millis(700));
+    }
+
+    // Ctrl-C ends the hold: status 0, and the dashboard is gone.
+    let pid = demo.id().to_string();
+    assert!(
+        Command::new("kill")
+            .args(["-INT", &pid])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let started = Instant::now();
+    let status = loop {
+        if let Some(s) = demo.try_wait().unwrap() {
+            break s;
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(30),
+            "the demo did not end after Ctrl-C"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert!(
+        status.success(),
+        "{status}; stderr:\n{}",
+        std::fs::read_to_string(dir.join("demo.err")).unwrap_or_default()
+    );
+    assert!(
+        TcpStream::connect_timeout(&http, Duration::from_secs(2)).is_err(),
+        "the dashboard still answers after the demo ended"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -529,3 +529,131 @@ fn insecure_is_refused_off_loopback() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("ca_file"));
 }
+
+/// i10: join attempts are rate limited per source address before the token
+/// is even looked at: the first five from 127.0.0.1 are judged (a wrong
+/// token is refused as such), the next are refused as over the limit with
+/// a retry time, and the bucket refills (one more after 2 s).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn i10_join_attempts_over_the_rate_limit_are_refused_and_the_limit_refills() {
+    let (cluster, pki) = tls::start("join-limit", 0, &[]);
+    let mut anonymous = CoordinatorClient::new(tls::channel(&cluster.url, &pki, None).await);
+    let attempt = |token: &str| pb::JoinClusterRequest {
+        token: token.into(),
+        name: "guess".into(),
+        csr_der: Vec::new(),
+    };
+    let mut codes = Vec::new();
+    for i in 0..8 {
+        let e = anonymous
+            .join_cluster(attempt(&format!("guess-{i}")))
+            .await
+            .unwrap_err();
+        codes.push((e.code(), e.message().to_string()));
+    }
+    for (code, message) in &codes[..5] {
+        assert_eq!(*code, tonic::Code::Unauthenticated, "{message}");
+    }
+    for (code, message) in &codes[5..] {
+        assert_eq!(*code, tonic::Code::ResourceExhausted, "{message}");
+        assert!(
+            message.contains("too many attempts from this address")
+                && message.contains("try again in"),
+            "{message}"
+        );
+    }
+    // Even the right token waits for the bucket: no guessing around it.
+    let e = anonymous
+        .join_cluster(attempt(tls::JOIN_TOKEN))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e}");
+    // 0.5 attempts per second refill: after 2.2 s one attempt is judged.
+    tokio::time::sleep(Duration::from_millis(2200)).await;
+    let e = anonymous
+        .join_cluster(attempt("guess-again"))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::Unauthenticated, "{e}");
+    let log = cluster.log("coordinator-0.log");
+    assert!(log.contains("over the rate limit"), "{log}");
+}
+
+/// A worker that joins with only the CA's hash (`--ca-cert-hash`, as
+/// kubeadm's discovery hash) and the join token.
+fn pinned_worker(cluster: &Cluster, pki: &Pki, name: &str, pin: &str) -> std::process::Child {
+    let dir = &cluster.dir;
+    let log = std::fs::File::create(dir.join(format!("worker-{name}.log"))).unwrap();
+    std::process::Command::new(support::exe())
+        .args([
+            "worker",
+            "--listen-grpc",
+            "127.0.0.1:0",
+            "--listen-quic",
+            "127.0.0.1:0",
+        ])
+        .args([
+            "--threads",
+            "1",
+            "--coordinator",
+            &cluster.url,
+            "--name",
+            name,
+        ])
+        .args(["--ca-cert-hash", pin])
+        .arg("--join-token-file")
+        .arg(pki.join_token())
+        .arg("--data-root")
+        .arg(dir)
+        .arg("--state-dir")
+        .arg(dir.join(format!("state-{name}")))
+        .env("PARAVOL_LOG", "info")
+        .env("PARAVOL_HEARTBEAT_MS", "200")
+        .stdout(std::process::Stdio::null())
+        .stderr(log)
+        .spawn()
+        .unwrap()
+}
+
+/// i10: `paravol cert hash` prints the CA's pin; a worker given only the
+/// pin and the join token finds the CA in the coordinator's chain, keeps
+/// it and joins; a worker with a wrong pin stops naming both hashes and
+/// never sends its join token (no certificate is issued to it).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn i10_a_worker_joins_by_the_ca_hash_and_a_wrong_hash_is_refused() {
+    let (mut cluster, pki) = tls::start("ca-pin", 0, &[]);
+    let out = paravol(&["cert", "hash", "--ca", pki.dir.to_str().unwrap()]);
+    assert!(out.status.success());
+    let pin = String::from_utf8(out.stdout).unwrap().trim().to_string();
+    assert!(
+        pin.starts_with("sha256:") && pin.len() == "sha256:".len() + 64,
+        "{pin}"
+    );
+
+    let wrong = format!("sha256:{}", "0".repeat(64));
+    let mut bad = pinned_worker(&cluster, &pki, "w8", &wrong);
+    let status = wait_exit(&mut bad, Duration::from_secs(30));
+    assert!(!status.success());
+    let log = cluster.log("worker-w8.log");
+    assert!(log.contains(&wrong) && log.contains("refus"), "{log}");
+    assert!(!cluster.dir.join("state-w8/worker.pem").exists());
+    assert!(!cluster.dir.join("state-w8/ca.pem").exists());
+    let coordinator = cluster.log("coordinator-0.log");
+    assert!(
+        !coordinator.contains("certificate issued"),
+        "a worker with a wrong pin was issued a certificate:\n{coordinator}"
+    );
+
+    let good = pinned_worker(&cluster, &pki, "w9", &pin);
+    cluster.workers.push(Some(good));
+    let mut user = tls::user_client(&cluster, &pki).await;
+    let joined = ready_workers(&mut user, 1).await.remove(0);
+    assert_eq!(joined.name, "w9");
+    let kept = std::fs::read_to_string(cluster.dir.join("state-w9/ca.pem")).unwrap();
+    let ca = std::fs::read_to_string(pki.ca()).unwrap();
+    assert_eq!(
+        paravol_daemon::pin::CaPin::of_pem(&kept).unwrap(),
+        paravol_daemon::pin::CaPin::of_pem(&ca).unwrap()
+    );
+    assert!(cluster.dir.join("state-w9/worker.pem").exists());
+}

@@ -139,3 +139,114 @@ fn no_color_turns_colour_off_even_on_a_terminal() {
         "NO_COLOR=1 still coloured: {plain:?}"
     );
 }
+
+/// `paravol workers --watch` without a terminal: a table per refresh with
+/// the counters the issue names and the worker × worker byte matrix as
+/// rates, rows that show the job's cache traffic, and Ctrl-C ends it with
+/// status 0.
+#[test]
+fn workers_watch_refreshes_a_table_of_counters_and_the_byte_matrix() {
+    let cluster = support::Cluster::start("workers-watch", 2);
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let mut c = cluster.client().await;
+        cluster.wait_workers(&mut c, 2).await;
+    });
+    let mut watch = Command::new(exe())
+        .args(["workers", "--watch", "--interval", "0.3"])
+        .args(["--coordinator", &cluster.url])
+        .env("PARAVOL_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stdout = watch.stdout.take().unwrap();
+    let reader = std::thread::spawn(move || {
+        let mut text = String::new();
+        let _ = BufReader::new(stdout).read_to_string(&mut text);
+        text
+    });
+    // A small ActiveRay job with a cache too small for the volume, so
+    // cells move between the two workers while the table refreshes.
+    let spec = r#"name = "watch"
+[dataset]
+scene = "capsid"
+size = 64
+[image]
+width = 64
+height = 64
+[path]
+kind = "orbit"
+axis = "y"
+step_deg = 5.0
+frames = 12
+[execution]
+algorithm = "activeray"
+tile_size = 8
+cell_size = 8
+cache_per_worker = "1MiB"
+"#;
+    rt.block_on(async {
+        let mut c = cluster.client().await;
+        let (_, end) = support::run_job(&mut c, spec).await;
+        assert_eq!(end.job_state(), paravol_proto::pb::JobState::Finished);
+    });
+    // Let a few more refreshes carry the job's last heartbeats.
+    std::thread::sleep(Duration::from_millis(1500));
+    let pid = watch.id().to_string();
+    assert!(
+        Command::new("kill")
+            .args(["-INT", &pid])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let status = watch.wait().unwrap();
+    let text = reader.join().unwrap();
+    let mut err = String::new();
+    let _ = watch.stderr.take().unwrap().read_to_string(&mut err);
+    assert!(status.success(), "{status}: {err}\n{text}");
+    assert!(
+        !text.contains("\x1b["),
+        "no screen control without a terminal"
+    );
+
+    let refreshes: Vec<&str> = text.split("live workers at ").skip(1).collect();
+    assert!(refreshes.len() >= 3, "a few refreshes: {text}");
+    for r in &refreshes {
+        let header = r.lines().nth(1).unwrap_or_default();
+        for column in [
+            "hits",
+            "misses",
+            "evicted",
+            "postponed",
+            "hit rate",
+            "blocked",
+            "cells/s",
+        ] {
+            assert!(header.contains(column), "column {column} in {header:?}");
+        }
+    }
+    // From the second refresh on, the matrix is a rate over the interval.
+    assert!(
+        refreshes[0].contains("bytes sent (MiB), row -> column"),
+        "{}",
+        refreshes[0]
+    );
+    assert!(
+        refreshes[1].contains("bytes sent (MiB/s), row -> column"),
+        "{}",
+        refreshes[1]
+    );
+    // Some refresh shows the job's cache traffic: a row with hits or misses.
+    let counted = refreshes.iter().any(|r| {
+        r.lines().skip(2).take(2).any(|row| {
+            let f: Vec<&str> = row.split_whitespace().collect();
+            f.len() >= 9 && (f[5] != "0" || f[6] != "0")
+        })
+    });
+    assert!(counted, "no refresh showed cache hits or misses:\n{text}");
+    // Rows are the two workers, by name.
+    let last = refreshes.last().unwrap();
+    assert!(last.contains(" w0 ") && last.contains(" w1 "), "{last}");
+}

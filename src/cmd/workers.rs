@@ -96,9 +96,13 @@ fn table(workers: &[pb::WorkerInfo], before: Option<(&[pb::WorkerInfo], f64)>) -
     for w in workers {
         let c = w.counters.clone().unwrap_or_default();
         let rate = match prev(w.worker_id) {
+            // Cells worked on per second (cache lookups: hits + misses),
+            // the same figure as the dashboard's Cells/s.
             Some((p, secs)) if secs > 0.0 => format!(
                 "{:.0}",
-                c.cells_received.saturating_sub(p.cells_received) as f64 / secs
+                (c.cache_hits + c.cache_misses).saturating_sub(p.cache_hits + p.cache_misses)
+                    as f64
+                    / secs
             ),
             _ => "-".into(),
         };
