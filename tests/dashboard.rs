@@ -352,10 +352,18 @@ fn the_dashboard_shows_a_real_job_its_traffic_and_metrics_and_cancels_it() {
         "paravol_lease_renewals_total",
         "paravol_epochs_total",
         "paravol_peer_sent_bytes_total",
+        "paravol_peer_cells_sent_total",
+        "paravol_peer_received_bytes_total",
+        "paravol_peer_cells_received_total",
     ] {
         let total = sum_of(&metrics, rising);
         assert!(total > 0.0, "{rising} is {total}\n{metrics}");
     }
+    // Failures are series before the first one (at 0 in this healthy job).
+    assert!(
+        metrics.contains("paravol_failures_total{kind=\"worker_lost\"} 0"),
+        "{metrics}"
+    );
     // The worker's own metrics, from the counters its heartbeats carry
     // (polled: its next heartbeat may not have come yet).
     let started = Instant::now();

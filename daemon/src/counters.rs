@@ -48,6 +48,12 @@ pub struct WorkerCounters {
     pub postponed_rays: u64,
     /// Bytes sent to each worker id (the traffic matrix row).
     pub bytes_to: BTreeMap<u32, u64>,
+    /// Cells sent to each worker id.
+    pub cells_to: BTreeMap<u32, u64>,
+    /// Bytes received from each worker id.
+    pub bytes_from: BTreeMap<u32, u64>,
+    /// Cells received from each worker id.
+    pub cells_from: BTreeMap<u32, u64>,
     /// Samples taken.
     pub samples: u64,
     /// Peer messages the cell layer refused as protocol errors in this

@@ -103,6 +103,12 @@ pub struct WorkerTotals {
     pub blocked_ms: u64,
     /// Bytes sent to each peer, by the peer's label (its name).
     pub bytes_to: Vec<(String, u64)>,
+    /// Cells sent to each peer.
+    pub cells_to: Vec<(String, u64)>,
+    /// Bytes received from each peer.
+    pub bytes_from: Vec<(String, u64)>,
+    /// Cells received from each peer.
+    pub cells_from: Vec<(String, u64)>,
 }
 
 /// A worker's refused peer messages, as its heartbeat reports them, for
@@ -197,7 +203,19 @@ impl Metrics {
         let frame_latency = Histogram::new(exponential_buckets(0.01, 2.0, 14));
         let lease_renewals = Counter::default();
         let epochs = Counter::default();
-        let failures = Family::default();
+        let failures: Family<KindLabels, Counter> = Family::default();
+        // Every kind shows from the first scrape, at 0: an alert on a
+        // rise needs the series before the first failure.
+        for kind in [
+            Failure::Job,
+            Failure::Frame,
+            Failure::WorkerLost,
+            Failure::Epoch,
+        ] {
+            drop(failures.get_or_create(&KindLabels {
+                kind: kind.label().into(),
+            }));
+        }
         let messages_refused = Family::default();
         let tiles_refused = Family::default();
         let r = &mut registry;
@@ -439,13 +457,26 @@ impl Metrics {
             worker,
             Duration::from_millis(rise(totals.blocked_ms, before.blocked_ms)),
         );
-        for (to, bytes) in &totals.bytes_to {
-            let then = before
-                .bytes_to
-                .iter()
-                .find(|(peer, _)| peer == to)
-                .map_or(0, |(_, b)| *b);
-            self.peer_bytes_sent(worker, to, rise(*bytes, then));
+        // Each per-peer figure: what rose since the previous report.
+        let rises = |now: &[(String, u64)], then: &[(String, u64)]| {
+            now.iter()
+                .map(|(peer, n)| {
+                    let was = then.iter().find(|(p, _)| p == peer).map_or(0, |(_, b)| *b);
+                    (peer.clone(), rise(*n, was))
+                })
+                .collect::<Vec<_>>()
+        };
+        for (to, n) in rises(&totals.bytes_to, &before.bytes_to) {
+            self.peer_bytes_sent(worker, &to, n);
+        }
+        for (to, n) in rises(&totals.cells_to, &before.cells_to) {
+            self.peer_cells_sent(worker, &to, n);
+        }
+        for (from, n) in rises(&totals.bytes_from, &before.bytes_from) {
+            self.peer_bytes_received(&from, worker, n);
+        }
+        for (from, n) in rises(&totals.cells_from, &before.cells_from) {
+            self.peer_cells_received(&from, worker, n);
         }
         last.insert(worker.to_string(), totals.clone());
     }

@@ -534,6 +534,11 @@ async fn metrics_parse_and_counters_rise() {
     };
     let before = scrape().await;
     assert_eq!(sample(&before, "paravol_frames_done_total"), 0.0);
+    // Every failure kind is a series from the first scrape.
+    for kind in ["job", "frame", "worker_lost", "epoch"] {
+        let series = format!("paravol_failures_total{{kind=\"{kind}\"}}");
+        assert_eq!(sample(&before, &series), 0.0, "{series}");
+    }
 
     h.metrics.frame_done(Duration::from_millis(300));
     h.metrics.frame_done(Duration::from_millis(30));
@@ -552,6 +557,9 @@ async fn metrics_parse_and_counters_rise() {
         cache_evictions: 0,
         blocked_ms,
         bytes_to: vec![("w2".into(), bytes)],
+        cells_to: vec![("w2".into(), bytes / 100)],
+        bytes_from: vec![("w3".into(), bytes / 2)],
+        cells_from: vec![("w3".into(), bytes / 200)],
     };
     h.metrics.worker_report("w1", &report(1, 10, 500, 1000));
     h.metrics.worker_report("w1", &report(1, 25, 1500, 3000));
@@ -570,6 +578,16 @@ async fn metrics_parse_and_counters_rise() {
         (
             "paravol_peer_cells_received_total{from=\"w1\",to=\"w2\"}",
             3.0,
+        ),
+        // Reports: 10 + (30 - 10) in epoch 1, then 1 anew in epoch 2.
+        ("paravol_peer_cells_sent_total{from=\"w1\",to=\"w2\"}", 31.0),
+        (
+            "paravol_peer_received_bytes_total{from=\"w3\",to=\"w1\"}",
+            1500.0 + 50.0,
+        ),
+        (
+            "paravol_peer_cells_received_total{from=\"w3\",to=\"w1\"}",
+            15.0,
         ),
         ("paravol_messages_refused_total{reason=\"stale\"}", 1.0),
         ("paravol_lease_renewals_total", 1.0),

@@ -770,6 +770,15 @@ impl Current {
     }
 }
 
+/// Per-peer figures labelled `worker-ID` (a worker knows its peers by id;
+/// the ids come from its own epoch's membership).
+fn labelled(per_peer: &std::collections::BTreeMap<u32, u64>) -> Vec<(String, u64)> {
+    per_peer
+        .iter()
+        .map(|(id, n)| (format!("worker-{id}"), *n))
+        .collect()
+}
+
 /// The counters as metric totals; peers are labelled `worker-<id>`, the
 /// ids the coordinator gave them (a worker does not know their names).
 fn totals(c: &WorkerCounters) -> paravol_dashboard::WorkerTotals {
@@ -780,10 +789,9 @@ fn totals(c: &WorkerCounters) -> paravol_dashboard::WorkerTotals {
         cache_misses: c.cache_misses,
         cache_evictions: c.cells_evicted,
         blocked_ms: c.blocked_ms,
-        bytes_to: c
-            .bytes_to
-            .iter()
-            .map(|(to, bytes)| (format!("worker-{to}"), *bytes))
-            .collect(),
+        bytes_to: labelled(&c.bytes_to),
+        cells_to: labelled(&c.cells_to),
+        bytes_from: labelled(&c.bytes_from),
+        cells_from: labelled(&c.cells_from),
     }
 }

@@ -258,7 +258,10 @@ impl Router {
             if (e.pm.job_id, e.pm.epoch) == key(route.epoch) {
                 st.forget(&e);
                 route.traffic.add_received(e.bytes);
-                if !dispatch(&route, e.pm) {
+                let (from, cell) = (e.pm.from, carries_cell(&e.pm));
+                if dispatch(&route, e.pm) {
+                    route.traffic.add_received_from(from, e.bytes, cell);
+                } else {
                     st.counters.refused += 1;
                 }
             } else {
@@ -284,7 +287,10 @@ impl Router {
                 return;
             }
             route.traffic.add_received(wire_bytes);
-            if !dispatch(route, pm) {
+            let (from, cell) = (pm.from, carries_cell(&pm));
+            if dispatch(route, pm) {
+                route.traffic.add_received_from(from, wire_bytes, cell);
+            } else {
                 st.counters.refused += 1;
             }
             return;
@@ -484,7 +490,7 @@ pub async fn send_loop(
     while let Some((to, msg)) = sends.recv().await {
         let carries_cell = msg.carries_cell();
         let pm = encode_peer(epoch.job, epoch.epoch, me, &msg, voxel_type);
-        traffic.add_sent(to.0, pm.encoded_len() as u64);
+        traffic.add_sent(to.0, pm.encoded_len() as u64, carries_cell);
         match lanes.get(&to) {
             Some(lane) => {
                 let _ = lane.send((pm, carries_cell));

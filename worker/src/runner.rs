@@ -29,7 +29,7 @@ use paravol_common::schedule::{
 use paravol_common::source::CellSource;
 use paravol_daemon::counters::WorkerCounters;
 
-use crate::epoch::{EpochId, Inbound, Traffic};
+use crate::epoch::{EpochId, Inbound, PeerFlow, Traffic};
 
 /// A finished tile, with its job frame number.
 #[derive(Debug, Clone)]
@@ -353,10 +353,24 @@ impl ActionHandler for Handler<'_> {
     }
 }
 
+/// One figure of every peer's flow, for the heartbeat's per-peer maps
+/// (peers with nothing to report are left out).
+fn per_peer(
+    flows: &std::collections::HashMap<u32, PeerFlow>,
+    figure: impl Fn(&PeerFlow) -> u64,
+) -> std::collections::BTreeMap<u32, u64> {
+    flows
+        .iter()
+        .map(|(id, f)| (*id, figure(f)))
+        .filter(|(_, n)| *n > 0)
+        .collect()
+}
+
 /// The counters of an epoch as the coordinator sees them.
 pub fn counters(epoch: EpochId, live: &Live, traffic: &Traffic) -> WorkerCounters {
     use std::sync::atomic::Ordering;
     let s = &live.stats;
+    let flows = traffic.flows();
     WorkerCounters {
         job: epoch.job,
         epoch: epoch.epoch,
@@ -367,13 +381,10 @@ pub fn counters(epoch: EpochId, live: &Live, traffic: &Traffic) -> WorkerCounter
         cells_loaded: s.cells.loaded,
         bytes_sent: traffic.sent.load(Ordering::Relaxed),
         bytes_received: traffic.received.load(Ordering::Relaxed),
-        bytes_to: traffic
-            .sent_to
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .iter()
-            .map(|(k, v)| (*k, *v))
-            .collect(),
+        bytes_to: per_peer(&flows, |f| f.bytes_sent),
+        cells_to: per_peer(&flows, |f| f.cells_sent),
+        bytes_from: per_peer(&flows, |f| f.bytes_received),
+        cells_from: per_peer(&flows, |f| f.cells_received),
         blocked_ms: live.blocked.as_millis() as u64,
         busy_ms: live.busy.as_millis() as u64,
         postponed_rays: s.postponed_rays,

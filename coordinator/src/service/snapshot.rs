@@ -207,6 +207,15 @@ impl Service {
                 .get(id)
                 .map_or_else(|| format!("worker-{id}"), |w| w.name.clone())
         };
+        // Only registered peers become label values: a worker's report
+        // cannot mint series for ids that do not exist.
+        let known = |per_peer: &std::collections::BTreeMap<u32, u64>| {
+            per_peer
+                .iter()
+                .filter(|(id, _)| self.registry.get(**id).is_some())
+                .map(|(id, n)| (name(*id), *n))
+                .collect::<Vec<_>>()
+        };
         let totals = WorkerTotals {
             job: c.job,
             epoch: c.epoch,
@@ -214,7 +223,10 @@ impl Service {
             cache_misses: c.cache_misses,
             cache_evictions: c.cells_evicted,
             blocked_ms: c.blocked_ms,
-            bytes_to: c.bytes_to.iter().map(|(to, b)| (name(*to), *b)).collect(),
+            bytes_to: known(&c.bytes_to),
+            cells_to: known(&c.cells_to),
+            bytes_from: known(&c.bytes_from),
+            cells_from: known(&c.cells_from),
         };
         self.metrics.worker_report(&name(worker), &totals);
         self.metrics.worker_refusals(
