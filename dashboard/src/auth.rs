@@ -13,10 +13,16 @@ use subtle::ConstantTimeEq;
 /// The cookie the login form sets.
 pub const COOKIE_NAME: &str = "token";
 
-/// Whether `given` equals `expected`, in time that depends only on their
-/// lengths (the length of a token is not a secret worth guarding).
+/// Whether `given` equals `expected`, in time that depends on neither:
+/// both are hashed (SHA-256) and the digests compared in constant time, so
+/// not even the token's length shows (as the daemons' `Secret` does).
 pub fn tokens_match(expected: &str, given: &str) -> bool {
-    expected.as_bytes().ct_eq(given.as_bytes()).into()
+    use sha2::{Digest, Sha256};
+    let (a, b) = (
+        Sha256::digest(expected.as_bytes()),
+        Sha256::digest(given.as_bytes()),
+    );
+    a.as_slice().ct_eq(b.as_slice()).into()
 }
 
 /// The token a request carries: the bearer token if there is one, else the
