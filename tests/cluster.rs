@@ -749,3 +749,50 @@ async fn forged_tiles_from_a_registered_client_are_refused_and_a_late_worker_joi
         "the late worker got no work"
     );
 }
+
+/// i10: a home cell that fails to load (a store whose cell blocks were
+/// corrupted after it was written, so their checksums no longer match) is
+/// reported with its cause chain instead of ending the node thread quietly;
+/// after `max_failed_epochs` the job fails naming the worker, the store
+/// and the checksum.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn i10_a_failed_home_load_fails_the_job_with_the_cause_chain() {
+    let cluster = Cluster::start("bad-block", 1);
+    let store = cluster.dir.join("capsid32-bad.pvs");
+    let out = Command::new(exe())
+        .args([
+            "convert", "--scene", "capsid", "--size", "32", "--cell", "8",
+        ])
+        .arg(&store)
+        .env("PARAVOL_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // Flip a byte every 64 bytes of the cell data region (after the
+    // header and name, before the index): every stored block is damaged,
+    // the header and index are not, so the job is accepted and planned.
+    let mut bytes = std::fs::read(&store).unwrap();
+    let index_at = u64::from_le_bytes(bytes[56..64].try_into().unwrap()) as usize;
+    let name_len = u32::from_le_bytes(bytes[72..76].try_into().unwrap()) as usize;
+    for i in ((96 + name_len)..index_at).step_by(64) {
+        bytes[i] ^= 0x5a;
+    }
+    std::fs::write(&store, &bytes).unwrap();
+    let mut client = cluster.client().await;
+    cluster.wait_workers(&mut client, 1).await;
+    let text = spec("rayfront", "grpc", 3, 32).replace(
+        "scene = \"capsid\"\nsize = 32",
+        "store = \"capsid32-bad.pvs\"",
+    );
+    let (_, end) = run_job(&mut client, &text).await;
+    assert_eq!(end.state, "failed", "{}", end.message);
+    for part in ["w0: ", "capsid32-bad.pvs", "checksum mismatch"] {
+        assert!(end.message.contains(part), "{part} in {}", end.message);
+    }
+    let log = cluster.log("worker-0.log");
+    assert!(log.contains("the epoch failed on this worker"), "{log}");
+}

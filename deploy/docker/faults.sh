@@ -459,7 +459,9 @@ scenario_rolling() {
         d=$(since "$t0")
         code=$(docker inspect --format '{{.State.ExitCode}}' "$prefix-w$i")
         [ "$code" = 0 ] || fail "w$i exited with $code after docker stop"
-        docker logs "$prefix-w$i" 2>&1 | grep -qE 'drained: the coordinator released|draining: no epoch runs|draining: released at once' \
+        # grep -c, not -q: -q exits at the first match, docker logs then
+        # dies of SIGPIPE and pipefail fails the check (seen once in 5 runs).
+        docker logs "$prefix-w$i" 2>&1 | grep -cE 'drained: the coordinator released|draining: no epoch runs|draining: released at once' >/dev/null \
             || { docker logs "$prefix-w$i" 2>&1 | tail -n 5; fail "w$i did not drain"; }
         list+=("$d")
         docker start "$prefix-w$i" >/dev/null

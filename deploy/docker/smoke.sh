@@ -173,7 +173,7 @@ docker stop --time 10 "$victim" >/dev/null
 stop_s=$(awk -v a="$t0" -v b="$(date +%s.%N)" 'BEGIN { printf "%.1f", b - a }')
 code=$(docker inspect --format '{{.State.ExitCode}}' "$victim")
 [ "$code" = 0 ] || fail "$victim exited with $code after docker stop (SIGKILLed or crashed)"
-docker logs "$victim" 2>&1 | grep -q 'left the cluster' || fail "$victim did not leave the cluster on SIGTERM"
+docker logs "$victim" 2>&1 | grep -c 'left the cluster' >/dev/null || fail "$victim did not leave the cluster on SIGTERM"
 say "docker stop $victim: left the cluster and exited 0 in $stop_s s"
 n=$("$paravol" workers --coordinator "$url" | grep -c ' ready ' || true)
 [ "$n" = 2 ] || fail "the coordinator still lists $n workers right after the stop"
