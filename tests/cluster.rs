@@ -753,8 +753,8 @@ async fn forged_tiles_from_a_registered_client_are_refused_and_a_late_worker_joi
 /// i10: a home cell that fails to load (a store whose cell blocks were
 /// corrupted after it was written, so their checksums no longer match) is
 /// reported with its cause chain instead of ending the node thread quietly;
-/// after `max_failed_epochs` the job fails naming the worker, the store
-/// and the checksum.
+/// the worker is blocklisted after its failed epochs and the job fails
+/// naming the worker, the store, the cell and what is wrong with it.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn i10_a_failed_home_load_fails_the_job_with_the_cause_chain() {
     let cluster = Cluster::start("bad-block", 1);
@@ -790,7 +790,12 @@ async fn i10_a_failed_home_load_fails_the_job_with_the_cause_chain() {
     );
     let (_, end) = run_job(&mut client, &text).await;
     assert_eq!(end.state, "failed", "{}", end.message);
-    for part in ["w0: ", "capsid32-bad.pvs", "checksum mismatch"] {
+    // zstd finds the damage before the block checksum is reached.
+    for part in [
+        "w0: a home cell could not be loaded",
+        "capsid32-bad.pvs",
+        "corrupt",
+    ] {
         assert!(end.message.contains(part), "{part} in {}", end.message);
     }
     let log = cluster.log("worker-0.log");
