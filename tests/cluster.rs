@@ -604,19 +604,13 @@ fn bench_cluster_reports_every_row_with_identical_frames() {
     assert!(report["psnr_db"].as_f64().unwrap() > 30.0);
 }
 
-/// Workers whose data root lacks the job's store say why: the worker that
-/// has it renders the job alone (the other is dropped and, after two
-/// failures, blocklisted), and a job no worker can run fails with the
-/// cause chain instead of hanging.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_worker_without_the_dataset_is_reported_blocklisted_and_a_job_none_can_run_fails() {
-    let mut cluster = Cluster::start("missing-dataset", 1);
-    let store = cluster.dir.join("capsid32.pvs");
+/// `paravol convert` of the capsid scene at 32³ with cells of 8 into `store`.
+fn convert_capsid32(store: &Path) {
     let out = Command::new(exe())
         .args([
             "convert", "--scene", "capsid", "--size", "32", "--cell", "8",
         ])
-        .arg(&store)
+        .arg(store)
         .env("PARAVOL_LOG", "warn")
         .output()
         .unwrap();
@@ -625,6 +619,17 @@ async fn a_worker_without_the_dataset_is_reported_blocklisted_and_a_job_none_can
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+}
+
+/// Workers whose data root lacks the job's store say why: the worker that
+/// has it renders the job alone (the other is dropped and, after two
+/// failures, blocklisted), and a job no worker can run fails with the
+/// cause chain instead of hanging.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_worker_without_the_dataset_is_reported_blocklisted_and_a_job_none_can_run_fails() {
+    let mut cluster = Cluster::start("missing-dataset", 1);
+    let store = cluster.dir.join("capsid32.pvs");
+    convert_capsid32(&store);
     // A second worker with an empty data root of its own.
     let empty = cluster.dir.join("empty-root");
     std::fs::create_dir_all(&empty).unwrap();
@@ -759,19 +764,7 @@ async fn forged_tiles_from_a_registered_client_are_refused_and_a_late_worker_joi
 async fn i10_a_failed_home_load_fails_the_job_with_the_cause_chain() {
     let cluster = Cluster::start("bad-block", 1);
     let store = cluster.dir.join("capsid32-bad.pvs");
-    let out = Command::new(exe())
-        .args([
-            "convert", "--scene", "capsid", "--size", "32", "--cell", "8",
-        ])
-        .arg(&store)
-        .env("PARAVOL_LOG", "warn")
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    convert_capsid32(&store);
     // Flip a byte every 64 bytes of the cell data region (after the
     // header and name, before the index): every stored block is damaged,
     // the header and index are not, so the job is accepted and planned.

@@ -490,14 +490,7 @@ fn demo_hold_keeps_the_dashboard_serving_until_ctrl_c() {
     }
 
     // Ctrl-C ends the hold: status 0, and the dashboard is gone.
-    let pid = demo.id().to_string();
-    assert!(
-        Command::new("kill")
-            .args(["-INT", &pid])
-            .status()
-            .unwrap()
-            .success()
-    );
+    support::signal(&demo, "INT");
     let started = Instant::now();
     let status = loop {
         if let Some(s) = demo.try_wait().unwrap() {

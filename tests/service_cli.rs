@@ -193,14 +193,7 @@ cache_per_worker = "1MiB"
     });
     // Let a few more refreshes carry the job's last heartbeats.
     std::thread::sleep(Duration::from_millis(1500));
-    let pid = watch.id().to_string();
-    assert!(
-        Command::new("kill")
-            .args(["-INT", &pid])
-            .status()
-            .unwrap()
-            .success()
-    );
+    support::signal(&watch, "INT");
     let status = watch.wait().unwrap();
     let text = reader.join().unwrap();
     let mut err = String::new();

@@ -46,6 +46,17 @@ pub fn temp_dir(name: &str) -> PathBuf {
     dir
 }
 
+/// Sends `signal` (e.g. "INT", "TERM") to `child`, as Ctrl-C or a
+/// service manager would.
+pub fn signal(child: &Child, signal: &str) {
+    let pid = child.id().to_string();
+    let sent = Command::new("kill")
+        .args([&format!("-{signal}"), &pid])
+        .status()
+        .unwrap();
+    assert!(sent.success(), "kill -{signal} {pid}");
+}
+
 /// A port that was free a moment ago.
 pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")
