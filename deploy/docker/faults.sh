@@ -508,8 +508,8 @@ FRAMES=360
 # The coordinator scenario wants 20 kills inside one job: each costs about
 # 1-2 s (restart, every worker back, 0-0.8 s of work), and 240 frames
 # outran 20 kills in most runs (1-10 kills); 1440 gave 20 kills in 176 s at
-# load 15. Two turns at 1 degree: a kill costs the job 10-20 frames.
-COORD_FRAMES=720
+# load 15, 720 only 8 kills at load 3: five turns at 1 degree.
+COORD_FRAMES=1800
 say "rendering the references on the host (paravol render --job)"
 reference $FRAMES
 reference $COORD_FRAMES

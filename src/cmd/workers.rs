@@ -47,7 +47,8 @@ fn json_row(w: &pb::WorkerInfo) -> serde_json::Value {
         "cache_misses": c.cache_misses, "postponed_rays": c.postponed_rays,
         "samples": c.samples, "bytes_sent": c.bytes_sent,
         "bytes_received": c.bytes_received, "blocked_ms": c.blocked_ms,
-        "busy_ms": c.busy_ms, "bytes_to": c.bytes_to,
+        "busy_ms": c.busy_ms, "bytes_to": c.bytes_to, "cells_to": c.cells_to,
+        "bytes_from": c.bytes_from, "cells_from": c.cells_from,
         "cells_refused": c.cells_refused, "gate_refused": c.gate_refused_lifetime,
         "router_refused": c.router_refused_lifetime,
         "refused": c.cells_refused.saturating_add(c.gate_refused_lifetime)
