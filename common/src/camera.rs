@@ -487,6 +487,20 @@ pub struct RaySetup {
     pub inv_dir: Vec3,
 }
 
+/// `floor(x)` as an integer without a libm call; exact for |x| < 2^24,
+/// which every voxel-space position satisfies.
+#[inline(always)]
+pub fn floor_i32(x: f32) -> i32 {
+    let t = x as i32;
+    t - i32::from((t as f32) > x)
+}
+
+/// [`floor_i32`] on each component.
+#[inline(always)]
+pub fn floor_ivec3(v: Vec3) -> IVec3 {
+    IVec3::new(floor_i32(v.x), floor_i32(v.y), floor_i32(v.z))
+}
+
 impl RaySetup {
     /// Voxel-space position of sample `k` (never accumulated: see the module docs).
     #[inline(always)]
@@ -497,7 +511,7 @@ impl RaySetup {
     /// Integer voxel holding sample `k`.
     #[inline(always)]
     pub fn voxel(&self, k: u32, dt: f32) -> IVec3 {
-        crate::render::sample::floor_ivec3(self.position(k, dt))
+        floor_ivec3(self.position(k, dt))
     }
 
     /// Number of samples.

@@ -37,19 +37,9 @@ pub enum Interp {
     Trilinear,
 }
 
-/// `floor(x)` as an integer without a libm call; exact for |x| < 2^24,
-/// which every voxel-space position satisfies.
-#[inline(always)]
-pub fn floor_i32(x: f32) -> i32 {
-    let t = x as i32;
-    t - i32::from((t as f32) > x)
-}
-
-/// [`floor_i32`] on each component.
-#[inline(always)]
-pub fn floor_ivec3(v: Vec3) -> IVec3 {
-    IVec3::new(floor_i32(v.x), floor_i32(v.y), floor_i32(v.z))
-}
+// The voxel-space floors live with the ray set-up in `camera` (which must
+// not import `render`: that made a cycle through `render::normals`).
+pub use crate::camera::{floor_i32, floor_ivec3};
 
 /// Splits a voxel-space position into the lower trilinear corner and the
 /// fractional offsets (voxel centres sit at `i + 0.5`).
