@@ -28,19 +28,43 @@ use std::sync::{Arc, Mutex, PoisonError};
 use glam::Vec3;
 
 use crate::render::kernel::FrameShading;
-// The quantisation itself lives in `sample` (which prepares cells with it),
-// so `sample` does not import this module and `kernel` (cycle).
-use crate::render::sample::HALF_BINS;
-pub use crate::render::sample::{NORMAL_BINS, ZERO_NORMAL, normal_index};
+
+/// Bins per side of the direction square (`NORMAL_BINS²` directions,
+/// about 2.8° apart).
+pub const NORMAL_BINS: usize = 64;
+
+/// The normal index of a zero gradient (shaded as ambient only), after
+/// the `NORMAL_BINS²` directions.
+pub const ZERO_NORMAL: u16 = (NORMAL_BINS * NORMAL_BINS) as u16;
 
 /// Entries of a table: every direction and the zero gradient.
 const ENTRIES: usize = NORMAL_BINS * NORMAL_BINS + 1;
+
+/// Half of [`NORMAL_BINS`], as the scale from `[-1, 1]` to bins.
+const HALF_BINS: f32 = (NORMAL_BINS / 2) as f32;
 
 /// Tables each thread keeps (the frames it is rendering at once).
 const THREAD_TABLES: usize = 4;
 
 /// Tables the process keeps for all threads.
 const SHARED_TABLES: usize = 64;
+
+/// The quantised direction of voxel-space gradient `g`: [`ZERO_NORMAL`]
+/// when `g` is zero (or not finite), else its bin: `g` folded onto
+/// `z >= 0`, projected onto the octahedron (`u = x / |g|₁`,
+/// `v = y / |g|₁`) and binned over `u + v` and `u - v`.
+pub fn normal_index(g: Vec3) -> u16 {
+    let l1 = g.x.abs() + g.y.abs() + g.z.abs();
+    if !(l1 > 0.0 && l1.is_finite()) {
+        return ZERO_NORMAL;
+    }
+    let r = 1.0f32.copysign(g.z) / l1;
+    let (u, v) = (g.x * r, g.y * r);
+    // `u ± v` lies in [-1, 1] up to rounding; the casts saturate below 0
+    // and the `min` caps the top.
+    let bin = |x: f32| (((x + 1.0) * HALF_BINS) as usize).min(NORMAL_BINS - 1);
+    (bin(u - v) * NORMAL_BINS + bin(u + v)) as u16
+}
 
 /// The Phong factors of every quantised direction for one frame.
 #[derive(Debug)]

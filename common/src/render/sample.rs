@@ -22,6 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::cell::{APRON, CellData, CellId};
 use crate::render::Quality;
+use crate::render::normals::{ZERO_NORMAL, normal_index};
 use crate::tf::Lut;
 use crate::volume::{ValueRange, Volume};
 
@@ -618,34 +619,6 @@ pub fn sample_volume(volume: &Volume, pos: Vec3, interp: Interp, gradients: bool
             }
         }
     }
-}
-
-/// Bins per side of the direction square (`NORMAL_BINS²` directions,
-/// about 2.8° apart).
-pub const NORMAL_BINS: usize = 64;
-
-/// The normal index of a zero gradient (shaded as ambient only), after
-/// the `NORMAL_BINS²` directions.
-pub const ZERO_NORMAL: u16 = (NORMAL_BINS * NORMAL_BINS) as u16;
-
-/// Half of [`NORMAL_BINS`], as the scale from `[-1, 1]` to bins.
-pub(crate) const HALF_BINS: f32 = (NORMAL_BINS / 2) as f32;
-
-/// The quantised direction of voxel-space gradient `g`: [`ZERO_NORMAL`]
-/// when `g` is zero (or not finite), else its bin: `g` folded onto
-/// `z >= 0`, projected onto the octahedron (`u = x / |g|₁`,
-/// `v = y / |g|₁`) and binned over `u + v` and `u - v`.
-pub fn normal_index(g: Vec3) -> u16 {
-    let l1 = g.x.abs() + g.y.abs() + g.z.abs();
-    if !(l1 > 0.0 && l1.is_finite()) {
-        return ZERO_NORMAL;
-    }
-    let r = 1.0f32.copysign(g.z) / l1;
-    let (u, v) = (g.x * r, g.y * r);
-    // `u ± v` lies in [-1, 1] up to rounding; the casts saturate below 0
-    // and the `min` caps the top.
-    let bin = |x: f32| (((x + 1.0) * HALF_BINS) as usize).min(NORMAL_BINS - 1);
-    (bin(u - v) * NORMAL_BINS + bin(u + v)) as u16
 }
 
 #[cfg(test)]
