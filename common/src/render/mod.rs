@@ -11,7 +11,6 @@
 pub mod cache;
 pub mod front;
 pub mod kernel;
-pub mod normals;
 pub mod reference;
 pub mod sample;
 
