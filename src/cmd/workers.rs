@@ -101,7 +101,9 @@ fn table(workers: &[pb::WorkerInfo], before: Option<(&[pb::WorkerInfo], f64)>) -
             // the same figure as the dashboard's Cells/s.
             Some((p, secs)) if secs > 0.0 => format!(
                 "{:.0}",
-                (c.cache_hits + c.cache_misses).saturating_sub(p.cache_hits + p.cache_misses)
+                c.cache_hits
+                    .saturating_add(c.cache_misses)
+                    .saturating_sub(p.cache_hits.saturating_add(p.cache_misses))
                     as f64
                     / secs
             ),
