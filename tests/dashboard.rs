@@ -246,6 +246,10 @@ fn parse_metrics(text: &str) -> Vec<(String, f64)> {
 const FRAMES: u32 = 3000;
 
 fn job_spec(frames: u32, width: u32) -> String {
+    job_spec_with("activeray", frames, width)
+}
+
+fn job_spec_with(algorithm: &str, frames: u32, width: u32) -> String {
     format!(
         r#"name = "dashboard test"
 [dataset]
@@ -260,7 +264,7 @@ axis = "y"
 step_deg = 3.0
 frames = {frames}
 [execution]
-algorithm = "activeray"
+algorithm = "{algorithm}"
 tile_size = 8
 cell_size = 8
 cache_per_worker = "2MiB"
@@ -415,6 +419,101 @@ fn the_dashboard_shows_a_real_job_its_traffic_and_metrics_and_cancels_it() {
         settled < u64::from(FRAMES),
         "the job ran to its end before the cancel"
     );
+}
+
+/// The per-peer samples of `family` in a scrape: (from, to) -> value.
+fn per_pair(metrics: &str, family: &str) -> std::collections::BTreeMap<(String, String), f64> {
+    let label = |labels: &str, key: &str| {
+        labels
+            .split(',')
+            .find_map(|kv| kv.strip_prefix(&format!("{key}=\"")))
+            .and_then(|v| v.strip_suffix('"'))
+            .unwrap_or_else(|| panic!("no {key} label in {labels}"))
+            .to_string()
+    };
+    metrics
+        .lines()
+        .filter_map(|l| l.strip_prefix(family)?.strip_prefix('{'))
+        .map(|l| {
+            let (labels, value) = l.rsplit_once("} ").unwrap();
+            (
+                (label(labels, "from"), label(labels, "to")),
+                value.parse().unwrap(),
+            )
+        })
+        .collect()
+}
+
+/// Every cell and byte one worker reports sending to a peer, that peer
+/// reports receiving from it, summed over a whole job: the coordinator's
+/// `/metrics` after a CellFlow job (the algorithm whose traffic is all
+/// worker to worker) and an ActiveRay job on three workers. The reports
+/// are the workers' last heartbeats, so the scrape is read once it stops
+/// changing.
+#[test]
+fn per_peer_traffic_balances_sent_against_received() {
+    let d = Dashboard::start("balance", 3);
+    d.wait_for("three idle workers", Duration::from_secs(30), |s| {
+        let w = s["workers"].as_array().unwrap();
+        w.len() == 3 && w.iter().all(|w| w["state"] == "idle")
+    });
+    for algorithm in ["cellflow", "activeray"] {
+        let (status, body) = request(
+            d.http,
+            "POST",
+            "/api/jobs",
+            &job_spec_with(algorithm, 24, 64),
+        );
+        assert_eq!(status, 201, "{body}");
+        let id = serde_json::from_str::<Value>(&body).unwrap()["job_id"]
+            .as_u64()
+            .unwrap();
+        d.wait_for("the job to finish", Duration::from_secs(120), |s| {
+            job(s, id).is_some_and(|j| j["state"] == "finished")
+        });
+        // The last heartbeats (every 200 ms) carry the final counts.
+        let started = Instant::now();
+        let mut last = String::new();
+        let metrics = loop {
+            std::thread::sleep(Duration::from_millis(600));
+            let (status, now) = d.get("/metrics");
+            assert_eq!(status, 200, "{now}");
+            let peers = |m: &str| {
+                m.lines()
+                    .filter(|l| l.starts_with("paravol_peer_"))
+                    .map(str::to_string)
+                    .collect::<Vec<_>>()
+            };
+            if peers(&now) == peers(&last) {
+                break now;
+            }
+            assert!(
+                started.elapsed() < Duration::from_secs(20),
+                "the peer counters never settled"
+            );
+            last = now;
+        };
+        for (sent, received) in [
+            (
+                "paravol_peer_cells_sent_total",
+                "paravol_peer_cells_received_total",
+            ),
+            (
+                "paravol_peer_sent_bytes_total",
+                "paravol_peer_received_bytes_total",
+            ),
+        ] {
+            let (sent, received) = (per_pair(&metrics, sent), per_pair(&metrics, received));
+            assert!(
+                sent.values().sum::<f64>() > 0.0,
+                "{algorithm}: no traffic\n{metrics}"
+            );
+            assert_eq!(
+                sent, received,
+                "{algorithm}: per-peer sent and received differ\n{metrics}"
+            );
+        }
+    }
 }
 
 /// `paravol demo --hold`: the demo prints its dashboard's URL, runs its

@@ -175,8 +175,11 @@ pub struct Metrics {
     /// set of its own per source, hence pairs rather than a struct).
     messages_refused: Family<Vec<(&'static str, String)>, Counter>,
     tiles_refused: Family<ReasonLabels, Counter>,
-    last_reports: Mutex<HashMap<String, WorkerTotals>>,
-    last_refusals: Mutex<HashMap<String, RefusalTotals>>,
+    /// Per worker, its latest report in each of its most recent
+    /// [`EPOCHS_REMEMBERED`] (job, epoch)s, newest last.
+    last_reports: Mutex<HashMap<String, Vec<WorkerTotals>>>,
+    /// Per worker, its refusal reports like `last_reports`.
+    last_refusals: Mutex<HashMap<String, Vec<RefusalTotals>>>,
 }
 
 impl Default for Metrics {
@@ -415,14 +418,24 @@ impl Metrics {
     /// restarted worker: all of it is new).
     pub fn worker_refusals(&self, worker: &str, totals: &RefusalTotals) {
         let mut last = self.last_refusals.lock().unwrap_or_else(|e| e.into_inner());
-        let before = last.get(worker).cloned().unwrap_or_default();
-        let rise = |now: u64, then: u64| if now >= then { now - then } else { now };
-        let same_epoch = (before.job, before.epoch) == (totals.job, totals.epoch);
-        let protocol_before = if same_epoch { before.protocol } else { 0 };
+        let reports = last.entry(worker.to_string()).or_default();
+        // The lifetime counts: against the newest report of any epoch.
+        let newest = reports.last().cloned().unwrap_or_default();
+        let lifetime = |now: u64, then: u64| if now >= then { now - then } else { now };
+        // The protocol count: against this (job, epoch)'s own latest
+        // report, as in `worker_report`.
+        let key = (totals.job, totals.epoch);
+        let protocol_before = match reports.iter().position(|b| (b.job, b.epoch) == key) {
+            Some(i) => reports.remove(i).protocol,
+            None => 0,
+        };
         for (reason, n) in [
-            ("peer_protocol", rise(totals.protocol, protocol_before)),
-            ("peer_gate", rise(totals.gate, before.gate)),
-            ("peer_router", rise(totals.router, before.router)),
+            (
+                "peer_protocol",
+                totals.protocol.saturating_sub(protocol_before),
+            ),
+            ("peer_gate", lifetime(totals.gate, newest.gate)),
+            ("peer_router", lifetime(totals.router, newest.router)),
         ] {
             let labels = vec![
                 ("reason", reason.to_string()),
@@ -432,7 +445,13 @@ impl Metrics {
             // first refusal.
             self.messages_refused.get_or_create(&labels).inc_by(n);
         }
-        last.insert(worker.to_string(), totals.clone());
+        reports.push(RefusalTotals {
+            protocol: totals.protocol.max(protocol_before),
+            ..totals.clone()
+        });
+        if reports.len() > EPOCHS_REMEMBERED {
+            reports.remove(0);
+        }
     }
 
     /// A worker's heartbeat reported `totals` (cumulative for its epoch):
@@ -441,12 +460,25 @@ impl Metrics {
     /// its own metrics calls the individual methods instead.
     pub fn worker_report(&self, worker: &str, totals: &WorkerTotals) {
         let mut last = self.last_reports.lock().unwrap_or_else(|e| e.into_inner());
-        let before = last
-            .get(worker)
-            .filter(|b| (b.job, b.epoch) == (totals.job, totals.epoch))
-            .cloned()
-            .unwrap_or_default();
-        let rise = |now: u64, then: u64| if now >= then { now - then } else { now };
+        let epochs = last.entry(worker.to_string()).or_default();
+        let key = (totals.job, totals.epoch);
+        // The previous report of the same (job, epoch), wherever it sits:
+        // a report of another epoch in between (the previous epoch's final
+        // counters while this one starts, or the reverse as it stops) must
+        // not make this epoch's totals count twice.
+        let before = match epochs.iter().position(|b| (b.job, b.epoch) == key) {
+            Some(i) => epochs.remove(i),
+            None => WorkerTotals::default(),
+        };
+        epochs.push(latest(&before, totals));
+        if epochs.len() > EPOCHS_REMEMBERED {
+            epochs.remove(0);
+        }
+        drop(last);
+        // Within an epoch the counters only grow, so a lower figure is an
+        // older report arriving late: nothing new.
+        let rise = |now: u64, then: u64| now.saturating_sub(then);
+
         self.cache(
             worker,
             rise(totals.cache_hits, before.cache_hits),
@@ -478,7 +510,6 @@ impl Metrics {
         for (from, n) in rises(&totals.cells_from, &before.cells_from) {
             self.peer_cells_received(&from, worker, n);
         }
-        last.insert(worker.to_string(), totals.clone());
     }
 
     /// The registry in the OpenMetrics text format (see [`CONTENT_TYPE`]).
@@ -491,6 +522,39 @@ impl Metrics {
             tracing::error!(error = %e, "encoding metrics failed");
         }
         out
+    }
+}
+
+/// Reports of a worker's (job, epoch)s remembered, so that reports of a
+/// few epochs interleaving (one stopping as the next starts) each count
+/// once; an epoch older than these that reports again counts anew.
+const EPOCHS_REMEMBERED: usize = 4;
+
+/// The later of two reports of one epoch, figure by figure (the counters
+/// only grow, so the larger is the later; a late, older report changes
+/// nothing).
+fn latest(before: &WorkerTotals, now: &WorkerTotals) -> WorkerTotals {
+    let peers = |a: &[(String, u64)], b: &[(String, u64)]| {
+        let mut out: Vec<(String, u64)> = b.to_vec();
+        for (peer, n) in a {
+            match out.iter_mut().find(|(p, _)| p == peer) {
+                Some((_, m)) => *m = (*m).max(*n),
+                None => out.push((peer.clone(), *n)),
+            }
+        }
+        out
+    };
+    WorkerTotals {
+        job: now.job,
+        epoch: now.epoch,
+        cache_hits: before.cache_hits.max(now.cache_hits),
+        cache_misses: before.cache_misses.max(now.cache_misses),
+        cache_evictions: before.cache_evictions.max(now.cache_evictions),
+        blocked_ms: before.blocked_ms.max(now.blocked_ms),
+        bytes_to: peers(&before.bytes_to, &now.bytes_to),
+        cells_to: peers(&before.cells_to, &now.cells_to),
+        bytes_from: peers(&before.bytes_from, &now.bytes_from),
+        cells_from: peers(&before.cells_from, &now.cells_from),
     }
 }
 
@@ -549,5 +613,58 @@ mod tests {
             "{}",
             m.encode()
         );
+    }
+
+    /// Heartbeats of two epochs interleave as one stops and the next
+    /// starts (and a report with no job can come between): each epoch's
+    /// totals count once, and a late, older report adds nothing.
+    #[test]
+    fn interleaved_epoch_reports_count_each_epoch_once() {
+        let m = Metrics::new();
+        let report = |job, epoch, cells, hits| WorkerTotals {
+            job,
+            epoch,
+            cache_hits: hits,
+            cells_to: vec![("w2".into(), cells)],
+            cells_from: vec![("w3".into(), cells * 2)],
+            ..Default::default()
+        };
+        let line = |series: &str| {
+            m.encode().lines().find_map(|l| {
+                l.strip_prefix(&format!("{series} "))
+                    .map(|v| v.parse::<u64>().unwrap())
+            })
+        };
+        for (job, epoch, cells, hits) in [
+            (1, 1, 10, 100),
+            (0, 0, 0, 0), // between epochs: no runner, no job
+            (1, 1, 30, 300),
+            (1, 2, 5, 50),   // the next epoch starts
+            (1, 1, 30, 300), // the previous epoch's final counters again
+            (1, 1, 20, 200), // an older report, late
+            (1, 2, 7, 70),
+        ] {
+            m.worker_report("w1", &report(job, epoch, cells, hits));
+        }
+        let sent = "paravol_peer_cells_sent_total{from=\"w1\",to=\"w2\"}";
+        let received = "paravol_peer_cells_received_total{from=\"w3\",to=\"w1\"}";
+        assert_eq!(line(sent), Some(30 + 7), "{}", m.encode());
+        assert_eq!(line(received), Some(60 + 14));
+        assert_eq!(
+            line("paravol_cache_hits_total{worker=\"w1\"}"),
+            Some(300 + 70)
+        );
+        // Protocol refusals per epoch likewise.
+        let refusals = |epoch, protocol| RefusalTotals {
+            job: 1,
+            epoch,
+            protocol,
+            gate: 0,
+            router: 0,
+        };
+        for (epoch, protocol) in [(1, 2), (2, 1), (1, 2), (2, 3)] {
+            m.worker_refusals("w1", &refusals(epoch, protocol));
+        }
+        assert_eq!(refused_line(&m, "peer_protocol", "w1"), Some(2 + 3));
     }
 }

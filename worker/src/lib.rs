@@ -599,6 +599,14 @@ impl Worker {
     }
 
     fn stop_current(&self, current: &Current) {
+        // Until the final counters are in, heartbeats carry the stopping
+        // epoch's latest ones, not the epoch before it (a report of another
+        // epoch in between used to make the coordinator count this one's
+        // totals twice).
+        let stopping = current.lock().as_ref().map(Runner::counters);
+        if let Some(c) = stopping {
+            *current.last.lock().unwrap_or_else(|e| e.into_inner()) = Some(c);
+        }
         let old = current.lock().take();
         self.router.set(None);
         self.running.send_replace(None);

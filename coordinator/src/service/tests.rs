@@ -668,3 +668,41 @@ fn frame_files_of_any_number_are_served_and_only_those() {
         assert_eq!(listing::frame_of_name(name), want, "{name}");
     }
 }
+
+/// A worker's heartbeat becomes per-peer metrics labelled by the peers'
+/// names, for registered peers only: ids that no worker holds (a hostile
+/// or confused report) mint no series, and a stale incarnation's report
+/// adds nothing.
+#[test]
+fn heartbeat_metrics_label_registered_peers_only() {
+    let dir = TempDir::new("metrics-labels");
+    let mut s = service(&dir);
+    let (a, _rx_a) = join(&mut s, "alpha", 0);
+    let (b, _rx_b) = join(&mut s, "beta", 0);
+    let per_peer = |pairs: &[(u32, u64)]| pairs.iter().copied().collect();
+    let report = WorkerCounters {
+        job: 7,
+        epoch: 1,
+        bytes_to: per_peer(&[(b.worker, 1000), (999, 5)]),
+        cells_to: per_peer(&[(b.worker, 4), (999, 1)]),
+        bytes_from: per_peer(&[(b.worker, 300), (u32::MAX, 9)]),
+        cells_from: per_peer(&[(b.worker, 2)]),
+        ..Default::default()
+    };
+    assert!(s.heartbeat(a.worker, a.incarnation, Some(report.clone()), 1));
+    // The same totals from a forged incarnation: refused, not counted.
+    assert!(!s.heartbeat(a.worker, a.incarnation ^ 1, Some(report), 2));
+    let m = s.metrics().encode();
+    for line in [
+        "paravol_peer_sent_bytes_total{from=\"alpha\",to=\"beta\"} 1000",
+        "paravol_peer_cells_sent_total{from=\"alpha\",to=\"beta\"} 4",
+        "paravol_peer_received_bytes_total{from=\"beta\",to=\"alpha\"} 300",
+        "paravol_peer_cells_received_total{from=\"beta\",to=\"alpha\"} 2",
+    ] {
+        assert!(m.lines().any(|l| l == line), "no `{line}` in\n{m}");
+    }
+    assert!(
+        !m.contains("999") && !m.contains(&u32::MAX.to_string()) && !m.contains("worker-"),
+        "an unregistered id became a label:\n{m}"
+    );
+}
