@@ -32,7 +32,8 @@ fn main() {
         .ok()
         .and_then(|s| s.parse::<usize>().ok())
     {
-        // `PARAVOL_PROFILE_QUALITY=preclassified` profiles that setting.
+        // `PARAVOL_PROFILE_QUALITY=preclassified` (or `fast`) profiles that
+        // setting.
         let quality = std::env::var("PARAVOL_PROFILE_QUALITY")
             .ok()
             .and_then(|q| Quality::from_name(&q))
@@ -126,7 +127,7 @@ fn frame_setup(quality: Quality) -> Frame {
 
 /// One whole frame (all threads), cells cached after the first frame, for
 /// each quality setting.
-#[divan::bench(sample_count = 10, sample_size = 1, args = ["exact", "preclassified"])]
+#[divan::bench(sample_count = 10, sample_size = 1, args = ["exact", "preclassified", "fast"])]
 fn frame_capsid(bencher: divan::Bencher, quality: &str) {
     let frame = frame_setup(Quality::from_name(quality).expect("a quality setting"));
     let mut i = 0usize;

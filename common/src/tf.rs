@@ -326,17 +326,25 @@ pub enum Quality {
     /// voxels. Nearest sampling classifies one voxel either way, so there
     /// it renders exactly as `exact`.
     Preclassified,
+    /// `preclassified`, and shaded through quantised normals, as VolPack
+    /// shades: each voxel's gradient is reduced once per cell to one of 64²
+    /// directions (hemi-octahedral, two-sided), and a sample takes its
+    /// nearest voxel's direction, whose Phong factors come from a table
+    /// built once per frame (`render::normals`), instead of interpolating
+    /// a gradient and evaluating the lights per sample.
+    Fast,
 }
 
 impl Quality {
     /// Every setting, default first.
-    pub const ALL: [Quality; 2] = [Quality::Exact, Quality::Preclassified];
+    pub const ALL: [Quality; 3] = [Quality::Exact, Quality::Preclassified, Quality::Fast];
 
     /// The lowercase name (the job key's value).
     pub fn name(self) -> &'static str {
         match self {
             Quality::Exact => "exact",
             Quality::Preclassified => "preclassified",
+            Quality::Fast => "fast",
         }
     }
 

@@ -33,7 +33,7 @@ use paravol_common::job::{DatasetRef, ResolvedJob, Transport};
 use paravol_common::render::front::FtbOrder;
 use paravol_common::render::kernel::{FrameShading, RayState, Shading, Traversal};
 use paravol_common::render::sample::{Interp, sample_volume};
-use paravol_common::render::{FrameRenderer, FrameStats, RenderSettings};
+use paravol_common::render::{FrameRenderer, FrameStats, Quality, RenderSettings};
 use paravol_common::scene::{SceneSource, make_scene};
 use paravol_common::schedule::{AlgoParams, JobPlan, MsgKind, NodeId, SchedulerKind, walk_cells};
 use paravol_common::sim::{CostModel, NetworkConfig, SimConfig, SimResult, simulate};
@@ -1706,6 +1706,68 @@ fn large_finite_voxels_render_finite_pixels() {
                     .all(|p| p.iter().all(|c| c.is_finite()))
             );
             assert!(covered(&f.image) > 0);
+        }
+    }
+}
+
+/// Issue 12: the `fast` quality (quantised normals through a per-frame
+/// table, cached per thread and per process) renders the same bits for
+/// every scheduler, node count, cache size, cell size and thread count,
+/// over frames interleaved in phases (more frames than a thread caches
+/// tables for).
+#[test]
+fn i12_fast_quality_is_the_same_everywhere() {
+    let tf = shell_tf(0.05);
+    let s = RenderSettings {
+        quality: Quality::Fast,
+        ..shaded(0.97)
+    };
+    let src = capsid();
+    let cams = jumpy_path(&src, Projection::Perspective);
+    let size = (32, 32);
+    let want = truth(&src, &tf, &s, &cams, size);
+    let exact = truth(&src, &tf, &shaded(0.97), &cams, size);
+    assert!(want.iter().zip(&exact).any(|(a, b)| a.bits() != b.bits()));
+    for threads in [1, 2, 3] {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        for cell in [8, 13] {
+            let other =
+                Arc::new(SceneSource::new(make_scene("capsid", 40).unwrap(), cell).unwrap());
+            for (tile, cache) in [(16, 64 << 20), (5, 1 << 20)] {
+                let r = FrameRenderer::new(other.clone(), &tf, s.clone(), tile, cache).unwrap();
+                for (f, cam) in cams.iter().enumerate() {
+                    let img = pool.install(|| r.render(cam, size.0, size.1).unwrap().0);
+                    assert!(
+                        img.bits() == want[f].bits(),
+                        "{threads} threads, cell {cell}, tile {tile}: frame {f}"
+                    );
+                }
+            }
+        }
+    }
+    let per = cell_bytes(&src) * 9;
+    for kind in [
+        SchedulerKind::CellFlow,
+        SchedulerKind::ActiveRay,
+        SchedulerKind::RayFront,
+        SchedulerKind::Scanline,
+        SchedulerKind::Hilbert,
+    ] {
+        for nodes in [1u32, 3] {
+            for cache_cells in [10_000u64, 12] {
+                let params = AlgoParams {
+                    kind,
+                    frames_per_phase: 6,
+                    cache_bytes: cache_cells * per,
+                    ..AlgoParams::default()
+                };
+                let (_, r) = simulate_job(&src, &tf, &s, &cams, size, 8, nodes, params, false);
+                let what = format!("fast, {kind:?}, {nodes} nodes, cache {cache_cells} cells");
+                assert_frames(&r, &want, &what);
+            }
         }
     }
 }

@@ -124,6 +124,7 @@ pub fn job_to_wire(job: &ResolvedJob) -> Result<pb::ResolvedJob, WireError> {
             quality: match s.quality {
                 Quality::Exact => 0,
                 Quality::Preclassified => 1,
+                Quality::Fast => 2,
             },
         }),
         cameras: job.cameras.iter().map(camera_to_wire).collect(),
@@ -352,6 +353,7 @@ fn settings_from_wire(s: Option<pb::Sampling>) -> Result<RenderSettings, WireErr
         quality: match s.quality {
             0 => Quality::Exact,
             1 => Quality::Preclassified,
+            2 => Quality::Fast,
             q => {
                 return Err(bad(
                     "sampling.quality",

@@ -61,6 +61,8 @@ pub enum QualityArg {
     Exact,
     /// Classify voxels once, interpolate their colour and opacity.
     Preclassified,
+    /// Preclassified, shaded through quantised normals.
+    Fast,
 }
 
 /// On or off.
@@ -146,8 +148,9 @@ pub struct SamplingArgs {
     /// Early ray termination threshold (1.0 turns it off) [default: 0.99].
     #[arg(long)]
     pub early_termination: Option<f32>,
-    /// Quality setting: exact, or preclassified (voxels classified once,
-    /// classified colour and opacity interpolated; faster) [default: exact].
+    /// Quality setting: exact, preclassified (voxels classified once,
+    /// classified colour and opacity interpolated; faster), or fast
+    /// (preclassified, shaded through quantised normals) [default: exact].
     #[arg(long, value_enum)]
     pub quality: Option<QualityArg>,
     /// Transfer function: a preset (simple, capsid, density, head, bone, soft, labels) or a TOML file.
@@ -350,6 +353,7 @@ impl RenderArgs {
             spec.sampling.quality = match quality {
                 QualityArg::Exact => Quality::Exact,
                 QualityArg::Preclassified => Quality::Preclassified,
+                QualityArg::Fast => Quality::Fast,
             };
         }
         if let Some(tf) = &sampling.tf {

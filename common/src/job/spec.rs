@@ -195,10 +195,11 @@ pub struct SamplingSpec {
     pub shading: bool,
     /// Early ray termination threshold (1 or more turns it off); default 0.99.
     pub early_termination: f32,
-    /// How samples are classified: `"exact"` (default) or
+    /// How samples are classified: `"exact"` (default),
     /// `"preclassified"` (classify voxels once per job, interpolate the
     /// classified colour and opacity; faster, changes pixels where the
-    /// transfer function bends). See docs/conventions.md.
+    /// transfer function bends) or `"fast"` (preclassified, shaded through
+    /// quantised normals and a per-frame table). See docs/conventions.md.
     #[serde(skip_serializing_if = "is_default_quality")]
     pub quality: Quality,
 }

@@ -736,7 +736,7 @@ fn rejects_unknown_names() {
     check(
         &with("[sampling]\nquality = \"best\""),
         expect![[
-            r#"sampling.quality: unknown variant `best`, expected `exact` or `preclassified` (line 13, column 11)"#
+            r#"sampling.quality: unknown variant `best`, expected one of `exact`, `preclassified`, `fast` (line 13, column 11)"#
         ]],
     );
     check(

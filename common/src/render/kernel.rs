@@ -33,6 +33,7 @@ use wide::f32x4;
 use crate::camera::{FrameGeometry, RaySetup};
 use crate::cell::{CellGrid, CellId};
 use crate::render::Quality;
+use crate::render::normals::{ShadeTable, with_table};
 use crate::render::sample::{FLAT, Interp, LEAP_SHIFT, OCCUPIED, PreparedCell, floor_i32};
 
 /// The margin, in voxels, a leap keeps from its radius for the rounding of
@@ -116,7 +117,7 @@ pub struct KernelParams<'a> {
 /// Shading resolved for one frame: world light and halfway vectors, stored
 /// by component (lane `i` is light `i`; unused lanes hold zero vectors,
 /// which add exactly zero to both sums).
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct FrameShading {
     ambient: f32,
     diffuse: f32,
@@ -169,15 +170,104 @@ impl FrameShading {
         if len2 < 1e-12 {
             return rgb * self.ambient;
         }
-        let n = g * len2.sqrt().recip();
+        let (diff, spec) = self.light_sums(g * len2.sqrt().recip());
+        rgb * (self.ambient + self.diffuse * diff) + Vec3::splat(self.specular * spec)
+    }
+
+    /// The diffuse and specular sums `Σ|n·l|` and `Σ|n·h|^shininess` over
+    /// the lights for unit world normal `n` (see [`FrameShading::shade`]).
+    #[inline(always)]
+    pub fn light_sums(&self, n: Vec3) -> (f32, f32) {
         let (nx, ny, nz) = (Vec4::splat(n.x), Vec4::splat(n.y), Vec4::splat(n.z));
         let [lx, ly, lz] = self.lights;
         let [hx, hy, hz] = self.halfway;
         let diff = (nx * lx + ny * ly + nz * lz).abs();
         let spec = powi4((nx * hx + ny * hy + nz * hz).abs(), self.shininess);
-        let diff = diff.x + diff.y + diff.z;
-        let spec = spec.x + spec.y + spec.z;
-        rgb * (self.ambient + self.diffuse * diff) + Vec3::splat(self.specular * spec)
+        (diff.x + diff.y + diff.z, spec.x + spec.y + spec.z)
+    }
+
+    /// The ambient, diffuse and specular coefficients.
+    pub fn coefficients(&self) -> (f32, f32, f32) {
+        (self.ambient, self.diffuse, self.specular)
+    }
+
+    /// The reciprocal voxel spacing that turns voxel-space gradients into
+    /// world-space ones.
+    pub fn inv_spacing(&self) -> Vec3 {
+        self.inv_spacing
+    }
+}
+
+/// How the kernel shades a sample: Phong with the sample's interpolated
+/// gradient ([`FrameShading`]) or the quantised normals' table
+/// ([`ShadeTable`], [`Quality::Fast`]).
+pub trait Shader {
+    /// Shaded colour of a sample with base colour `rgb` whose lower
+    /// trilinear corner has block index `corner` in `cell`, with fractions
+    /// `f`, at position `pos`; `flat` when the corner's occupancy byte says
+    /// every gradient around it is zero. `TRILINEAR` and `PRE` are
+    /// [`composite`]'s.
+    fn shade_sample<const TRILINEAR: bool, const PRE: bool>(
+        &self,
+        rgb: Vec3,
+        cell: &PreparedCell,
+        corner: usize,
+        f: Vec3,
+        pos: Vec3,
+        flat: bool,
+    ) -> Vec3;
+}
+
+impl Shader for FrameShading {
+    #[inline(always)]
+    fn shade_sample<const TRILINEAR: bool, const PRE: bool>(
+        &self,
+        rgb: Vec3,
+        cell: &PreparedCell,
+        corner: usize,
+        f: Vec3,
+        pos: Vec3,
+        flat: bool,
+    ) -> Vec3 {
+        // A flat corner's gradient is ±0 on every axis, which shades as
+        // the zero vector.
+        if flat {
+            return self.shade(rgb, Vec3::ZERO);
+        }
+        let g = if PRE {
+            cell.stored_gradient_at(corner, f)
+        } else if TRILINEAR {
+            cell.trilinear_gradient_at(corner, f)
+        } else {
+            cell.gradient(pos, Interp::Nearest)
+        };
+        self.shade(rgb, g)
+    }
+}
+
+impl Shader for ShadeTable {
+    /// With the preclassified records (trilinear): the quantised normal of
+    /// the voxel nearest the sample (among its corner's eight, the one at
+    /// offset 1 on each axis whose fraction is at least 0.5), stored in the
+    /// cell; otherwise (nearest sampling) the quantised normal of the
+    /// sample's gradient, the voxel's.
+    #[inline(always)]
+    fn shade_sample<const TRILINEAR: bool, const PRE: bool>(
+        &self,
+        rgb: Vec3,
+        cell: &PreparedCell,
+        corner: usize,
+        f: Vec3,
+        pos: Vec3,
+        _flat: bool,
+    ) -> Vec3 {
+        if TRILINEAR && PRE {
+            self.shade_normal(rgb, cell.nearest_normal_at(corner, f))
+        } else if TRILINEAR {
+            self.shade(rgb, cell.trilinear_gradient_at(corner, f))
+        } else {
+            self.shade(rgb, cell.gradient(pos, Interp::Nearest))
+        }
     }
 }
 
@@ -594,11 +684,12 @@ pub fn march(
     stats.segments += 1;
     let start = ray.k;
     let bounds = traversal.cell_bounds(c);
+    let quality = params.lut.quality();
     // Nearest sampling classifies one voxel, so preclassification changes
     // nothing there and the exact path serves it.
-    let pre = params.lut.quality() == Quality::Preclassified && params.interp == Interp::Trilinear;
+    let pre = quality != Quality::Exact && params.interp == Interp::Trilinear;
     let owned;
-    let cell = if pre && !cell.has_records() {
+    let cell = if pre && !cell.has_records(quality) {
         // A cell prepared without the job's table (never on the renderers'
         // paths, which prepare with it): build the same records here.
         owned = cell.with_records(params.lut);
@@ -606,28 +697,51 @@ pub fn march(
     } else {
         cell
     };
-    let (end, terminated_at) = match (&params.shade, params.interp, pre) {
-        (None, Interp::Trilinear, false) => {
-            composite::<false, true, false>(ray, setup, cell, &bounds, params, None, stats)
-        }
-        (None, Interp::Trilinear, true) => {
-            composite::<false, true, true>(ray, setup, cell, &bounds, params, None, stats)
-        }
-        (None, Interp::Nearest, _) => {
-            composite::<false, false, false>(ray, setup, cell, &bounds, params, None, stats)
-        }
-        (Some(shade), Interp::Trilinear, false) => {
-            composite::<true, true, false>(ray, setup, cell, &bounds, params, Some(shade), stats)
-        }
-        (Some(shade), Interp::Trilinear, true) => {
-            composite::<true, true, true>(ray, setup, cell, &bounds, params, Some(shade), stats)
-        }
-        (Some(shade), Interp::Nearest, _) => {
-            composite::<true, false, false>(ray, setup, cell, &bounds, params, Some(shade), stats)
-        }
+    let (end, terminated_at) = match &params.shade {
+        Some(shade) if quality == Quality::Fast => with_table(shade, |table| {
+            dispatch(ray, setup, cell, &bounds, params, pre, Some(table), stats)
+        }),
+        Some(shade) => dispatch(ray, setup, cell, &bounds, params, pre, Some(shade), stats),
+        None => dispatch::<FrameShading>(ray, setup, cell, &bounds, params, pre, None, stats),
     };
     stats.samples += u64::from(terminated_at.unwrap_or(end) - start);
     !(ray.terminated || ray.k >= setup.k_end)
+}
+
+/// [`composite`] for the interpolation, the records (`pre`) and the
+/// shader (`None`: unshaded).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)] // the one call site's state, passed on
+fn dispatch<S: Shader>(
+    ray: &mut RayState,
+    setup: &RaySetup,
+    cell: &PreparedCell,
+    bounds: &CellBounds,
+    params: &KernelParams<'_>,
+    pre: bool,
+    shade: Option<&S>,
+    stats: &mut MarchStats,
+) -> (u32, Option<u32>) {
+    match (shade.is_some(), params.interp, pre) {
+        (false, Interp::Trilinear, false) => {
+            composite::<false, true, false, S>(ray, setup, cell, bounds, params, None, stats)
+        }
+        (false, Interp::Trilinear, true) => {
+            composite::<false, true, true, S>(ray, setup, cell, bounds, params, None, stats)
+        }
+        (false, Interp::Nearest, _) => {
+            composite::<false, false, false, S>(ray, setup, cell, bounds, params, None, stats)
+        }
+        (true, Interp::Trilinear, false) => {
+            composite::<true, true, false, S>(ray, setup, cell, bounds, params, shade, stats)
+        }
+        (true, Interp::Trilinear, true) => {
+            composite::<true, true, true, S>(ray, setup, cell, bounds, params, shade, stats)
+        }
+        (true, Interp::Nearest, _) => {
+            composite::<true, false, false, S>(ray, setup, cell, bounds, params, shade, stats)
+        }
+    }
 }
 
 /// Casts one ray to completion, asking `get` for each non-empty cell it
@@ -694,13 +808,13 @@ fn float_index(side: u32) -> bool {
 /// (the predicate of [`Traversal::cell_at`]); sample `ray.k` is always
 /// taken, as the caller found it in the cell.
 #[inline(always)]
-fn composite<const SHADE: bool, const TRILINEAR: bool, const PRE: bool>(
+fn composite<const SHADE: bool, const TRILINEAR: bool, const PRE: bool, S: Shader>(
     ray: &mut RayState,
     setup: &RaySetup,
     cell: &PreparedCell,
     bounds: &CellBounds,
     params: &KernelParams<'_>,
-    shade: Option<&FrameShading>,
+    shade: Option<&S>,
     stats: &mut MarchStats,
 ) -> (u32, Option<u32>) {
     let lanes = f32x4::new([0.0, 1.0, 2.0, 3.0]);
@@ -809,18 +923,8 @@ fn composite<const SHADE: bool, const TRILINEAR: bool, const PRE: bool>(
                 composited += 1;
                 let base = e.truncate();
                 let c = match shade {
-                    // A flat corner's gradient is ±0 on every axis, which
-                    // shades as the zero vector.
-                    Some(shade) if SHADE && flat => shade.shade(base, Vec3::ZERO),
                     Some(shade) if SHADE => {
-                        let g = if PRE {
-                            cell.stored_gradient_at(idx[i], f)
-                        } else if TRILINEAR {
-                            cell.trilinear_gradient_at(idx[i], f)
-                        } else {
-                            cell.gradient(pos, Interp::Nearest)
-                        };
-                        shade.shade(base, g)
+                        shade.shade_sample::<TRILINEAR, PRE>(base, cell, idx[i], f, pos, flat)
                     }
                     _ => base,
                 };

@@ -11,6 +11,7 @@
 pub mod cache;
 pub mod front;
 pub mod kernel;
+pub mod normals;
 pub mod reference;
 pub mod sample;
 

@@ -22,6 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::cell::{APRON, CellData, CellId};
 use crate::render::Quality;
+use crate::render::normals::{ZERO_NORMAL, normal_index};
 use crate::tf::Lut;
 use crate::volume::{ValueRange, Volume};
 
@@ -108,12 +109,18 @@ pub struct PreparedCell {
     /// lower trilinear corner is that voxel is transparent. Only corners in
     /// `1..=side-3` are ever looked up (see [`corner_occupancy`]).
     occupancy: Vec<u8>,
-    /// For [`Quality::Preclassified`] (empty otherwise): per block voxel
+    /// For [`Quality::Preclassified`] and [`Quality::Fast`] (empty
+    /// otherwise): per block voxel
     /// its classification (`Lut::lookup` of its value: colour and
     /// corrected opacity) and its central-difference gradient
     /// `(gx, gy, gz, 0)` (0 on the block's outer layer, which no corner
     /// reads), interleaved so a corner's x neighbour is in the same line.
     records: Vec<[Vec4; 2]>,
+    /// For [`Quality::Fast`] (empty otherwise): per block voxel the
+    /// quantised direction of its central-difference gradient
+    /// ([`normal_index`]; [`ZERO_NORMAL`] on the block's outer layer, which
+    /// no sample's nearest voxel is).
+    normals: Vec<u16>,
 }
 
 impl PreparedCell {
@@ -132,9 +139,13 @@ impl PreparedCell {
             }
         };
         let records = match lut {
-            Some(lut) if lut.quality() == Quality::Preclassified => {
+            Some(lut) if lut.quality() != Quality::Exact => {
                 classified_records(&values, side as usize, lut)
             }
+            _ => Vec::new(),
+        };
+        let normals = match lut {
+            Some(lut) if lut.quality() == Quality::Fast => voxel_normals(&values, side as usize),
             _ => Vec::new(),
         };
         let origin = cell.origin();
@@ -148,6 +159,7 @@ impl PreparedCell {
             values,
             occupancy,
             records,
+            normals,
         }
     }
 
@@ -157,21 +169,45 @@ impl PreparedCell {
             + self.values.len() * 4
             + self.occupancy.len()
             + self.records.len() * std::mem::size_of::<[Vec4; 2]>()
+            + self.normals.len() * 2
     }
 
-    /// Whether the cell holds the preclassified records of
-    /// [`Quality::Preclassified`].
-    pub fn has_records(&self) -> bool {
-        !self.records.is_empty()
+    /// Whether the cell holds what `quality` samples beyond the values:
+    /// the preclassified records ([`Quality::Preclassified`]), and the
+    /// quantised normals ([`Quality::Fast`]).
+    pub fn has_records(&self, quality: Quality) -> bool {
+        match quality {
+            Quality::Exact => true,
+            Quality::Preclassified => !self.records.is_empty(),
+            Quality::Fast => !self.records.is_empty() && !self.normals.is_empty(),
+        }
     }
 
-    /// This cell with the preclassified records for `lut` (the same records
-    /// [`PreparedCell::new`] stores for a preclassified table).
+    /// This cell with the records for `lut` (the same records
+    /// [`PreparedCell::new`] stores for its quality setting).
     pub fn with_records(&self, lut: &Lut) -> PreparedCell {
+        let s = self.side as usize;
         PreparedCell {
-            records: classified_records(&self.values, self.side as usize, lut),
+            records: classified_records(&self.values, s, lut),
+            normals: match lut.quality() {
+                Quality::Fast => voxel_normals(&self.values, s),
+                _ => Vec::new(),
+            },
             ..self.clone()
         }
+    }
+
+    /// The quantised normal of the voxel nearest a sample with lower corner
+    /// at block index `base` and fractions `f`: the corner's neighbour at
+    /// offset 1 on each axis whose fraction is at least 0.5.
+    #[inline(always)]
+    pub(crate) fn nearest_normal_at(&self, base: usize, f: Vec3) -> u16 {
+        let s = self.side as usize;
+        let i = base
+            + usize::from(f.x >= 0.5)
+            + usize::from(f.y >= 0.5) * s
+            + usize::from(f.z >= 0.5) * s * s;
+        self.normals[i]
     }
 
     /// Trilinear interpolation of the stored classifications (colour and
@@ -436,6 +472,20 @@ fn classified_records(values: &[f32], s: usize, lut: &Lut) -> Vec<[Vec4; 2]> {
     records
 }
 
+/// The normals of [`PreparedCell::normals`] for a block of side `s`.
+fn voxel_normals(values: &[f32], s: usize) -> Vec<u16> {
+    let mut normals = vec![ZERO_NORMAL; values.len()];
+    for z in 1..s.saturating_sub(1) {
+        for y in 1..s - 1 {
+            for x in 1..s - 1 {
+                let i = (z * s + y) * s + x;
+                normals[i] = normal_index(corner_gradient(values, i, s, s * s).into());
+            }
+        }
+    }
+    normals
+}
+
 /// Adds the leap radii ([`LEAP_SHIFT`]) to a block's occupancy bytes:
 /// per transparent corner `c`, `R = min(d - 1, f)` with `d` the Chebyshev
 /// distance to the nearest occupied corner (capped) and `f` the distance
@@ -659,7 +709,7 @@ mod tests {
         let grid = CellGrid::new(dims, 5).unwrap();
         for id in grid.ids() {
             let cell = PreparedCell::new(&cut_cell(&vol, &grid, id), Some(&lut));
-            assert!(cell.has_records());
+            assert!(cell.has_records(Quality::Preclassified));
             let s = cell.side as i32;
             for (i, &v) in cell.values.iter().enumerate() {
                 assert_eq!(cell.records[i][0], lut.lookup_vec4(v));

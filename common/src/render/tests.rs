@@ -63,6 +63,10 @@ fn render_whole_volume(
         .shading
         .as_ref()
         .map(|s| FrameShading::new(s, &geometry, volume.spacing()));
+    let table = shade
+        .as_ref()
+        .filter(|_| settings.quality == Quality::Fast)
+        .map(super::normals::ShadeTable::new);
     let threshold = settings.kernel_threshold();
     let bg = Vec3::from(settings.background);
     let mut img = Image::new(width, height, [0.0; 4]);
@@ -73,7 +77,7 @@ fn render_whole_volume(
                 for k in setup.k_first..setup.k_end {
                     let pos = setup.position(k, geometry.dt);
                     let r = sample_volume(volume, pos, settings.interp, shade.is_some());
-                    let e = if settings.quality == Quality::Preclassified
+                    let e = if settings.quality != Quality::Exact
                         && settings.interp == Interp::Trilinear
                     {
                         classified_whole_volume(volume, &lut, pos).to_array()
@@ -84,9 +88,20 @@ fn render_whole_volume(
                         continue;
                     }
                     let base = Vec3::new(e[0], e[1], e[2]);
-                    let c = match &shade {
-                        None => base,
-                        Some(s) => s.shade(base, Vec3::new(r.y, r.z, r.w)),
+                    let g = Vec3::new(r.y, r.z, r.w);
+                    let c = match (&table, &shade) {
+                        (Some(t), _) if settings.interp == Interp::Trilinear => {
+                            // The gradient of the voxel nearest the sample.
+                            let (i, f) = super::sample::split(pos);
+                            let near = glam::BVec3::new(f.x >= 0.5, f.y >= 0.5, f.z >= 0.5);
+                            let v =
+                                i + glam::IVec3::select(near, glam::IVec3::ONE, glam::IVec3::ZERO);
+                            let r = sample_volume(volume, v.as_vec3() + 0.5, Interp::Nearest, true);
+                            t.shade(base, Vec3::new(r.y, r.z, r.w))
+                        }
+                        (Some(t), _) => t.shade(base, g),
+                        (None, Some(s)) => s.shade(base, g),
+                        (None, None) => base,
                     };
                     let w = (1.0 - ray.alpha) * e[3];
                     ray.rgb += c * w;
@@ -185,7 +200,8 @@ fn frames_do_not_depend_on_tile_or_cell_size() {
 /// tile sizes 1, 7, 16, 64 and cell sizes 8, 13, 32, from a scene or a
 /// volume, both projections, shaded or not, and they equal the setting's
 /// whole-volume definition; preclassified differs from exact, except with
-/// nearest sampling, where it is the same image.
+/// nearest sampling, where it is the same image; fast is preclassified
+/// where nothing is shaded and differs from it where something is.
 #[test]
 fn i12_quality_settings_do_not_depend_on_tile_or_cell_size() {
     let scene = make_scene("capsid", 36).unwrap();
@@ -208,41 +224,52 @@ fn i12_quality_settings_do_not_depend_on_tile_or_cell_size() {
             (Interp::Nearest, true),
         ] {
             let exact = settings(interp, shaded);
-            let s = RenderSettings {
-                quality: Quality::Preclassified,
-                ..exact.clone()
-            };
-            let truth = render_whole_volume(&volume, &tf, &s, &cam, w, h);
             let exact_truth = render_whole_volume(&volume, &tf, &exact, &cam, w, h);
-            assert!(truth.pixels.iter().any(|p| p[3] > 0.1));
-            if interp == Interp::Nearest {
-                assert_eq!(truth.bits(), exact_truth.bits());
-            } else {
-                assert_ne!(truth.bits(), exact_truth.bits(), "{projection:?} {shaded}");
-                let e = compare(&truth, &exact_truth).unwrap();
-                assert!(
-                    e.psnr_db > 30.0,
-                    "preclassified is {:.1} dB from exact",
-                    e.psnr_db
-                );
-            }
-            for cell in [8, 13, 32] {
-                let from_scene: Arc<dyn CellSource> =
-                    Arc::new(SceneSource::new(scene.clone(), cell).unwrap());
-                let from_volume: Arc<dyn CellSource> =
-                    Arc::new(VolumeSource::new(volume.clone(), cell, "v").unwrap());
-                for tile in [1, 7, 16, 64] {
-                    let src = if tile % 2 == 0 {
-                        &from_scene
-                    } else {
-                        &from_volume
-                    };
-                    let img = render_with(src.clone(), &tf, &s, tile, &cam, w, h);
-                    assert_eq!(
-                        img.bits(),
-                        truth.bits(),
-                        "{projection:?} {interp:?} shaded {shaded} cell {cell} tile {tile}"
+            let mut pre_truth = None;
+            for quality in [Quality::Preclassified, Quality::Fast] {
+                let s = RenderSettings {
+                    quality,
+                    ..exact.clone()
+                };
+                let truth = render_whole_volume(&volume, &tf, &s, &cam, w, h);
+                assert!(truth.pixels.iter().any(|p| p[3] > 0.1));
+                if quality == Quality::Preclassified && interp == Interp::Nearest {
+                    assert_eq!(truth.bits(), exact_truth.bits());
+                } else {
+                    assert_ne!(truth.bits(), exact_truth.bits(), "{projection:?} {shaded}");
+                    let e = compare(&truth, &exact_truth).unwrap();
+                    // A small volume, a dense function: nearest-voxel normals
+                    // (fast) cost a few dB more than preclassification alone.
+                    let bound = if quality == Quality::Fast { 26.0 } else { 30.0 };
+                    assert!(
+                        e.psnr_db > bound,
+                        "{quality:?} is {:.1} dB from exact",
+                        e.psnr_db
                     );
+                }
+                match &pre_truth {
+                    None => pre_truth = Some(truth.clone()),
+                    Some(pre) if shaded => assert_ne!(truth.bits(), pre.bits()),
+                    Some(pre) => assert_eq!(truth.bits(), pre.bits()),
+                }
+                for cell in [8, 13, 32] {
+                    let from_scene: Arc<dyn CellSource> =
+                        Arc::new(SceneSource::new(scene.clone(), cell).unwrap());
+                    let from_volume: Arc<dyn CellSource> =
+                        Arc::new(VolumeSource::new(volume.clone(), cell, "v").unwrap());
+                    for tile in [1, 7, 16, 64] {
+                        let src = if tile % 2 == 0 {
+                            &from_scene
+                        } else {
+                            &from_volume
+                        };
+                        let img = render_with(src.clone(), &tf, &s, tile, &cam, w, h);
+                        assert_eq!(
+                            img.bits(),
+                            truth.bits(),
+                            "{quality:?} {projection:?} {interp:?} shaded {shaded} cell {cell} tile {tile}"
+                        );
+                    }
                 }
             }
         }
@@ -613,4 +640,36 @@ fn i12_pole_frames_are_the_limit_and_turn() {
         "pole frames do not turn: {:.1} dB",
         e.psnr_db
     );
+}
+
+/// Issue 12: the `fast` quality (preclassified + quantised normals) changes
+/// pixels only within a stated bound on capsid 64³: against the f64
+/// reference it stays above 42 dB and loses at most 4 dB against
+/// `preclassified` (measured: about 43.9 dB against 47.1 dB), for both
+/// projections.
+#[test]
+fn i12_fast_quality_stays_close_to_the_reference() {
+    let scene = make_scene("capsid", 64).unwrap();
+    let src: Arc<dyn CellSource> = Arc::new(SceneSource::new(scene, 16).unwrap());
+    let tf = preset("capsid", ValueRange::new(0.0, 255.0)).unwrap();
+    let exact = RenderSettings::default();
+    let (w, h) = (64, 64);
+    for projection in [Projection::Orthographic, Projection::Perspective] {
+        let cam = cameras(src.grid().dims(), projection, 1)[0];
+        let reference = render_reference(src.as_ref(), &tf, &exact, &cam, w, h, 0.25).unwrap();
+        let psnr = |quality| {
+            let s = RenderSettings {
+                quality,
+                ..exact.clone()
+            };
+            let img = render_with(src.clone(), &tf, &s, 16, &cam, w, h);
+            compare(&img, &reference).unwrap().psnr_db
+        };
+        let (pre, fast) = (psnr(Quality::Preclassified), psnr(Quality::Fast));
+        assert!(
+            fast > 42.0 && fast > pre - 4.0,
+            "{projection:?}: fast {fast:.2} dB, preclassified {pre:.2} dB, exact {:.2} dB",
+            psnr(Quality::Exact)
+        );
+    }
 }

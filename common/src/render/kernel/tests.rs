@@ -73,8 +73,12 @@ fn i12_preclassified_cells_without_records_march_alike() {
             .collect()
     };
     let (with, without) = (prepare(Some(&lut)), prepare(None));
-    assert!(with.iter().all(|c| c.has_records()));
-    assert!(!without.iter().any(|c| c.has_records()));
+    assert!(with.iter().all(|c| c.has_records(Quality::Preclassified)));
+    assert!(
+        !without
+            .iter()
+            .any(|c| c.has_records(Quality::Preclassified))
+    );
     let empty = with.iter().map(|c| lut.is_transparent(c.range)).collect();
     let traversal = Traversal::new(grid, empty);
     let camera = ViewPath::orbit(Axis::Y, 23.0, 1.0, 1).cameras(
