@@ -14,8 +14,8 @@ use std::sync::Arc;
 use glam::Vec3;
 use paravol_common::camera::{Axis, Camera, Framing, Projection, ViewPath};
 use paravol_common::cell::{CellId, DEFAULT_CELL_SIZE};
-use paravol_common::render::kernel::Shading;
 use paravol_common::render::sample::PreparedCell;
+use paravol_common::render::shading::Shading;
 use paravol_common::render::{FrameRenderer, Quality, RenderSettings};
 use paravol_common::scene::{SceneSource, make_scene};
 use paravol_common::source::CellSource;
@@ -32,7 +32,7 @@ fn main() {
         .ok()
         .and_then(|s| s.parse::<usize>().ok())
     {
-        // `PARAVOL_PROFILE_QUALITY=preclassified` (or `fast`) profiles that
+        // `PARAVOL_PROFILE_QUALITY=preclassified` (or `quantised`) profiles that
         // setting.
         let quality = std::env::var("PARAVOL_PROFILE_QUALITY")
             .ok()
@@ -127,7 +127,7 @@ fn frame_setup(quality: Quality) -> Frame {
 
 /// One whole frame (all threads), cells cached after the first frame, for
 /// each quality setting.
-#[divan::bench(sample_count = 10, sample_size = 1, args = ["exact", "preclassified", "fast"])]
+#[divan::bench(sample_count = 10, sample_size = 1, args = ["exact", "preclassified", "quantised"])]
 fn frame_capsid(bencher: divan::Bencher, quality: &str) {
     let frame = frame_setup(Quality::from_name(quality).expect("a quality setting"));
     let mut i = 0usize;

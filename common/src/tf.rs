@@ -332,19 +332,19 @@ pub enum Quality {
     /// nearest voxel's direction, whose Phong factors come from a table
     /// built once per frame (`render::normals`), instead of interpolating
     /// a gradient and evaluating the lights per sample.
-    Fast,
+    Quantised,
 }
 
 impl Quality {
     /// Every setting, default first.
-    pub const ALL: [Quality; 3] = [Quality::Exact, Quality::Preclassified, Quality::Fast];
+    pub const ALL: [Quality; 3] = [Quality::Exact, Quality::Preclassified, Quality::Quantised];
 
     /// The lowercase name (the job key's value).
     pub fn name(self) -> &'static str {
         match self {
             Quality::Exact => "exact",
             Quality::Preclassified => "preclassified",
-            Quality::Fast => "fast",
+            Quality::Quantised => "quantised",
         }
     }
 

@@ -31,8 +31,9 @@ use paravol_common::cell::CellId;
 use paravol_common::image::Image;
 use paravol_common::job::{DatasetRef, ResolvedJob, Transport};
 use paravol_common::render::front::FtbOrder;
-use paravol_common::render::kernel::{FrameShading, RayState, Shading, Traversal};
+use paravol_common::render::kernel::{RayState, Traversal};
 use paravol_common::render::sample::{Interp, sample_volume};
+use paravol_common::render::shading::{FrameShading, Shading};
 use paravol_common::render::{FrameRenderer, FrameStats, Quality, RenderSettings};
 use paravol_common::scene::{SceneSource, make_scene};
 use paravol_common::schedule::{AlgoParams, JobPlan, MsgKind, NodeId, SchedulerKind, walk_cells};
@@ -1710,16 +1711,16 @@ fn large_finite_voxels_render_finite_pixels() {
     }
 }
 
-/// Issue 12: the `fast` quality (quantised normals through a per-frame
+/// Issue 12: the `quantised` quality (quantised normals through a per-frame
 /// table, cached per thread and per process) renders the same bits for
 /// every scheduler, node count, cache size, cell size and thread count,
 /// over frames interleaved in phases (more frames than a thread caches
 /// tables for).
 #[test]
-fn i12_fast_quality_is_the_same_everywhere() {
+fn i12_quantised_quality_is_the_same_everywhere() {
     let tf = shell_tf(0.05);
     let s = RenderSettings {
-        quality: Quality::Fast,
+        quality: Quality::Quantised,
         ..shaded(0.97)
     };
     let src = capsid();
@@ -1765,7 +1766,7 @@ fn i12_fast_quality_is_the_same_everywhere() {
                     ..AlgoParams::default()
                 };
                 let (_, r) = simulate_job(&src, &tf, &s, &cams, size, 8, nodes, params, false);
-                let what = format!("fast, {kind:?}, {nodes} nodes, cache {cache_cells} cells");
+                let what = format!("quantised, {kind:?}, {nodes} nodes, cache {cache_cells} cells");
                 assert_frames(&r, &want, &what);
             }
         }

@@ -21,8 +21,8 @@ use paravol_common::job::{
     MAX_FRAMES_PER_PHASE, MAX_IMAGE_SIDE, MAX_NAME_CHARS, MAX_PREFETCH_WINDOW, MAX_SCENE_SIZE,
     MAX_TILE_SIZE, ResolvedJob,
 };
-use paravol_common::render::kernel::Shading;
 use paravol_common::render::sample::Interp;
+use paravol_common::render::shading::Shading;
 use paravol_common::render::{Quality, RenderSettings};
 use paravol_common::schedule::{AlgoParams, SchedulerKind};
 use paravol_common::tf::TransferFunction;
@@ -124,7 +124,7 @@ pub fn job_to_wire(job: &ResolvedJob) -> Result<pb::ResolvedJob, WireError> {
             quality: match s.quality {
                 Quality::Exact => 0,
                 Quality::Preclassified => 1,
-                Quality::Fast => 2,
+                Quality::Quantised => 2,
             },
         }),
         cameras: job.cameras.iter().map(camera_to_wire).collect(),
@@ -353,7 +353,7 @@ fn settings_from_wire(s: Option<pb::Sampling>) -> Result<RenderSettings, WireErr
         quality: match s.quality {
             0 => Quality::Exact,
             1 => Quality::Preclassified,
-            2 => Quality::Fast,
+            2 => Quality::Quantised,
             q => {
                 return Err(bad(
                     "sampling.quality",

@@ -62,7 +62,7 @@ pub enum QualityArg {
     /// Classify voxels once, interpolate their colour and opacity.
     Preclassified,
     /// Preclassified, shaded through quantised normals.
-    Fast,
+    Quantised,
 }
 
 /// On or off.
@@ -353,7 +353,7 @@ impl RenderArgs {
             spec.sampling.quality = match quality {
                 QualityArg::Exact => Quality::Exact,
                 QualityArg::Preclassified => Quality::Preclassified,
-                QualityArg::Fast => Quality::Fast,
+                QualityArg::Quantised => Quality::Quantised,
             };
         }
         if let Some(tf) = &sampling.tf {

@@ -310,12 +310,12 @@ pub(super) fn check_cache(cache: ByteSize, cell_size: u32) -> Result<(), JobErro
 
 /// Bytes of the preclassified records a prepared cell of `cell_size` holds
 /// besides its values ([`Quality::Preclassified`]: 32 per block voxel;
-/// [`Quality::Fast`]: 34, with the quantised normals).
+/// [`Quality::Quantised`]: 34, with the quantised normals).
 pub(super) fn quality_record_bytes(quality: Quality, cell_size: u32) -> u64 {
     match quality {
         Quality::Exact => 0,
         Quality::Preclassified => (u64::from(cell_size) + 2 * u64::from(APRON)).pow(3) * 32,
-        Quality::Fast => (u64::from(cell_size) + 2 * u64::from(APRON)).pow(3) * 34,
+        Quality::Quantised => (u64::from(cell_size) + 2 * u64::from(APRON)).pow(3) * 34,
     }
 }
 

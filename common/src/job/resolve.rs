@@ -30,7 +30,7 @@ use crate::camera::{Camera, FrameGeometry};
 use crate::cell::DEFAULT_CELL_SIZE;
 use crate::format;
 use crate::render::RenderSettings;
-use crate::render::kernel::Shading;
+use crate::render::shading::Shading;
 use crate::scene::{SceneSource, make_scene};
 use crate::schedule::params::AlgoParams;
 use crate::source::{CellSource, VolumeSource};

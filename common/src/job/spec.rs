@@ -198,7 +198,7 @@ pub struct SamplingSpec {
     /// How samples are classified: `"exact"` (default),
     /// `"preclassified"` (classify voxels once per job, interpolate the
     /// classified colour and opacity; faster, changes pixels where the
-    /// transfer function bends) or `"fast"` (preclassified, shaded through
+    /// transfer function bends) or `"quantised"` (preclassified, shaded through
     /// quantised normals and a per-frame table). See docs/conventions.md.
     #[serde(skip_serializing_if = "is_default_quality")]
     pub quality: Quality,

@@ -15,8 +15,8 @@ use crate::camera::{Axis, Projection, ViewPath};
 use crate::cell::DEFAULT_CELL_SIZE;
 use crate::format::test_util::{TempDir, temp_dir};
 use crate::render::RenderSettings;
-use crate::render::kernel::Shading;
 use crate::render::sample::Interp;
+use crate::render::shading::Shading;
 use crate::scene::{SceneSource, make_scene};
 use crate::schedule::params::{AlgoParams, SchedulerKind};
 use crate::source::CellSource;
@@ -736,7 +736,7 @@ fn rejects_unknown_names() {
     check(
         &with("[sampling]\nquality = \"best\""),
         expect![[
-            r#"sampling.quality: unknown variant `best`, expected one of `exact`, `preclassified`, `fast` (line 13, column 11)"#
+            r#"sampling.quality: unknown variant `best`, expected one of `exact`, `preclassified`, `quantised` (line 13, column 11)"#
         ]],
     );
     check(

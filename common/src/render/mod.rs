@@ -14,6 +14,7 @@ pub mod kernel;
 pub mod normals;
 pub mod reference;
 pub mod sample;
+pub mod shading;
 
 use std::sync::Arc;
 
@@ -26,8 +27,9 @@ use crate::cell::CellId;
 use crate::image::Image;
 use crate::render::cache::{CacheStats, CellCache};
 use crate::render::front::{FtbOrder, RayQueues};
-use crate::render::kernel::{FrameShading, KernelParams, MarchStats, RayState, Shading, Traversal};
+use crate::render::kernel::{KernelParams, MarchStats, RayState, Traversal};
 use crate::render::sample::Interp;
+use crate::render::shading::{FrameShading, Shading};
 use crate::source::{CellSource, SourceError};
 use crate::tf::{Lut, TfError, TransferFunction};
 use crate::tile::{TileGrid, TileOrder, TileRect};

@@ -1,4 +1,4 @@
-//! Quantised normals and the per-frame shading table of [`Quality::Fast`]
+//! Quantised normals and the per-frame shading table of [`Quality::Quantised`]
 //! (as VolPack shades): each voxel's gradient is reduced to one of
 //! `NORMAL_BINS²` directions once per cell, and a sample is shaded by
 //! looking up the Phong factors of its nearest voxel's direction, computed
@@ -20,14 +20,14 @@
 //!   hemi-octahedral map (`u = x / |g|₁`, `v = y / |g|₁`, bins over `u + v`
 //!   and `u - v`); a zero gradient shades as ambient only, as in `exact`.
 //!
-//! [`Quality::Fast`]: crate::render::Quality::Fast
+//! [`Quality::Quantised`]: crate::render::Quality::Quantised
 
 use std::cell::RefCell;
 use std::sync::{Arc, Mutex, PoisonError};
 
 use glam::Vec3;
 
-use crate::render::kernel::FrameShading;
+use crate::render::shading::FrameShading;
 
 /// Bins per side of the direction square (`NORMAL_BINS²` directions,
 /// about 2.8° apart).
@@ -167,7 +167,7 @@ fn shared_table(shade: &FrameShading) -> Arc<ShadeTable> {
 mod tests {
     use super::*;
     use crate::camera::{Axis, FrameGeometry, Projection, ViewPath};
-    use crate::render::kernel::Shading;
+    use crate::render::shading::Shading;
     use glam::UVec3;
 
     fn frame_shading(deg: f32) -> FrameShading {

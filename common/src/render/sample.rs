@@ -109,14 +109,14 @@ pub struct PreparedCell {
     /// lower trilinear corner is that voxel is transparent. Only corners in
     /// `1..=side-3` are ever looked up (see [`corner_occupancy`]).
     occupancy: Vec<u8>,
-    /// For [`Quality::Preclassified`] and [`Quality::Fast`] (empty
+    /// For [`Quality::Preclassified`] and [`Quality::Quantised`] (empty
     /// otherwise): per block voxel
     /// its classification (`Lut::lookup` of its value: colour and
     /// corrected opacity) and its central-difference gradient
     /// `(gx, gy, gz, 0)` (0 on the block's outer layer, which no corner
     /// reads), interleaved so a corner's x neighbour is in the same line.
     records: Vec<[Vec4; 2]>,
-    /// For [`Quality::Fast`] (empty otherwise): per block voxel the
+    /// For [`Quality::Quantised`] (empty otherwise): per block voxel the
     /// quantised direction of its central-difference gradient
     /// ([`normal_index`]; [`ZERO_NORMAL`] on the block's outer layer, which
     /// no sample's nearest voxel is).
@@ -145,7 +145,9 @@ impl PreparedCell {
             _ => Vec::new(),
         };
         let normals = match lut {
-            Some(lut) if lut.quality() == Quality::Fast => voxel_normals(&values, side as usize),
+            Some(lut) if lut.quality() == Quality::Quantised => {
+                voxel_normals(&values, side as usize)
+            }
             _ => Vec::new(),
         };
         let origin = cell.origin();
@@ -174,12 +176,12 @@ impl PreparedCell {
 
     /// Whether the cell holds what `quality` samples beyond the values:
     /// the preclassified records ([`Quality::Preclassified`]), and the
-    /// quantised normals ([`Quality::Fast`]).
+    /// quantised normals ([`Quality::Quantised`]).
     pub fn has_records(&self, quality: Quality) -> bool {
         match quality {
             Quality::Exact => true,
             Quality::Preclassified => !self.records.is_empty(),
-            Quality::Fast => !self.records.is_empty() && !self.normals.is_empty(),
+            Quality::Quantised => !self.records.is_empty() && !self.normals.is_empty(),
         }
     }
 
@@ -190,7 +192,7 @@ impl PreparedCell {
         PreparedCell {
             records: classified_records(&self.values, s, lut),
             normals: match lut.quality() {
-                Quality::Fast => voxel_normals(&self.values, s),
+                Quality::Quantised => voxel_normals(&self.values, s),
                 _ => Vec::new(),
             },
             ..self.clone()

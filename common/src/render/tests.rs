@@ -5,9 +5,9 @@ use std::sync::Arc;
 
 use glam::{UVec3, Vec3};
 
-use super::kernel::{FrameShading, Shading};
 use super::reference::render_reference;
 use super::sample::{Interp, sample_volume};
+use super::shading::{FrameShading, Shading};
 use super::*;
 use crate::camera::{Axis, Projection, ViewPath};
 use crate::image::compare;
@@ -65,7 +65,7 @@ fn render_whole_volume(
         .map(|s| FrameShading::new(s, &geometry, volume.spacing()));
     let table = shade
         .as_ref()
-        .filter(|_| settings.quality == Quality::Fast)
+        .filter(|_| settings.quality == Quality::Quantised)
         .map(super::normals::ShadeTable::new);
     let threshold = settings.kernel_threshold();
     let bg = Vec3::from(settings.background);
@@ -200,7 +200,7 @@ fn frames_do_not_depend_on_tile_or_cell_size() {
 /// tile sizes 1, 7, 16, 64 and cell sizes 8, 13, 32, from a scene or a
 /// volume, both projections, shaded or not, and they equal the setting's
 /// whole-volume definition; preclassified differs from exact, except with
-/// nearest sampling, where it is the same image; fast is preclassified
+/// nearest sampling, where it is the same image; quantised is preclassified
 /// where nothing is shaded and differs from it where something is.
 #[test]
 fn i12_quality_settings_do_not_depend_on_tile_or_cell_size() {
@@ -226,7 +226,7 @@ fn i12_quality_settings_do_not_depend_on_tile_or_cell_size() {
             let exact = settings(interp, shaded);
             let exact_truth = render_whole_volume(&volume, &tf, &exact, &cam, w, h);
             let mut pre_truth = None;
-            for quality in [Quality::Preclassified, Quality::Fast] {
+            for quality in [Quality::Preclassified, Quality::Quantised] {
                 let s = RenderSettings {
                     quality,
                     ..exact.clone()
@@ -239,8 +239,12 @@ fn i12_quality_settings_do_not_depend_on_tile_or_cell_size() {
                     assert_ne!(truth.bits(), exact_truth.bits(), "{projection:?} {shaded}");
                     let e = compare(&truth, &exact_truth).unwrap();
                     // A small volume, a dense function: nearest-voxel normals
-                    // (fast) cost a few dB more than preclassification alone.
-                    let bound = if quality == Quality::Fast { 26.0 } else { 30.0 };
+                    // (quantised) cost a few dB more than preclassification alone.
+                    let bound = if quality == Quality::Quantised {
+                        26.0
+                    } else {
+                        30.0
+                    };
                     assert!(
                         e.psnr_db > bound,
                         "{quality:?} is {:.1} dB from exact",
@@ -529,7 +533,7 @@ fn label_volume(n: u32) -> Arc<Volume> {
     Arc::new(Volume::new(UVec3::splat(n), Vec3::ONE, VoxelData::U8(data)).unwrap())
 }
 
-/// Issue 12: on a label map with steps at 1 and 2 the fast renderer agrees
+/// Issue 12: on a label map with steps at 1 and 2 the quantised quality agrees
 /// with the f64 reference on the same lattice (the table interpolated
 /// across the steps and gave about 22 dB).
 #[test]
@@ -546,7 +550,7 @@ fn i12_label_map_matches_the_reference() {
             [2.0, 0.2, 0.4, 1.0],
         ],
     };
-    // The reference samples trilinearly; so does the fast path here.
+    // The reference samples trilinearly; so does the quantised path here.
     for shaded in [false, true] {
         let s = RenderSettings {
             early_termination: 1.0,
@@ -642,13 +646,13 @@ fn i12_pole_frames_are_the_limit_and_turn() {
     );
 }
 
-/// Issue 12: the `fast` quality (preclassified + quantised normals) changes
+/// Issue 12: the `quantised` quality (preclassified + quantised normals) changes
 /// pixels only within a stated bound on capsid 64³: against the f64
 /// reference it stays above 42 dB and loses at most 4 dB against
 /// `preclassified` (measured: about 43.9 dB against 47.1 dB), for both
 /// projections.
 #[test]
-fn i12_fast_quality_stays_close_to_the_reference() {
+fn i12_quantised_quality_stays_close_to_the_reference() {
     let scene = make_scene("capsid", 64).unwrap();
     let src: Arc<dyn CellSource> = Arc::new(SceneSource::new(scene, 16).unwrap());
     let tf = preset("capsid", ValueRange::new(0.0, 255.0)).unwrap();
@@ -665,10 +669,10 @@ fn i12_fast_quality_stays_close_to_the_reference() {
             let img = render_with(src.clone(), &tf, &s, 16, &cam, w, h);
             compare(&img, &reference).unwrap().psnr_db
         };
-        let (pre, fast) = (psnr(Quality::Preclassified), psnr(Quality::Fast));
+        let (pre, quantised) = (psnr(Quality::Preclassified), psnr(Quality::Quantised));
         assert!(
-            fast > 42.0 && fast > pre - 4.0,
-            "{projection:?}: fast {fast:.2} dB, preclassified {pre:.2} dB, exact {:.2} dB",
+            quantised > 42.0 && quantised > pre - 4.0,
+            "{projection:?}: quantised {quantised:.2} dB, preclassified {pre:.2} dB, exact {:.2} dB",
             psnr(Quality::Exact)
         );
     }

@@ -21,7 +21,8 @@ use std::collections::VecDeque;
 
 use crate::cell::CellId;
 use crate::render::cache::IdMap;
-use crate::render::kernel::{FrameShading, MarchStats};
+use crate::render::kernel::MarchStats;
+use crate::render::shading::FrameShading;
 use crate::schedule::cells::Policy;
 use crate::schedule::phase::RAY_UNITS;
 use crate::schedule::{

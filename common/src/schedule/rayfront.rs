@@ -45,7 +45,8 @@ use rayon::prelude::*;
 
 use crate::cell::CellId;
 use crate::render::front::{FtbOrder, RayQueues};
-use crate::render::kernel::{FrameShading, KernelParams, MarchStats};
+use crate::render::kernel::{KernelParams, MarchStats};
+use crate::render::shading::FrameShading;
 use crate::schedule::phase::{RAY_UNITS, WALK_UNITS};
 use crate::schedule::{
     Action, Ctx, Phase, PhasePoll, TileSink, Work, background, tag, untag, walk_cells,

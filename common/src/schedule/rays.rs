@@ -8,7 +8,8 @@
 //! when, never how.
 
 use crate::cell::CellId;
-use crate::render::kernel::{FrameShading, MarchStats, Traversal};
+use crate::render::kernel::{MarchStats, Traversal};
+use crate::render::shading::FrameShading;
 use crate::schedule::cells::CellManager;
 use crate::schedule::phase::{Ctx, PhasePoll, RAY_UNITS, Work};
 use crate::schedule::plan::JobPlan;
@@ -217,13 +218,13 @@ impl OwnedRay {
 pub fn frame_params(
     plan: &JobPlan,
     frame: u32,
-) -> (f32, Option<crate::render::kernel::FrameShading>) {
+) -> (f32, Option<crate::render::shading::FrameShading>) {
     let g = &plan.frames[frame as usize];
     let shade = plan
         .settings
         .shading
         .as_ref()
-        .map(|s| crate::render::kernel::FrameShading::new(s, g, plan.spacing));
+        .map(|s| crate::render::shading::FrameShading::new(s, g, plan.spacing));
     (g.dt, shade)
 }
 
@@ -231,7 +232,7 @@ pub fn frame_params(
 pub fn kernel_params(
     plan: &JobPlan,
     dt: f32,
-    shade: Option<crate::render::kernel::FrameShading>,
+    shade: Option<crate::render::shading::FrameShading>,
 ) -> crate::render::kernel::KernelParams<'_> {
     crate::render::kernel::KernelParams {
         lut: &plan.lut,

@@ -8,7 +8,7 @@ use proptest::prelude::*;
 
 use super::*;
 use crate::camera::{Axis, Camera, Keyframe, Projection, ViewPath};
-use crate::render::kernel::Shading;
+use crate::render::shading::Shading;
 use crate::render::{FrameRenderer, RenderSettings};
 use crate::scene::{SceneSource, make_scene};
 use crate::schedule::{AlgoParams, SchedulerKind};
