@@ -33,70 +33,14 @@ use wide::f32x4;
 use crate::camera::{FrameGeometry, RaySetup};
 use crate::cell::{CellGrid, CellId};
 use crate::render::Quality;
+use crate::render::normals::{ShadeTable, with_table};
 use crate::render::sample::{FLAT, Interp, LEAP_SHIFT, OCCUPIED, PreparedCell, floor_i32};
+use crate::render::shading::FrameShading;
+use crate::tf::Lut;
 
 /// The margin, in voxels, a leap keeps from its radius for the rounding of
 /// positions (far below it for coordinates under 2^16).
 const LEAP_MARGIN: f32 = 1.0 / 32.0;
-use crate::tf::Lut;
-
-/// Phong shading with up to three directional lights.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Shading {
-    /// Ambient coefficient.
-    pub ambient: f32,
-    /// Diffuse coefficient.
-    pub diffuse: f32,
-    /// Specular coefficient.
-    pub specular: f32,
-    /// Specular exponent.
-    pub shininess: i32,
-    /// Light directions in camera space (x right, y up, z towards the
-    /// viewer), pointing towards the lights; at most three.
-    pub lights: Vec<[f32; 3]>,
-}
-
-impl Default for Shading {
-    fn default() -> Shading {
-        Shading {
-            ambient: 0.25,
-            diffuse: 0.6,
-            specular: 0.3,
-            shininess: 16,
-            lights: vec![[0.0, 0.0, 1.0], [-0.6, 0.6, 0.5], [0.7, 0.2, 0.4]],
-        }
-    }
-}
-
-impl Shading {
-    /// Checks the coefficients and lights.
-    pub fn validate(&self) -> Result<(), String> {
-        if self.lights.is_empty() || self.lights.len() > 3 {
-            return Err(format!(
-                "shading needs 1 to 3 lights, got {}",
-                self.lights.len()
-            ));
-        }
-        let coeffs = [self.ambient, self.diffuse, self.specular];
-        if !coeffs
-            .iter()
-            .all(|c| c.is_finite() && (0.0..=4.0).contains(c))
-        {
-            return Err("shading coefficients must lie in [0, 4]".into());
-        }
-        if !(1..=256).contains(&self.shininess) {
-            return Err("shininess must be between 1 and 256".into());
-        }
-        for (i, l) in self.lights.iter().enumerate() {
-            let v = Vec3::from(*l);
-            if !v.is_finite() || v.length() < 1e-6 {
-                return Err(format!("light {i} must be a non-zero finite direction"));
-            }
-        }
-        Ok(())
-    }
-}
 
 /// Per-frame constants of the kernel.
 #[derive(Clone, Debug)]
@@ -113,101 +57,77 @@ pub struct KernelParams<'a> {
     pub shade: Option<FrameShading>,
 }
 
-/// Shading resolved for one frame: world light and halfway vectors, stored
-/// by component (lane `i` is light `i`; unused lanes hold zero vectors,
-/// which add exactly zero to both sums).
-#[derive(Clone, Copy, Debug)]
-pub struct FrameShading {
-    ambient: f32,
-    diffuse: f32,
-    specular: f32,
-    shininess: i32,
-    /// x, y and z components of the lights.
-    lights: [Vec4; 3],
-    /// x, y and z components of the halfway vectors.
-    halfway: [Vec4; 3],
-    inv_spacing: Vec3,
+/// How the kernel shades a sample: Phong with the sample's interpolated
+/// gradient ([`FrameShading`]) or the quantised normals' table
+/// ([`ShadeTable`], [`Quality::Quantised`]).
+pub trait Shader {
+    /// Shaded colour of a sample with base colour `rgb` whose lower
+    /// trilinear corner has block index `corner` in `cell`, with fractions
+    /// `f`, at position `pos`; `flat` when the corner's occupancy byte says
+    /// every gradient around it is zero. `TRILINEAR` and `PRE` are
+    /// [`composite`]'s.
+    fn shade_sample<const TRILINEAR: bool, const PRE: bool>(
+        &self,
+        rgb: Vec3,
+        cell: &PreparedCell,
+        corner: usize,
+        f: Vec3,
+        pos: Vec3,
+        flat: bool,
+    ) -> Vec3;
 }
 
-impl FrameShading {
-    /// Resolves camera-space lights for a frame.
-    pub fn new(shading: &Shading, geometry: &FrameGeometry, spacing: Vec3) -> FrameShading {
-        let mut lights = [[0.0f32; 4]; 3];
-        let mut halfway = [[0.0f32; 4]; 3];
-        let to_viewer = -geometry.view_dir;
-        for (i, l) in shading.lights.iter().take(3).enumerate() {
-            let w =
-                (geometry.right * l[0] + geometry.up * l[1] + to_viewer * l[2]).normalize_or_zero();
-            let h = (w + to_viewer).normalize_or_zero();
-            for a in 0..3 {
-                lights[a][i] = w[a];
-                halfway[a][i] = h[a];
-            }
-        }
-        FrameShading {
-            ambient: shading.ambient,
-            diffuse: shading.diffuse,
-            specular: shading.specular,
-            shininess: shading.shininess,
-            lights: lights.map(Vec4::from_array),
-            halfway: halfway.map(Vec4::from_array),
-            inv_spacing: spacing.recip(),
-        }
-    }
-
-    /// Shaded colour of a sample with base colour `rgb` and voxel-space
-    /// gradient `g` (two-sided lighting).
-    ///
-    /// The lights are evaluated side by side with the operations of a
-    /// light-by-light loop: `n.dot(l) = (nx lx + ny ly) + nz lz`, `|.|`,
-    /// [`powi`], and sums `((0 + d0) + d1) + d2` (adding 0 to a non-negative
-    /// value is exact, so the leading zero and the unused lanes drop out).
+impl Shader for FrameShading {
     #[inline(always)]
-    pub fn shade(&self, rgb: Vec3, g: Vec3) -> Vec3 {
-        let g = g * self.inv_spacing;
-        let len2 = g.length_squared();
-        if len2 < 1e-12 {
-            return rgb * self.ambient;
+    fn shade_sample<const TRILINEAR: bool, const PRE: bool>(
+        &self,
+        rgb: Vec3,
+        cell: &PreparedCell,
+        corner: usize,
+        f: Vec3,
+        pos: Vec3,
+        flat: bool,
+    ) -> Vec3 {
+        // A flat corner's gradient is ±0 on every axis, which shades as
+        // the zero vector.
+        if flat {
+            return self.shade(rgb, Vec3::ZERO);
         }
-        let n = g * len2.sqrt().recip();
-        let (nx, ny, nz) = (Vec4::splat(n.x), Vec4::splat(n.y), Vec4::splat(n.z));
-        let [lx, ly, lz] = self.lights;
-        let [hx, hy, hz] = self.halfway;
-        let diff = (nx * lx + ny * ly + nz * lz).abs();
-        let spec = powi4((nx * hx + ny * hy + nz * hz).abs(), self.shininess);
-        let diff = diff.x + diff.y + diff.z;
-        let spec = spec.x + spec.y + spec.z;
-        rgb * (self.ambient + self.diffuse * diff) + Vec3::splat(self.specular * spec)
+        let g = if PRE {
+            cell.stored_gradient_at(corner, f)
+        } else if TRILINEAR {
+            cell.trilinear_gradient_at(corner, f)
+        } else {
+            cell.gradient(pos, Interp::Nearest)
+        };
+        self.shade(rgb, g)
     }
 }
 
-/// [`powi`] on each lane.
-#[inline(always)]
-fn powi4(mut x: Vec4, mut n: i32) -> Vec4 {
-    let mut acc = Vec4::ONE;
-    while n > 0 {
-        if n & 1 == 1 {
-            acc *= x;
+impl Shader for ShadeTable {
+    /// With the preclassified records (trilinear): the quantised normal of
+    /// the voxel nearest the sample (among its corner's eight, the one at
+    /// offset 1 on each axis whose fraction is at least 0.5), stored in the
+    /// cell; otherwise (nearest sampling) the quantised normal of the
+    /// sample's gradient, the voxel's.
+    #[inline(always)]
+    fn shade_sample<const TRILINEAR: bool, const PRE: bool>(
+        &self,
+        rgb: Vec3,
+        cell: &PreparedCell,
+        corner: usize,
+        f: Vec3,
+        pos: Vec3,
+        _flat: bool,
+    ) -> Vec3 {
+        if TRILINEAR && PRE {
+            self.shade_normal(rgb, cell.nearest_normal_at(corner, f))
+        } else if TRILINEAR {
+            self.shade(rgb, cell.trilinear_gradient_at(corner, f))
+        } else {
+            self.shade(rgb, cell.gradient(pos, Interp::Nearest))
         }
-        x *= x;
-        n >>= 1;
     }
-    acc
-}
-
-/// `x^n` by repeated squaring (no library call; the same operations on
-/// every machine).
-#[inline(always)]
-pub fn powi(mut x: f32, mut n: i32) -> f32 {
-    let mut acc = 1.0f32;
-    while n > 0 {
-        if n & 1 == 1 {
-            acc *= x;
-        }
-        x *= x;
-        n >>= 1;
-    }
-    acc
 }
 
 /// The compositing state of one ray.
@@ -594,11 +514,12 @@ pub fn march(
     stats.segments += 1;
     let start = ray.k;
     let bounds = traversal.cell_bounds(c);
+    let quality = params.lut.quality();
     // Nearest sampling classifies one voxel, so preclassification changes
     // nothing there and the exact path serves it.
-    let pre = params.lut.quality() == Quality::Preclassified && params.interp == Interp::Trilinear;
+    let pre = quality != Quality::Exact && params.interp == Interp::Trilinear;
     let owned;
-    let cell = if pre && !cell.has_records() {
+    let cell = if pre && !cell.has_records(quality) {
         // A cell prepared without the job's table (never on the renderers'
         // paths, which prepare with it): build the same records here.
         owned = cell.with_records(params.lut);
@@ -606,28 +527,51 @@ pub fn march(
     } else {
         cell
     };
-    let (end, terminated_at) = match (&params.shade, params.interp, pre) {
-        (None, Interp::Trilinear, false) => {
-            composite::<false, true, false>(ray, setup, cell, &bounds, params, None, stats)
-        }
-        (None, Interp::Trilinear, true) => {
-            composite::<false, true, true>(ray, setup, cell, &bounds, params, None, stats)
-        }
-        (None, Interp::Nearest, _) => {
-            composite::<false, false, false>(ray, setup, cell, &bounds, params, None, stats)
-        }
-        (Some(shade), Interp::Trilinear, false) => {
-            composite::<true, true, false>(ray, setup, cell, &bounds, params, Some(shade), stats)
-        }
-        (Some(shade), Interp::Trilinear, true) => {
-            composite::<true, true, true>(ray, setup, cell, &bounds, params, Some(shade), stats)
-        }
-        (Some(shade), Interp::Nearest, _) => {
-            composite::<true, false, false>(ray, setup, cell, &bounds, params, Some(shade), stats)
-        }
+    let (end, terminated_at) = match &params.shade {
+        Some(shade) if quality == Quality::Quantised => with_table(shade, |table| {
+            dispatch(ray, setup, cell, &bounds, params, pre, Some(table), stats)
+        }),
+        Some(shade) => dispatch(ray, setup, cell, &bounds, params, pre, Some(shade), stats),
+        None => dispatch::<FrameShading>(ray, setup, cell, &bounds, params, pre, None, stats),
     };
     stats.samples += u64::from(terminated_at.unwrap_or(end) - start);
     !(ray.terminated || ray.k >= setup.k_end)
+}
+
+/// [`composite`] for the interpolation, the records (`pre`) and the
+/// shader (`None`: unshaded).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)] // the one call site's state, passed on
+fn dispatch<S: Shader>(
+    ray: &mut RayState,
+    setup: &RaySetup,
+    cell: &PreparedCell,
+    bounds: &CellBounds,
+    params: &KernelParams<'_>,
+    pre: bool,
+    shade: Option<&S>,
+    stats: &mut MarchStats,
+) -> (u32, Option<u32>) {
+    match (shade.is_some(), params.interp, pre) {
+        (false, Interp::Trilinear, false) => {
+            composite::<false, true, false, S>(ray, setup, cell, bounds, params, None, stats)
+        }
+        (false, Interp::Trilinear, true) => {
+            composite::<false, true, true, S>(ray, setup, cell, bounds, params, None, stats)
+        }
+        (false, Interp::Nearest, _) => {
+            composite::<false, false, false, S>(ray, setup, cell, bounds, params, None, stats)
+        }
+        (true, Interp::Trilinear, false) => {
+            composite::<true, true, false, S>(ray, setup, cell, bounds, params, shade, stats)
+        }
+        (true, Interp::Trilinear, true) => {
+            composite::<true, true, true, S>(ray, setup, cell, bounds, params, shade, stats)
+        }
+        (true, Interp::Nearest, _) => {
+            composite::<true, false, false, S>(ray, setup, cell, bounds, params, shade, stats)
+        }
+    }
 }
 
 /// Casts one ray to completion, asking `get` for each non-empty cell it
@@ -694,13 +638,13 @@ fn float_index(side: u32) -> bool {
 /// (the predicate of [`Traversal::cell_at`]); sample `ray.k` is always
 /// taken, as the caller found it in the cell.
 #[inline(always)]
-fn composite<const SHADE: bool, const TRILINEAR: bool, const PRE: bool>(
+fn composite<const SHADE: bool, const TRILINEAR: bool, const PRE: bool, S: Shader>(
     ray: &mut RayState,
     setup: &RaySetup,
     cell: &PreparedCell,
     bounds: &CellBounds,
     params: &KernelParams<'_>,
-    shade: Option<&FrameShading>,
+    shade: Option<&S>,
     stats: &mut MarchStats,
 ) -> (u32, Option<u32>) {
     let lanes = f32x4::new([0.0, 1.0, 2.0, 3.0]);
@@ -809,18 +753,8 @@ fn composite<const SHADE: bool, const TRILINEAR: bool, const PRE: bool>(
                 composited += 1;
                 let base = e.truncate();
                 let c = match shade {
-                    // A flat corner's gradient is ±0 on every axis, which
-                    // shades as the zero vector.
-                    Some(shade) if SHADE && flat => shade.shade(base, Vec3::ZERO),
                     Some(shade) if SHADE => {
-                        let g = if PRE {
-                            cell.stored_gradient_at(idx[i], f)
-                        } else if TRILINEAR {
-                            cell.trilinear_gradient_at(idx[i], f)
-                        } else {
-                            cell.gradient(pos, Interp::Nearest)
-                        };
-                        shade.shade(base, g)
+                        shade.shade_sample::<TRILINEAR, PRE>(base, cell, idx[i], f, pos, flat)
                     }
                     _ => base,
                 };
