@@ -26,11 +26,11 @@
 //!   stopping at the first sample where `A >= threshold` (a threshold of 1 or
 //!   more never stops early).
 
-use glam::{IVec3, UVec3, Vec3, Vec4};
+use glam::{IVec3, UVec3, Vec3};
 use serde::{Deserialize, Serialize};
 use wide::f32x4;
 
-use crate::camera::{FrameGeometry, RaySetup};
+use crate::camera::RaySetup;
 use crate::cell::{CellGrid, CellId};
 use crate::render::Quality;
 use crate::render::normals::{ShadeTable, with_table};

@@ -3,9 +3,10 @@
 use std::sync::Arc;
 
 use super::*;
-use crate::camera::{Axis, Projection, ViewPath};
+use crate::camera::{Axis, FrameGeometry, Projection, ViewPath};
 use crate::cell::cut_cell;
 use crate::render::sample::sample_volume;
+use crate::render::shading::Shading;
 use crate::scene::{make_scene, scene_volume};
 use crate::tf::{TransferFunction, preset};
 use crate::volume::{ValueRange, Volume};
