@@ -15,6 +15,10 @@ CASE = "capsid256 a0.01 trilinear+shading"
 # The same case with `[sampling] quality = "preclassified"` (issue 12): a
 # second paravol row when bench render printed it.
 PRE_CASE = CASE + " preclassified"
+# And with `quality = "quantised"` (preclassified + quantised normals).
+QUANT_CASE = CASE + " quantised"
+# The paravol rows beside the default: (case, renderer label, short name).
+VARIANTS = [(PRE_CASE, "paravol-pre", "preclassified"), (QUANT_CASE, "paravol-quant", "quantised")]
 TARGETS = {"vtk": 10.0, "volpack": 3.0}
 
 
@@ -89,20 +93,24 @@ def main():
             "normals_ms": vp["normals_ms"],
         },
     ]
-    pre = next((c for c in cases if c["case"]["name"] == PRE_CASE), None)
-    if pre is not None:
-        pre_ms = pre["ms_per_frame"]
+    variants = []
+    for case_name, label, short in VARIANTS:
+        found = next((c for c in cases if c["case"]["name"] == case_name), None)
+        if found is None:
+            continue
+        ms = found["ms_per_frame"]
         rows.insert(
-            1,
+            1 + len(variants),
             {
-                "renderer": "paravol-pre",
-                "method": "paravol bench render, case " + PRE_CASE,
-                "threads": pre["threads"],
-                "frames": pre_ms["n"],
-                "ms_per_frame": {k: pre_ms[k] for k in ("median", "p10", "p90", "min", "max")},
-                "samples_per_frame": pre["samples_per_frame"],
+                "renderer": label,
+                "method": "paravol bench render, case " + case_name,
+                "threads": found["threads"],
+                "frames": ms["n"],
+                "ms_per_frame": {k: ms[k] for k in ("median", "p10", "p90", "min", "max")},
+                "samples_per_frame": found["samples_per_frame"],
             },
         )
+        variants.append((short, ms["median"]))
     base = pv_ms["median"]
     for r in rows:
         r["paravol_speedup"] = r["ms_per_frame"]["median"] / base
@@ -147,15 +155,16 @@ def main():
         target = f">= {r['target_speedup']:g}x" if "target_speedup" in r else ""
         speed = "1.00x" if r["renderer"] == "paravol" else f"{r['paravol_speedup']:.2f}x"
         print(f"{r['renderer']:<12} {r['threads']:>7} {spread:>28} {speed:>17} {target:>7}")
-    if pre is not None:
-        fast = pre_ms["median"]
+    for short, median in variants:
         for r in rows:
             if r["renderer"] in TARGETS:
-                r["paravol_pre_speedup"] = r["ms_per_frame"]["median"] / fast
-                r["target_met_pre"] = r["paravol_pre_speedup"] >= TARGETS[r["renderer"]]
+                r[f"paravol_{short}_speedup"] = r["ms_per_frame"]["median"] / median
+                r[f"target_met_{short}"] = r[f"paravol_{short}_speedup"] >= TARGETS[r["renderer"]]
         print(
-            "with preclassified: "
-            + ", ".join(f"{r['renderer']} {r['paravol_pre_speedup']:.2f}x" for r in rows if r["renderer"] in TARGETS)
+            f"with {short}: "
+            + ", ".join(
+                f"{r['renderer']} {r[f'paravol_{short}_speedup']:.2f}x" for r in rows if r["renderer"] in TARGETS
+            )
         )
     busy = " (busy machine: timings are not final)" if result["machine"]["busy"] else ""
     print(

@@ -192,6 +192,15 @@ fn bench_render(args: &BenchRenderArgs) -> Result<()> {
                 0.01,
             )
         },
+        Case {
+            quality: Quality::Quantised,
+            ..case(
+                "capsid256 a0.01 trilinear+shading quantised",
+                "capsid",
+                256,
+                0.01,
+            )
+        },
         case("capsid256 a1.0 trilinear+shading", "capsid", 256, 1.0),
         case("simple128 a0.01 trilinear+shading", "simple", 128, 0.01),
     ];
