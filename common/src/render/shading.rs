@@ -140,7 +140,11 @@ impl FrameShading {
         let [lx, ly, lz] = self.lights;
         let [hx, hy, hz] = self.halfway;
         let diff = (nx * lx + ny * ly + nz * lz).abs();
-        let spec = powi4((nx * hx + ny * hy + nz * hz).abs(), self.shininess);
+        let spec = powi(
+            (nx * hx + ny * hy + nz * hz).abs(),
+            Vec4::ONE,
+            self.shininess,
+        );
         (diff.x + diff.y + diff.z, spec.x + spec.y + spec.z)
     }
 
@@ -156,25 +160,12 @@ impl FrameShading {
     }
 }
 
-/// [`powi`] on each lane.
+/// `x^n` by repeated squaring, for a scalar or on each lane of a vector
+/// (`one` is its 1): no library call, the same operations on every
+/// machine.
 #[inline(always)]
-fn powi4(mut x: Vec4, mut n: i32) -> Vec4 {
-    let mut acc = Vec4::ONE;
-    while n > 0 {
-        if n & 1 == 1 {
-            acc *= x;
-        }
-        x *= x;
-        n >>= 1;
-    }
-    acc
-}
-
-/// `x^n` by repeated squaring (no library call; the same operations on
-/// every machine).
-#[inline(always)]
-pub fn powi(mut x: f32, mut n: i32) -> f32 {
-    let mut acc = 1.0f32;
+pub fn powi<T: Copy + std::ops::MulAssign>(mut x: T, one: T, mut n: i32) -> T {
+    let mut acc = one;
     while n > 0 {
         if n & 1 == 1 {
             acc *= x;

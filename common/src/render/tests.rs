@@ -143,6 +143,47 @@ fn render_with(
     r.render(cam, w, h).unwrap().0
 }
 
+/// One view of a scene, to be rendered through cells and tiles of many
+/// sizes.
+struct Split<'a> {
+    scene: &'a Arc<dyn crate::scene::Scene>,
+    volume: &'a Arc<Volume>,
+    tf: &'a TransferFunction,
+    cam: &'a Camera,
+    size: (u32, u32),
+}
+
+impl Split<'_> {
+    /// Renders with settings `s` through cells of each size in `cells` and
+    /// tiles of 1, 7, 16 and 64 pixels, from the scene (even tile sizes)
+    /// and from its volume (odd ones), and checks every frame equals
+    /// `truth` bit for bit.
+    fn assert_every_split_renders(
+        &self,
+        truth: &Image,
+        s: &RenderSettings,
+        cells: &[u32],
+        what: &str,
+    ) {
+        let (w, h) = self.size;
+        for &cell in cells {
+            let from_scene: Arc<dyn CellSource> =
+                Arc::new(SceneSource::new(self.scene.clone(), cell).unwrap());
+            let from_volume: Arc<dyn CellSource> =
+                Arc::new(VolumeSource::new(self.volume.clone(), cell, "v").unwrap());
+            for tile in [1, 7, 16, 64] {
+                let src = if tile % 2 == 0 {
+                    &from_scene
+                } else {
+                    &from_volume
+                };
+                let img = render_with(src.clone(), self.tf, s, tile, self.cam, w, h);
+                assert_eq!(img.bits(), truth.bits(), "{what} cell {cell} tile {tile}");
+            }
+        }
+    }
+}
+
 /// Determinism: the same frames bit for bit for tile sizes 1, 7, 16, 64 and
 /// cell sizes 8, 16, 32, 13, nearest and trilinear, shaded and not, both
 /// projections; and all of them equal the whole-volume renderer.
@@ -171,25 +212,15 @@ fn frames_do_not_depend_on_tile_or_cell_size() {
                         truth.pixels.iter().any(|p| p[3] > 0.1),
                         "the view must show something"
                     );
-                    for cell in [8, 16, 32, 13] {
-                        let from_scene: Arc<dyn CellSource> =
-                            Arc::new(SceneSource::new(scene.clone(), cell).unwrap());
-                        let from_volume: Arc<dyn CellSource> =
-                            Arc::new(VolumeSource::new(volume.clone(), cell, "v").unwrap());
-                        for tile in [1, 7, 16, 64] {
-                            let src = if tile % 2 == 0 {
-                                &from_scene
-                            } else {
-                                &from_volume
-                            };
-                            let img = render_with(src.clone(), &tf, &s, tile, &cam, w, h);
-                            assert_eq!(
-                                img.bits(),
-                                truth.bits(),
-                                "{projection:?} {interp:?} shaded {shaded} cell {cell} tile {tile}"
-                            );
-                        }
-                    }
+                    let split = Split {
+                        scene: &scene,
+                        volume: &volume,
+                        tf: &tf,
+                        cam: &cam,
+                        size: (w, h),
+                    };
+                    let what = format!("{projection:?} {interp:?} shaded {shaded}");
+                    split.assert_every_split_renders(&truth, &s, &[8, 16, 32, 13], &what);
                 }
             }
         }
@@ -256,25 +287,15 @@ fn i12_quality_settings_do_not_depend_on_tile_or_cell_size() {
                     Some(pre) if shaded => assert_ne!(truth.bits(), pre.bits()),
                     Some(pre) => assert_eq!(truth.bits(), pre.bits()),
                 }
-                for cell in [8, 13, 32] {
-                    let from_scene: Arc<dyn CellSource> =
-                        Arc::new(SceneSource::new(scene.clone(), cell).unwrap());
-                    let from_volume: Arc<dyn CellSource> =
-                        Arc::new(VolumeSource::new(volume.clone(), cell, "v").unwrap());
-                    for tile in [1, 7, 16, 64] {
-                        let src = if tile % 2 == 0 {
-                            &from_scene
-                        } else {
-                            &from_volume
-                        };
-                        let img = render_with(src.clone(), &tf, &s, tile, &cam, w, h);
-                        assert_eq!(
-                            img.bits(),
-                            truth.bits(),
-                            "{quality:?} {projection:?} {interp:?} shaded {shaded} cell {cell} tile {tile}"
-                        );
-                    }
-                }
+                let split = Split {
+                    scene: &scene,
+                    volume: &volume,
+                    tf: &tf,
+                    cam: &cam,
+                    size: (w, h),
+                };
+                let what = format!("{quality:?} {projection:?} {interp:?} shaded {shaded}");
+                split.assert_every_split_renders(&truth, &s, &[8, 13, 32], &what);
             }
         }
     }
