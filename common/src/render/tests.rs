@@ -143,23 +143,23 @@ fn render_with(
     r.render(cam, w, h).unwrap().0
 }
 
-/// One view of a scene, to be rendered through cells and tiles of many
-/// sizes.
+/// A scene, its volume, a transfer function and an image size, to be
+/// rendered through cells and tiles of many sizes.
 struct Split<'a> {
     scene: &'a Arc<dyn crate::scene::Scene>,
     volume: &'a Arc<Volume>,
     tf: &'a TransferFunction,
-    cam: &'a Camera,
     size: (u32, u32),
 }
 
 impl Split<'_> {
-    /// Renders with settings `s` through cells of each size in `cells` and
+    /// Renders view `cam` with settings `s` through cells of each size in `cells` and
     /// tiles of 1, 7, 16 and 64 pixels, from the scene (even tile sizes)
     /// and from its volume (odd ones), and checks every frame equals
     /// `truth` bit for bit.
     fn assert_every_split_renders(
         &self,
+        cam: &Camera,
         truth: &Image,
         s: &RenderSettings,
         cells: &[u32],
@@ -177,7 +177,7 @@ impl Split<'_> {
                 } else {
                     &from_volume
                 };
-                let img = render_with(src.clone(), self.tf, s, tile, self.cam, w, h);
+                let img = render_with(src.clone(), self.tf, s, tile, cam, w, h);
                 assert_eq!(img.bits(), truth.bits(), "{what} cell {cell} tile {tile}");
             }
         }
@@ -202,6 +202,12 @@ fn frames_do_not_depend_on_tile_or_cell_size() {
         ..tf
     };
     let (w, h) = (37, 29);
+    let split = Split {
+        scene: &scene,
+        volume: &volume,
+        tf: &tf,
+        size: (w, h),
+    };
     for projection in [Projection::Orthographic, Projection::Perspective] {
         for cam in cameras(volume.dims(), projection, 2) {
             for interp in [Interp::Nearest, Interp::Trilinear] {
@@ -212,15 +218,8 @@ fn frames_do_not_depend_on_tile_or_cell_size() {
                         truth.pixels.iter().any(|p| p[3] > 0.1),
                         "the view must show something"
                     );
-                    let split = Split {
-                        scene: &scene,
-                        volume: &volume,
-                        tf: &tf,
-                        cam: &cam,
-                        size: (w, h),
-                    };
                     let what = format!("{projection:?} {interp:?} shaded {shaded}");
-                    split.assert_every_split_renders(&truth, &s, &[8, 16, 32, 13], &what);
+                    split.assert_every_split_renders(&cam, &truth, &s, &[8, 16, 32, 13], &what);
                 }
             }
         }
@@ -247,6 +246,12 @@ fn i12_quality_settings_do_not_depend_on_tile_or_cell_size() {
         ..tf
     };
     let (w, h) = (33, 27);
+    let split = Split {
+        scene: &scene,
+        volume: &volume,
+        tf: &tf,
+        size: (w, h),
+    };
     for projection in [Projection::Orthographic, Projection::Perspective] {
         let cam = cameras(volume.dims(), projection, 1)[0];
         for (interp, shaded) in [
@@ -287,15 +292,8 @@ fn i12_quality_settings_do_not_depend_on_tile_or_cell_size() {
                     Some(pre) if shaded => assert_ne!(truth.bits(), pre.bits()),
                     Some(pre) => assert_eq!(truth.bits(), pre.bits()),
                 }
-                let split = Split {
-                    scene: &scene,
-                    volume: &volume,
-                    tf: &tf,
-                    cam: &cam,
-                    size: (w, h),
-                };
                 let what = format!("{quality:?} {projection:?} {interp:?} shaded {shaded}");
-                split.assert_every_split_renders(&truth, &s, &[8, 13, 32], &what);
+                split.assert_every_split_renders(&cam, &truth, &s, &[8, 13, 32], &what);
             }
         }
     }
