@@ -1082,6 +1082,7 @@ fn simulate_job(
         network: NetworkConfig::preset("gige").unwrap(),
         cost: CostModel::default(),
         check_invariants: check,
+        lanes: 1,
     };
     let result = simulate(plan.clone(), src.as_ref(), &config).unwrap();
     (plan, result)

@@ -334,10 +334,10 @@ pub fn counters_to_wire(c: WorkerCounters) -> pb::WorkerCounters {
 
 /// Compresses a tile's pixels (f32 RGBA bits, little-endian).
 pub fn encode_pixels(pixels: &[[f32; 4]]) -> Vec<u8> {
-    let raw: Vec<u8> = pixels
-        .iter()
-        .flat_map(|p| p.iter().flat_map(|c| c.to_le_bytes()))
-        .collect();
+    let mut raw = Vec::with_capacity(pixels.len() * 16);
+    for c in pixels.iter().flatten() {
+        raw.extend_from_slice(&c.to_le_bytes());
+    }
     zstd::bulk::compress(&raw, WIRE_ZSTD_LEVEL)
         .expect("invariant: compressing to a growable buffer cannot fail")
 }

@@ -45,12 +45,19 @@ pub struct BenchClusterArgs {
     /// Runs of each job (the figures are the median run).
     #[arg(long, default_value_t = 3)]
     pub runs: u32,
+    /// Render threads of each worker (default: the cores shared out, at
+    /// least 1). `--threads-per-worker 1` shows what marching on all cores
+    /// buys.
+    #[arg(long)]
+    pub threads_per_worker: Option<usize>,
 }
 
 /// The figures of one cluster configuration.
 #[derive(Debug, Serialize)]
 struct Row {
     workers: u32,
+    /// Render threads of each worker.
+    threads_per_worker: usize,
     transport: String,
     algorithm: String,
     /// Wall time from submission to the last frame written, per frame
@@ -225,7 +232,11 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
     let mut rows = Vec::new();
     for &n in &args.workers {
         let dir = std::env::temp_dir().join(format!("paravol-bench-{}-{n}", std::process::id()));
-        let cluster = LocalCluster::start(&dir, n, (cores / n as usize).max(1))?;
+        let threads = args
+            .threads_per_worker
+            .unwrap_or((cores / n as usize).max(1))
+            .max(1);
+        let cluster = LocalCluster::start(&dir, n, threads)?;
         let result: Result<()> = rt.block_on(async {
             let mut client = connect_retry(&cluster.access).await?;
             wait_for_workers(&mut client, n as usize, Duration::from_secs(60)).await?;
@@ -247,6 +258,7 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
                     let worker_ms = (st.busy_ms + st.blocked_ms) as f64;
                     let row = Row {
                         workers: n,
+                        threads_per_worker: threads,
                         transport: transport.clone(),
                         algorithm: algorithm.clone(),
                         ms_per_frame: Spread::of(&wall),
@@ -328,8 +340,9 @@ fn print_table(args: &BenchClusterArgs, report: &Report) {
         report.psnr_db, report.max_abs_error
     ));
     output::line(&format!(
-        "{:>7} {:<9} {:<10} {:>9} {:>15} {:>11} {:>12} {:>8} {:>9}",
+        "{:>7} {:>7} {:<9} {:<10} {:>9} {:>15} {:>11} {:>12} {:>8} {:>9}",
         "workers",
+        "threads",
         "transport",
         "algorithm",
         "ms/frame",
@@ -341,8 +354,9 @@ fn print_table(args: &BenchClusterArgs, report: &Report) {
     ));
     for r in &report.rows {
         output::line(&format!(
-            "{:>7} {:<9} {:<10} {:>9.1} {:>15} {:>11.1} {:>12.1} {:>7.0}% {:>8.2}x",
+            "{:>7} {:>7} {:<9} {:<10} {:>9.1} {:>15} {:>11.1} {:>12.1} {:>7.0}% {:>8.2}x",
             r.workers,
+            r.threads_per_worker,
             r.transport,
             r.algorithm,
             r.ms_per_frame.median,
@@ -355,6 +369,7 @@ fn print_table(args: &BenchClusterArgs, report: &Report) {
     }
     output::line(
         "ms/frame: submission to last frame written, per frame (median run); \
+         threads: render threads of each worker; \
          blocked: workers' time waiting for cells over busy + blocked; time/render: ms/frame over the single-process job from scratch",
     );
     output::line(&format!(

@@ -215,6 +215,7 @@ fn drive(
     let _enter = span.enter();
     let traversal = Arc::new(Traversal::new(plan.grid, plan.empty.as_ref().clone()));
     let mut node = Node::new(me, Arc::clone(&plan), traversal);
+    node.set_lanes(rayon::current_num_threads() as u32);
     let mut out = Vec::new();
     let mut done = false;
     let mut last_report = Instant::now();

@@ -1,7 +1,9 @@
 //! ActiveRay (§4.1–4.3) on one node for one phase: cache-only memory with
 //! the distributed directory, a ray list in which a ray that needs a
 //! missing cell goes inactive while the node moves on, and messages handled
-//! between chunks of rays.
+//! between bounded polls. A poll marches batches of rays on rayon; the
+//! outcomes are applied in batch order, so the node's state does not
+//! depend on the thread count.
 //!
 //! Frames are rendered one after another; the cache persists across frames
 //! (temporal coherence). Rays waiting for a cell are parked on that cell and
@@ -26,8 +28,8 @@ use crate::render::shading::FrameShading;
 use crate::schedule::cells::Policy;
 use crate::schedule::phase::RAY_UNITS;
 use crate::schedule::{
-    Action, Ctx, OwnedRay, Phase, PhasePoll, RayOutcome, TileSink, Work, background, frame_params,
-    frame_rays_from, kernel_params,
+    Action, Ctx, OwnedRay, Phase, PhasePoll, RayCost, RayOutcome, TileSink, Work, advance_batch,
+    background, batch_len, frame_params, frame_rays_from, kernel_params,
 };
 
 /// Rays set up ahead of the ray list: a frame's tiles are set up in bounded
@@ -51,6 +53,8 @@ pub struct ActiveRayPhase {
     /// The next of the frame's tiles whose rays to set up.
     setup_tile: usize,
     frame: Option<(f32, Option<FrameShading>)>,
+    /// What a ray of the frame cost so far.
+    cost: RayCost,
 }
 
 impl ActiveRayPhase {
@@ -78,6 +82,7 @@ impl ActiveRayPhase {
             pass_left: 0,
             setup_tile: 0,
             frame: None,
+            cost: RayCost::default(),
         }
     }
 
@@ -99,8 +104,9 @@ impl ActiveRayPhase {
         }
     }
 
-    /// Advances up to `rays_per_chunk` rays within the poll budget, or sets
-    /// up a bounded batch of the frame's tiles.
+    /// Advances batches of rays on rayon ([`advance_batch`], sized by
+    /// [`batch_len`]) until the poll budget is spent or no ray can
+    /// move, or sets up a bounded batch of the frame's tiles.
     pub fn poll(&mut self, ctx: &mut Ctx<'_>, out: &mut Vec<Action>) -> PhasePoll {
         let plan = ctx.plan;
         if self.frame.is_none() {
@@ -115,6 +121,7 @@ impl ActiveRayPhase {
             self.pass_left = 0;
             self.setup_tile = 0;
             self.waiting.clear();
+            self.cost = RayCost::default();
             ctx.stats.ray_list_passes += 1;
         }
         if self.setup_tile < self.tiles.len() && self.runnable.len() < SET_UP_AHEAD {
@@ -168,46 +175,59 @@ impl ActiveRayPhase {
         let bg = glam::Vec3::from(plan.settings.background);
         let mut done_any = false;
         let budget = ctx.budget.max(1);
-        for _ in 0..plan.params.rays_per_chunk.max(1) {
-            if march.samples + march.segments >= budget {
+        while march.samples + march.segments < budget {
+            let n = batch_len(ctx, budget - march.samples - march.segments, &self.cost);
+            let mut picked: Vec<(u32, Option<CellId>)> = Vec::with_capacity(n);
+            while picked.len() < n {
+                let Some(next) = self.runnable.pop_front() else {
+                    break;
+                };
+                if self.pass_left == 0 {
+                    ctx.stats.ray_list_passes += 1;
+                    self.pass_left = self.runnable.len() + 1;
+                }
+                self.pass_left -= 1;
+                picked.push(next);
+            }
+            if picked.is_empty() {
                 break;
             }
-            let Some((r, woken_by)) = self.runnable.pop_front() else {
-                break;
-            };
-            if self.pass_left == 0 {
-                ctx.stats.ray_list_passes += 1;
-                self.pass_left = self.runnable.len() + 1;
-            }
-            self.pass_left -= 1;
             done_any = true;
-            let ray = &mut self.rays[r as usize];
-            let outcome = ray.advance(ctx.cells, ctx.traversal, &params, &mut march);
-            if let Some(cell) = woken_by
-                && let Some(count) = self.reactivated.get_mut(&cell)
-            {
-                *count -= 1;
-                if *count == 0 {
-                    self.reactivated.remove(&cell);
-                    ctx.cells.unpin(cell);
+            let mut batch: Vec<OwnedRay> =
+                picked.iter().map(|&(r, _)| self.rays[r as usize]).collect();
+            let mut ran = MarchStats::default();
+            let outcomes = advance_batch(ctx.cells, ctx.traversal, &params, &mut batch, &mut ran);
+            self.cost.add(picked.len(), &ran);
+            march.add(&ran);
+            for ((&(r, woken_by), ray), outcome) in picked.iter().zip(batch).zip(outcomes) {
+                self.rays[r as usize] = ray;
+                if let Some(cell) = woken_by
+                    && let Some(count) = self.reactivated.get_mut(&cell)
+                {
+                    *count -= 1;
+                    if *count == 0 {
+                        self.reactivated.remove(&cell);
+                        ctx.cells.unpin(cell);
+                    }
                 }
-            }
-            match outcome {
-                RayOutcome::Finished => {
-                    self.left -= 1;
-                    self.sink.finish(
-                        ray.slot as usize,
-                        ray.pixel as usize,
-                        ray.state.pixel(bg),
-                        out,
-                    );
-                }
-                RayOutcome::Needs(cell) => {
-                    ctx.stats.postponed_rays += 1;
-                    self.waiting.entry(cell).or_default().push(r);
-                    ctx.cells.request(cell, true, out);
-                    // A tracked request for a cell held only as a serving copy
-                    // elsewhere may be answered at once; nothing to do here.
+                match outcome {
+                    RayOutcome::Finished => {
+                        self.left -= 1;
+                        self.sink.finish(
+                            ray.slot as usize,
+                            ray.pixel as usize,
+                            ray.state.pixel(bg),
+                            out,
+                        );
+                    }
+                    RayOutcome::Needs(cell) => {
+                        ctx.stats.postponed_rays += 1;
+                        self.waiting.entry(cell).or_default().push(r);
+                        ctx.cells.request(cell, true, out);
+                        // A tracked request for a cell held only as a
+                        // serving copy elsewhere may be answered at once;
+                        // nothing to do here.
+                    }
                 }
             }
         }

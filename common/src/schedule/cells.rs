@@ -251,6 +251,18 @@ impl CellManager {
         self.requested.get(&cell).copied()
     }
 
+    /// The cell, if held, without marking it recently used: for lookups
+    /// from several threads at once, whose recency [`CellManager::touch`]
+    /// replays afterwards.
+    pub fn peek(&self, cell: CellId) -> Option<&PreparedCell> {
+        self.cache.get(&cell).map(|e| &*e.cell)
+    }
+
+    /// Marks the cell recently used, as [`CellManager::get`] does.
+    pub fn touch(&mut self, cell: CellId) {
+        let _ = self.get(cell);
+    }
+
     /// The cell, if held (marks it recently used).
     pub fn get(&mut self, cell: CellId) -> Option<Arc<PreparedCell>> {
         self.tick += 1;

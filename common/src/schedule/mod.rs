@@ -45,6 +45,6 @@ pub use phase::{Ctx, NodeStats, PhasePoll, Work};
 pub use plan::{JobPlan, NodeId, Phase};
 pub use protocol::{Action, Event, MSG_KINDS, Msg, MsgKind};
 pub use rays::{
-    InOrderEnd, InOrderFrames, InOrderRays, OwnedRay, RayOutcome, TileSink, background,
-    frame_params, frame_rays_from, kernel_params, tag, untag, walk_cells,
+    InOrderEnd, InOrderFrames, InOrderRays, OwnedRay, RayCost, RayOutcome, TileSink, advance_batch,
+    background, batch_len, frame_params, frame_rays_from, kernel_params, tag, untag, walk_cells,
 };

@@ -55,8 +55,10 @@ pub struct Node {
     next_prefetched: bool,
     /// Whether the next poll plans the next phase (alternating with work).
     plan_turn: bool,
-    /// Work units per poll.
+    /// Work units per poll on one thread.
     budget: u64,
+    /// Threads that march this node's rays ([`Node::set_lanes`]).
+    lanes: u32,
     /// Remote requests when the running phase started.
     remote_at_start: u64,
 }
@@ -81,6 +83,7 @@ impl Node {
             next_prefetched: false,
             plan_turn: false,
             budget: DEFAULT_POLL_WORK,
+            lanes: 1,
             remote_at_start: 0,
         }
     }
@@ -91,9 +94,18 @@ impl Node {
         self.budget = units.max(1);
     }
 
-    /// The work units a poll may do.
+    /// The work units a poll may do on one thread.
     pub fn poll_budget(&self) -> u64 {
         self.budget
+    }
+
+    /// Sets the threads that march this node's rays (at least 1; 1 by
+    /// default, as the simulator's nodes have). A poll then does `lanes`
+    /// times the budget in batches `lanes` times as large, so it stays about
+    /// as long in wall time while every thread has work. Like the budget,
+    /// this changes when messages are handled, never a pixel.
+    pub fn set_lanes(&mut self, lanes: u32) {
+        self.lanes = lanes.max(1);
     }
 
     /// This node.
@@ -192,7 +204,8 @@ impl Node {
                 traversal: &self.traversal,
                 cells: &mut self.cells,
                 stats: &mut self.stats,
-                budget: self.budget,
+                budget: self.budget * u64::from(self.lanes),
+                lanes: self.lanes,
             };
             let result = match self.algo.as_mut().expect("invariant: a phase is running") {
                 Algo::RayFront(a) => a.poll(&mut ctx, out),
@@ -253,7 +266,8 @@ impl Node {
             traversal: &self.traversal,
             cells: &mut self.cells,
             stats: &mut self.stats,
-            budget: self.budget,
+            budget: self.budget * u64::from(self.lanes),
+            lanes: self.lanes,
         };
         let front = self
             .next_front
@@ -288,7 +302,8 @@ impl Node {
             traversal: &self.traversal,
             cells: &mut self.cells,
             stats: &mut self.stats,
-            budget: self.budget,
+            budget: self.budget * u64::from(self.lanes),
+            lanes: self.lanes,
         };
         let padding = self.next_padding.take();
         self.algo = Some(match phase.algorithm {

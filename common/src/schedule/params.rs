@@ -76,7 +76,9 @@ pub struct AlgoParams {
     pub tile_block: u32,
     /// CellFlow stripes per node.
     pub stripe_cyclicity: u32,
-    /// Rays per ActiveRay work chunk (messages are handled between chunks).
+    /// The most rays a lane marches in one batch of owned rays (ActiveRay,
+    /// CellFlow, the baselines); a batch is as large as the poll budget left
+    /// pays for, up to this (`rays::batch_len`).
     pub rays_per_chunk: u32,
     /// Angle between consecutive view directions (degrees) above which the
     /// camera is said to jump.
@@ -94,7 +96,7 @@ impl Default for AlgoParams {
             cache_bytes: 64 << 20,
             tile_block: 1,
             stripe_cyclicity: 4,
-            rays_per_chunk: 16,
+            rays_per_chunk: 64,
             jump_degrees: 15.0,
             seed: 0x5eed,
         }

@@ -108,6 +108,9 @@ pub struct Ctx<'a> {
     pub cells: &'a mut CellManager,
     /// Counters.
     pub stats: &'a mut NodeStats,
-    /// Work units a poll may do ([`Work::units`]).
+    /// Work units a poll may do ([`Work::units`]), over every lane.
     pub budget: u64,
+    /// Threads marching this node's rays: batches of rays are this many
+    /// times `rays_per_chunk`.
+    pub lanes: u32,
 }

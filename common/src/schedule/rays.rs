@@ -178,13 +178,17 @@ impl OwnedRay {
         }
     }
 
-    /// Marches through every held cell until the ray ends or needs a cell.
+    /// Marches through every cell `cells` holds until the ray ends or
+    /// needs one it does not hold. Every cell looked up, held or not, is
+    /// pushed to `looked`, in order, so that the cache's recency can be
+    /// replayed ([`advance_batch`]).
     pub fn advance(
         &mut self,
-        cells: &mut CellManager,
+        cells: &CellManager,
         traversal: &Traversal,
         params: &crate::render::kernel::KernelParams<'_>,
         stats: &mut MarchStats,
+        looked: &mut Vec<CellId>,
     ) -> RayOutcome {
         loop {
             let (c, id) = match self.at {
@@ -195,14 +199,15 @@ impl OwnedRay {
                 },
             };
             self.at = Some((c, id));
-            let Some(cell) = cells.get(id) else {
+            looked.push(id);
+            let Some(cell) = cells.peek(id) else {
                 return RayOutcome::Needs(id);
             };
             if !crate::render::kernel::march(
                 &mut self.state,
                 &self.setup,
                 c,
-                &cell,
+                cell,
                 traversal,
                 params,
                 stats,
@@ -212,6 +217,78 @@ impl OwnedRay {
             self.at = None;
         }
     }
+}
+
+/// How many rays the next batch of a poll takes: one a lane at first, then
+/// about as many as the budget left pays for at what the rays before cost
+/// ([`RayCost`]), from one to `rays_per_chunk` a lane. So a poll overshoots
+/// its budget by about one ray a lane, and a batch gives every lane work.
+/// Counters decide it, never the clock or the thread count, so the
+/// simulator's runs stay deterministic.
+pub fn batch_len(ctx: &Ctx<'_>, left: u64, cost: &RayCost) -> usize {
+    let lanes = u64::from(ctx.lanes.max(1));
+    let most = u64::from(ctx.plan.params.rays_per_chunk.max(1)) * lanes;
+    match cost.units() {
+        Some(per_ray) => (left / per_ray.max(1)).clamp(lanes, most.max(lanes)) as usize,
+        None => lanes as usize,
+    }
+}
+
+/// The work units a ray of a batch cost, on average, so far.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct RayCost {
+    units: u64,
+    rays: u64,
+}
+
+impl RayCost {
+    /// Units a ray cost, on average; `None` before any ray has run.
+    pub fn units(&self) -> Option<u64> {
+        (self.rays > 0).then(|| self.units / self.rays)
+    }
+
+    /// Counts a batch of `rays` rays that marched `march`.
+    pub fn add(&mut self, rays: usize, march: &MarchStats) {
+        self.units += march.samples + march.segments;
+        self.rays += rays as u64;
+    }
+}
+
+/// Advances a batch of rays on rayon, each through every cell the node
+/// holds until it ends or needs a missing one, and returns their outcomes in
+/// batch order. Nothing changes the cells while the batch runs; afterwards
+/// the cells each ray looked up are marked recently used in batch order,
+/// which leaves the cache as advancing the rays one after another would.
+/// Each ray's samples are its own, so the pixels do not depend on the
+/// batch or the thread count.
+pub fn advance_batch(
+    cells: &mut CellManager,
+    traversal: &Traversal,
+    params: &crate::render::kernel::KernelParams<'_>,
+    batch: &mut [OwnedRay],
+    march: &mut MarchStats,
+) -> Vec<RayOutcome> {
+    use rayon::prelude::*;
+    let held: &CellManager = cells;
+    let results: Vec<(RayOutcome, MarchStats, Vec<CellId>)> = batch
+        .par_iter_mut()
+        .map(|ray| {
+            let mut stats = MarchStats::default();
+            let mut looked = Vec::new();
+            let outcome = ray.advance(held, traversal, params, &mut stats, &mut looked);
+            (outcome, stats, looked)
+        })
+        .collect();
+    results
+        .into_iter()
+        .map(|(outcome, stats, looked)| {
+            march.add(&stats);
+            for id in looked {
+                cells.touch(id);
+            }
+            outcome
+        })
+        .collect()
 }
 
 /// Kernel parameters of one frame of a plan.
@@ -254,18 +331,24 @@ pub enum InOrderEnd {
     Blocked,
 }
 
-/// One frame's rays rendered one after another, waiting on the first
-/// missing cell (CellFlow and the baselines). The cell a ray waits for is
-/// pinned until the ray has used it, so other arrivals cannot push it out
-/// first.
+/// One frame's rays rendered in order, waiting on the first missing cell
+/// (CellFlow and the baselines). They advance in batches on rayon
+/// ([`advance_batch`]); a ray later in a batch may finish before an earlier
+/// one that waits, and is then skipped. The cell the first unfinished ray
+/// waits for is pinned until that ray has used it, so other arrivals cannot
+/// push it out first.
 #[derive(Debug, Default)]
 pub struct InOrderRays {
     /// The frame's rays.
     pub rays: Vec<OwnedRay>,
-    /// The next ray to advance.
+    /// The first unfinished ray.
     pub next: usize,
     /// The pinned cell the next ray waits for.
     pub waiting: Option<CellId>,
+    /// Which rays have finished (those before `next` all have).
+    done: Vec<bool>,
+    /// What a ray of the frame cost so far.
+    cost: RayCost,
 }
 
 impl InOrderRays {
@@ -273,6 +356,8 @@ impl InOrderRays {
     pub fn start(&mut self, rays: Vec<OwnedRay>) {
         self.rays = rays;
         self.next = 0;
+        self.done.clear();
+        self.cost = RayCost::default();
     }
 
     /// Unpins the cell waited for, if any.
@@ -282,10 +367,10 @@ impl InOrderRays {
         }
     }
 
-    /// Advances up to `rays_per_chunk` rays within the poll budget; finished
-    /// pixels go to `sink`.
-    /// `count_demand` counts requests for cells nobody had asked for yet
-    /// (CellFlow's fetches outside its padding).
+    /// Advances batches of rays ([`batch_len`]) until the poll budget is
+    /// spent or the first unfinished ray waits for a cell; finished pixels
+    /// go to `sink`. `count_demand` counts requests for cells nobody had
+    /// asked for yet (CellFlow's fetches outside its padding).
     #[allow(clippy::too_many_arguments)]
     pub fn advance(
         &mut self,
@@ -298,44 +383,67 @@ impl InOrderRays {
     ) -> InOrderEnd {
         let bg = glam::Vec3::from(ctx.plan.settings.background);
         let budget = ctx.budget.max(1);
-        for _ in 0..ctx.plan.params.rays_per_chunk.max(1) {
-            if march.samples + march.segments >= budget {
-                break;
+        self.done.resize(self.rays.len(), false);
+        while march.samples + march.segments < budget {
+            while self.next < self.rays.len() && self.done[self.next] {
+                self.next += 1;
             }
-            let Some(ray) = self.rays.get_mut(self.next) else {
+            if self.next >= self.rays.len() {
                 return InOrderEnd::FrameDone;
-            };
-            match ray.advance(ctx.cells, ctx.traversal, params, march) {
-                RayOutcome::Finished => {
-                    if let Some(w) = self.waiting.take() {
-                        ctx.cells.unpin(w);
+            }
+            let used = march.samples + march.segments;
+            let n = batch_len(ctx, budget - used, &self.cost);
+            let picked: Vec<usize> = (self.next..self.rays.len())
+                .filter(|&i| !self.done[i])
+                .take(n)
+                .collect();
+            let mut batch: Vec<OwnedRay> = picked.iter().map(|&i| self.rays[i]).collect();
+            let mut ran = MarchStats::default();
+            let outcomes = advance_batch(ctx.cells, ctx.traversal, params, &mut batch, &mut ran);
+            self.cost.add(picked.len(), &ran);
+            march.add(&ran);
+            // The batch holds the first unfinished rays, so the first of
+            // them that waits is the first unfinished ray of the frame.
+            let mut blocked = None;
+            for ((&i, ray), outcome) in picked.iter().zip(batch).zip(outcomes) {
+                self.rays[i] = ray;
+                match outcome {
+                    RayOutcome::Finished => {
+                        self.done[i] = true;
+                        sink.finish(
+                            ray.slot as usize,
+                            ray.pixel as usize,
+                            ray.state.pixel(bg),
+                            out,
+                        );
                     }
-                    sink.finish(
-                        ray.slot as usize,
-                        ray.pixel as usize,
-                        ray.state.pixel(bg),
-                        out,
-                    );
-                    self.next += 1;
-                }
-                RayOutcome::Needs(cell) => {
-                    if self.waiting != Some(cell) {
-                        if let Some(w) = self.waiting.replace(cell) {
-                            ctx.cells.unpin(w);
-                        }
-                        ctx.cells.pin(cell);
-                        ctx.stats.postponed_rays += 1;
-                        if count_demand && !ctx.cells.is_requested(cell) {
-                            ctx.stats.demand_fetches += 1;
-                        }
+                    RayOutcome::Needs(cell) => {
+                        blocked.get_or_insert(cell);
                     }
-                    ctx.cells.request(cell, false, out);
-                    if march.samples == 0 && march.segments == 0 {
-                        return InOrderEnd::Blocked;
-                    }
-                    return InOrderEnd::Worked;
                 }
             }
+            let Some(cell) = blocked else {
+                // Every ray of the batch is done, the one that waited too.
+                if let Some(w) = self.waiting.take() {
+                    ctx.cells.unpin(w);
+                }
+                continue;
+            };
+            if self.waiting != Some(cell) {
+                if let Some(w) = self.waiting.replace(cell) {
+                    ctx.cells.unpin(w);
+                }
+                ctx.cells.pin(cell);
+                ctx.stats.postponed_rays += 1;
+                if count_demand && !ctx.cells.is_requested(cell) {
+                    ctx.stats.demand_fetches += 1;
+                }
+            }
+            ctx.cells.request(cell, false, out);
+            if march.samples == 0 && march.segments == 0 {
+                return InOrderEnd::Blocked;
+            }
+            return InOrderEnd::Worked;
         }
         InOrderEnd::Worked
     }

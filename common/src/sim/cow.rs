@@ -58,6 +58,7 @@ impl Workstation {
                 ..cost.clone()
             },
             check_invariants: false,
+            lanes: 1,
         }
     }
 }

@@ -119,6 +119,15 @@ pub struct SimConfig {
     pub cost: CostModel,
     /// Check the directory invariants after every event (slow; tests).
     pub check_invariants: bool,
+    /// Threads each node marches its rays on ([`Node::set_lanes`]): 1, the
+    /// seed's one CPU a node, unless a test asks for more. A poll's work is
+    /// charged as if its lanes shared it evenly.
+    #[serde(default = "one_lane")]
+    pub lanes: u32,
+}
+
+fn one_lane() -> u32 {
+    1
 }
 
 /// Errors of a simulation.
@@ -402,6 +411,7 @@ pub fn simulate(
         .map(|&id| {
             let mut node = Node::new(id, Arc::clone(&plan), Arc::clone(&traversal));
             node.set_poll_budget(budget);
+            node.set_lanes(config.lanes);
             node
         })
         .collect();
@@ -483,7 +493,7 @@ pub fn simulate(
                     Poll::Worked(w) => {
                         reports[i].polls += 1;
                         reports[i].max_poll_units = reports[i].max_poll_units.max(w.units());
-                        config.cost.work_ns(&w)
+                        config.cost.work_ns(&w) / u64::from(config.lanes.max(1))
                     }
                     _ => 0,
                 };

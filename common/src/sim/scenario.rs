@@ -262,6 +262,7 @@ impl Scenario {
                 ..cost.clone()
             },
             check_invariants: false,
+            lanes: 1,
         };
         simulate(Arc::new(plan), source.as_ref(), &config)
     }

@@ -113,6 +113,7 @@ fn config(check: bool) -> SimConfig {
         network: NetworkConfig::preset("gige").unwrap(),
         cost: CostModel::default(),
         check_invariants: check,
+        lanes: 1,
     }
 }
 
@@ -332,6 +333,7 @@ proptest! {
             },
             cost: CostModel::default(),
             check_invariants: true,
+            lanes: 1,
         };
         let r = run(&src, &tf, &s, &cams, (20, 18), 5, nodes, params, &cfg);
         for (a, b) in r.images.iter().zip(&want) {
@@ -555,15 +557,16 @@ fn i11_bounded_polls_and_rayon_batches_give_the_same_bits() {
     let want = truth(&src, &tf, &s, &cams, w, h);
     // One indivisible step: a ray group (one 8x8 tile of a frame) through
     // one 8^3 cell (at most ~14 samples and segments a ray), a tile's ray
-    // set-up, one ray through every cell it holds, one frame's padding.
-    let step = 64 * 2 * 14 + 48 * 3;
+    // set-up, about one ray a lane over the budget through every cell it
+    // holds, one frame's padding.
+    let step: u64 = 64 * 2 * 14 + 48 * 3;
     for kind in [
         SchedulerKind::RayFront,
         SchedulerKind::ActiveRay,
         SchedulerKind::CellFlow,
     ] {
         let mut unbounded_max = 0;
-        for (slowdown, threads) in [(1.0, 2), (1e9, 1), (1e9, 2), (100.0, 1)] {
+        for (slowdown, threads, lanes) in [(1.0, 2, 1), (1e9, 1, 1), (1e9, 2, 3), (100.0, 1, 2)] {
             let params = AlgoParams {
                 kind,
                 frames_per_phase: 3,
@@ -575,6 +578,7 @@ fn i11_bounded_polls_and_rayon_batches_give_the_same_bits() {
                     slowdown,
                     ..CostModel::default()
                 },
+                lanes,
                 ..config(false)
             };
             let pool = rayon::ThreadPoolBuilder::new()
@@ -585,9 +589,12 @@ fn i11_bounded_polls_and_rayon_batches_give_the_same_bits() {
             assert_frames(
                 &r,
                 &want,
-                &format!("{kind:?} slowdown {slowdown} threads {threads}"),
+                &format!("{kind:?} slowdown {slowdown} threads {threads} lanes {lanes}"),
             );
-            let budget = poll_budget(&cfg.cost);
+            // A node of `lanes` lanes does that many budgets a poll, and its
+            // batches of rays are that many times larger.
+            let budget = poll_budget(&cfg.cost) * u64::from(lanes);
+            let step = step * u64::from(lanes);
             let max = r.per_node.iter().map(|n| n.max_poll_units).max().unwrap();
             if slowdown == 1.0 {
                 unbounded_max = max;
