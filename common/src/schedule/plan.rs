@@ -20,7 +20,7 @@ use crate::render::{RenderError, RenderSettings};
 use crate::schedule::auto::{PhaseInputs, plan_phases};
 use crate::source::CellSource;
 use crate::tf::{Lut, TransferFunction};
-use crate::tile::{TileGrid, TileRect};
+use crate::tile::{TileGrid, TileOrder, TileRect};
 
 pub use crate::schedule::auto::Phase;
 pub use crate::schedule::params::StripeAxis;
@@ -100,32 +100,24 @@ pub struct TileAssignment {
 }
 
 impl TileAssignment {
-    /// Square tiles dealt in a skewed block-cyclic order: within a row,
-    /// runs of `block` consecutive tiles go to consecutive nodes, and each
-    /// row starts `row_step` nodes after the previous one, where `row_step`
-    /// is the smallest number of at least the blocks per row that is
-    /// coprime with the node count (§4.3.1, balanced). Down a column the
-    /// owners therefore cycle through every node, so no node owns a tile
-    /// column at any node count (the plain row-major deal does whenever the
-    /// blocks per row are a multiple of the node count), and over any `N`
-    /// consecutive rows every node gets the same share.
+    /// Square tiles dealt cyclically along a Hilbert curve over the tile
+    /// grid (the interleaved order of §4.3.1): the tile at position `p` of
+    /// the curve goes to node `(p / block) mod N`. Any `N * block`
+    /// consecutive positions of the curve are a compact patch of the image
+    /// in which every node has `block` tiles, so each node's tiles sample
+    /// the whole image evenly. A centred subject therefore loads every node
+    /// alike at any node count: no node owns a tile column, as the plain
+    /// row-major deal does whenever the blocks per row are a multiple of
+    /// the node count, nor a diagonal through the centre, as a row-skewed
+    /// deal does. Tile counts differ by at most `block`.
     pub fn balanced(grid: &TileGrid, nodes: &[NodeId], block: u32) -> TileAssignment {
-        let block = block.max(1);
+        let block = u64::from(block.max(1));
         let n = nodes.len().max(1) as u64;
         let tiles = grid.tiles();
-        // Row-major tiles: the first row is the tiles at y = 0.
-        let tiles_x = (tiles.iter().filter(|t| t.y == 0).count() as u32).max(1);
-        let blocks_per_row = u64::from(tiles_x.div_ceil(block));
-        let row_step = coprime_at_least(blocks_per_row, n);
-        let owners = tiles
-            .iter()
-            .enumerate()
-            .map(|(i, _)| {
-                let (tx, ty) = (i as u32 % tiles_x, i as u32 / tiles_x);
-                let slot = u64::from(tx / block) + u64::from(ty) * row_step;
-                nodes[(slot % n) as usize]
-            })
-            .collect();
+        let mut owners = vec![nodes[0]; tiles.len()];
+        for (p, id) in grid.order(TileOrder::Hilbert).into_iter().enumerate() {
+            owners[id.0 as usize] = nodes[((p as u64 / block) % n) as usize];
+        }
         TileAssignment { tiles, owners }
     }
 
@@ -409,14 +401,6 @@ impl JobPlan {
     }
 }
 
-/// The smallest `k >= from` with `gcd(k, n) == 1`.
-fn coprime_at_least(from: u64, n: u64) -> u64 {
-    fn gcd(a: u64, b: u64) -> u64 {
-        if b == 0 { a } else { gcd(b, a % b) }
-    }
-    (from..).find(|&k| gcd(k, n) == 1).unwrap_or(from)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -445,10 +429,12 @@ mod tests {
         }
 
         /// The balanced deal never gives a node a whole tile column (with at
-        /// least two nodes and two rows), and node tile counts differ by at
-        /// most one row of tiles.
+        /// least two nodes and more than two blocks of rows: a block of
+        /// consecutive curve tiles may stand in one column), and node tile
+        /// counts differ by at most one block.
         #[test]
-        fn balanced_deal_owns_no_column(cols in 1u32..40, rows in 2u32..40, n in 2u32..130, block in 1u32..4) {
+        fn balanced_deal_owns_no_column(cols in 1u32..40, extra_rows in 1u32..32, n in 2u32..130, block in 1u32..4) {
+            let rows = 2 * block + extra_rows;
             let t = 8;
             let grid = TileGrid::new(cols * t, rows * t, t);
             let nodes: Vec<NodeId> = (0..n).map(NodeId).collect();
@@ -464,7 +450,36 @@ mod tests {
                 count[o.0 as usize] += 1;
             }
             let (lo, hi) = (count.iter().min().copied().unwrap_or(0), count.iter().max().copied().unwrap_or(0));
-            prop_assert!(hi - lo <= cols.max(block), "counts {lo}..{hi}");
+            prop_assert!(hi - lo <= block, "counts {lo}..{hi}");
+        }
+    }
+
+    /// Issue 11: a centred subject (a ball, each tile weighted by its chord
+    /// through it) loads every node alike: the mean load over the largest
+    /// is at least 0.9 on a 32 x 32 tile grid up to 32 nodes, and at least
+    /// 0.85 up to 128. The row-skewed deal this replaced gave 0.75 at 32
+    /// nodes (a node owned a diagonal through the centre).
+    #[test]
+    fn balanced_deal_loads_every_node_alike_for_a_centred_subject() {
+        let side = 32u32;
+        let grid = TileGrid::new(side * 8, side * 8, 8);
+        let (c, r) = (side as f64 / 2.0, 0.4 * side as f64);
+        let weight = |i: usize| {
+            let (x, y) = ((i as u32 % side) as f64 + 0.5 - c, (i as u32 / side) as f64 + 0.5 - c);
+            let d2 = x * x + y * y;
+            if d2 < r * r { 2.0 * (r * r - d2).sqrt() } else { 0.05 }
+        };
+        for n in [2u32, 3, 4, 7, 8, 16, 24, 32, 64, 128] {
+            let nodes: Vec<NodeId> = (0..n).map(NodeId).collect();
+            let deal = TileAssignment::balanced(&grid, &nodes, 1);
+            let mut load = vec![0.0f64; n as usize];
+            for (i, o) in deal.owners.iter().enumerate() {
+                load[o.0 as usize] += weight(i);
+            }
+            let mean = load.iter().sum::<f64>() / f64::from(n);
+            let max = load.iter().copied().fold(0.0, f64::max);
+            let want = if n <= 32 { 0.9 } else { 0.85 };
+            assert!(mean / max >= want, "{n} nodes: mean/max load {:.3}", mean / max);
         }
     }
 
