@@ -108,7 +108,16 @@ pub(super) fn figures(args: &FiguresArgs) -> Result<()> {
     let started = Instant::now();
     let slowdown = t3d_slowdown(&cost, frames)?;
     tracing::info!(slowdown, "a simulated node runs as fast as a T3D node");
-    let mut summary = serde_json::Map::new();
+    // With --only, the figures not run keep their entries in summary.json.
+    let mut summary = if args.only.is_empty() {
+        serde_json::Map::new()
+    } else {
+        std::fs::read_to_string(args.out.join("summary.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .and_then(|v| v.as_object().cloned())
+            .unwrap_or_default()
+    };
     summary.insert("t3d_slowdown".into(), json!(slowdown));
     summary.insert("cost_model".into(), serde_json::to_value(&cost)?);
     if want("speedup") {

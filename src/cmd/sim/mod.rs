@@ -108,7 +108,8 @@ pub struct FiguresArgs {
     /// Cost model JSON from `paravol sim calibrate` (default: built in).
     #[arg(long)]
     pub calibration: Option<PathBuf>,
-    /// Only these figures (speedup, fpp, traversal, cache, cellsize, loadbalance, jumps).
+    /// Only these figures (speedup, fpp, traversal, cache, cellsize, loadbalance, jumps);
+    /// the others keep their entries in summary.json.
     #[arg(long, value_delimiter = ',')]
     pub only: Vec<String>,
     /// Also write the generated tables into this Markdown file, between its
