@@ -344,10 +344,10 @@ impl CellFlowPhase {
             return PhasePoll::Worked(w);
         }
         self.pace_fetches(ctx, fits, out);
-        // The padding must be in place before the phase renders.
-        if !self.frames.started() && self.frames_blocked(ctx) {
-            return PhasePoll::Blocked;
-        }
+        // Rendering starts while the padding arrives: every padding cell is
+        // asked for already, so a ray that reaches one still on its way
+        // waits for that cell alone (and is no demand fetch), and loading
+        // overlaps marching.
         let result = self.frames.poll(ctx, true, out);
         match result {
             PhasePoll::Finished => self.finish(ctx),
