@@ -72,7 +72,8 @@ pub struct AlgoParams {
     pub prefetch_window: u32,
     /// Cache budget per node, bytes.
     pub cache_bytes: u64,
-    /// Tiles per block of the block-cyclic deal.
+    /// Consecutive tiles of the Hilbert curve dealt to one node (the
+    /// block of the cyclic deal, `TileAssignment::balanced`).
     pub tile_block: u32,
     /// CellFlow stripes per node.
     pub stripe_cyclicity: u32,
