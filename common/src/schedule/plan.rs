@@ -465,9 +465,16 @@ mod tests {
         let grid = TileGrid::new(side * 8, side * 8, 8);
         let (c, r) = (side as f64 / 2.0, 0.4 * side as f64);
         let weight = |i: usize| {
-            let (x, y) = ((i as u32 % side) as f64 + 0.5 - c, (i as u32 / side) as f64 + 0.5 - c);
+            let (x, y) = (
+                (i as u32 % side) as f64 + 0.5 - c,
+                (i as u32 / side) as f64 + 0.5 - c,
+            );
             let d2 = x * x + y * y;
-            if d2 < r * r { 2.0 * (r * r - d2).sqrt() } else { 0.05 }
+            if d2 < r * r {
+                2.0 * (r * r - d2).sqrt()
+            } else {
+                0.05
+            }
         };
         for n in [2u32, 3, 4, 7, 8, 16, 24, 32, 64, 128] {
             let nodes: Vec<NodeId> = (0..n).map(NodeId).collect();
@@ -479,7 +486,11 @@ mod tests {
             let mean = load.iter().sum::<f64>() / f64::from(n);
             let max = load.iter().copied().fold(0.0, f64::max);
             let want = if n <= 32 { 0.9 } else { 0.85 };
-            assert!(mean / max >= want, "{n} nodes: mean/max load {:.3}", mean / max);
+            assert!(
+                mean / max >= want,
+                "{n} nodes: mean/max load {:.3}",
+                mean / max
+            );
         }
     }
 
