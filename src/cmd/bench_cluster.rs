@@ -48,8 +48,8 @@ pub struct BenchClusterArgs {
     /// Render threads of each worker (default: the cores shared out, at
     /// least 1). `--threads-per-worker 1` shows what marching on all cores
     /// buys.
-    #[arg(long)]
-    pub threads_per_worker: Option<usize>,
+    #[arg(long, value_parser = clap::value_parser!(u16).range(1..=256))]
+    pub threads_per_worker: Option<u16>,
 }
 
 /// The figures of one cluster configuration.
@@ -234,8 +234,7 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
         let dir = std::env::temp_dir().join(format!("paravol-bench-{}-{n}", std::process::id()));
         let threads = args
             .threads_per_worker
-            .unwrap_or((cores / n as usize).max(1))
-            .max(1);
+            .map_or((cores / n as usize).max(1), usize::from);
         let cluster = LocalCluster::start(&dir, n, threads)?;
         let result: Result<()> = rt.block_on(async {
             let mut client = connect_retry(&cluster.access).await?;

@@ -177,7 +177,8 @@ impl ActiveRayPhase {
         let budget = ctx.budget.max(1);
         while march.samples + march.segments < budget {
             let n = batch_len(ctx, budget - march.samples - march.segments, &self.cost);
-            let mut picked: Vec<(u32, Option<CellId>)> = Vec::with_capacity(n);
+            let mut picked: Vec<(u32, Option<CellId>)> =
+                Vec::with_capacity(n.min(self.runnable.len()));
             while picked.len() < n {
                 let Some(next) = self.runnable.pop_front() else {
                     break;
@@ -195,10 +196,14 @@ impl ActiveRayPhase {
             done_any = true;
             let mut batch: Vec<OwnedRay> =
                 picked.iter().map(|&(r, _)| self.rays[r as usize]).collect();
-            let mut ran = MarchStats::default();
-            let outcomes = advance_batch(ctx.cells, ctx.traversal, &params, &mut batch, &mut ran);
-            self.cost.add(picked.len(), &ran);
-            march.add(&ran);
+            let outcomes = advance_batch(
+                ctx.cells,
+                ctx.traversal,
+                &params,
+                &mut batch,
+                &mut self.cost,
+                &mut march,
+            );
             for ((&(r, woken_by), ray), outcome) in picked.iter().zip(batch).zip(outcomes) {
                 self.rays[r as usize] = ray;
                 if let Some(cell) = woken_by

@@ -357,7 +357,8 @@ impl CellFlowPhase {
         result
     }
 
-    /// Whether the padding is still on its way (the phase cannot start).
+    /// Whether the padding is still on its way before the phase's first
+    /// ray has run (a turn to plan the next phase while waiting).
     fn frames_blocked(&self, ctx: &Ctx<'_>) -> bool {
         !self.frames.started()
             && self

@@ -258,21 +258,25 @@ impl CellManager {
         self.cache.get(&cell).map(|e| &*e.cell)
     }
 
-    /// Marks the cell recently used, as [`CellManager::get`] does.
-    pub fn touch(&mut self, cell: CellId) {
-        let _ = self.get(cell);
+    /// Marks the cell recently used, if held; whether it is.
+    pub fn touch(&mut self, cell: CellId) -> bool {
+        self.tick += 1;
+        let tick = self.tick;
+        let Some(e) = self.cache.get_mut(&cell) else {
+            return false;
+        };
+        let old = std::mem::replace(&mut e.last, tick);
+        self.lru.remove(&old);
+        self.lru.insert(tick, cell);
+        true
     }
 
     /// The cell, if held (marks it recently used).
     pub fn get(&mut self, cell: CellId) -> Option<Arc<PreparedCell>> {
-        self.tick += 1;
-        let tick = self.tick;
-        let e = self.cache.get_mut(&cell)?;
-        let old = std::mem::replace(&mut e.last, tick);
-        let c = Arc::clone(&e.cell);
-        self.lru.remove(&old);
-        self.lru.insert(tick, cell);
-        Some(c)
+        if !self.touch(cell) {
+            return None;
+        }
+        self.cache.get(&cell).map(|e| Arc::clone(&e.cell))
     }
 
     /// Cells that arrived since the last call.

@@ -37,6 +37,10 @@ pub enum Poll {
     Done,
 }
 
+/// The most lanes a node takes ([`Node::set_lanes`]): far above any
+/// worker's thread count, and it keeps a poll's budget and batches bounded.
+pub const MAX_LANES: u32 = 1024;
+
 /// One worker's share of a job.
 #[derive(Debug)]
 pub struct Node {
@@ -99,13 +103,13 @@ impl Node {
         self.budget
     }
 
-    /// Sets the threads that march this node's rays (at least 1; 1 by
+    /// Sets the threads that march this node's rays (1 to [`MAX_LANES`]; 1 by
     /// default, as the simulator's nodes have). A poll then does `lanes`
     /// times the budget in batches `lanes` times as large, so it stays about
     /// as long in wall time while every thread has work. Like the budget,
     /// this changes when messages are handled, never a pixel.
     pub fn set_lanes(&mut self, lanes: u32) {
-        self.lanes = lanes.max(1);
+        self.lanes = lanes.clamp(1, MAX_LANES);
     }
 
     /// This node.

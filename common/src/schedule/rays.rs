@@ -256,7 +256,7 @@ impl RayCost {
 
 /// Advances a batch of rays on rayon, each through every cell the node
 /// holds until it ends or needs a missing one, and returns their outcomes in
-/// batch order. Nothing changes the cells while the batch runs; afterwards
+/// batch order; their work is added to `cost` and `march`. Nothing changes the cells while the batch runs; afterwards
 /// the cells each ray looked up are marked recently used in batch order,
 /// which leaves the cache as advancing the rays one after another would.
 /// Each ray's samples are its own, so the pixels do not depend on the
@@ -266,6 +266,7 @@ pub fn advance_batch(
     traversal: &Traversal,
     params: &crate::render::kernel::KernelParams<'_>,
     batch: &mut [OwnedRay],
+    cost: &mut RayCost,
     march: &mut MarchStats,
 ) -> Vec<RayOutcome> {
     use rayon::prelude::*;
@@ -282,6 +283,7 @@ pub fn advance_batch(
     results
         .into_iter()
         .map(|(outcome, stats, looked)| {
+            cost.add(1, &stats);
             march.add(&stats);
             for id in looked {
                 cells.touch(id);
@@ -398,10 +400,14 @@ impl InOrderRays {
                 .take(n)
                 .collect();
             let mut batch: Vec<OwnedRay> = picked.iter().map(|&i| self.rays[i]).collect();
-            let mut ran = MarchStats::default();
-            let outcomes = advance_batch(ctx.cells, ctx.traversal, params, &mut batch, &mut ran);
-            self.cost.add(picked.len(), &ran);
-            march.add(&ran);
+            let outcomes = advance_batch(
+                ctx.cells,
+                ctx.traversal,
+                params,
+                &mut batch,
+                &mut self.cost,
+                march,
+            );
             // The batch holds the first unfinished rays, so the first of
             // them that waits is the first unfinished ray of the frame.
             let mut blocked = None;

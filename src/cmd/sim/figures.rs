@@ -8,7 +8,7 @@
 use std::path::Path;
 use std::time::Instant;
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use paravol_common::schedule::SchedulerKind;
 use paravol_common::sim::scenario::Scenario;
 use paravol_common::sim::{CostModel, SimResult};
@@ -81,6 +81,27 @@ fn measure_all(scenarios: &[Scenario], cost: &CostModel) -> Result<Vec<(Point, S
     scenarios.par_iter().map(|s| measure(s, cost)).collect()
 }
 
+/// The entries of an earlier `summary.json` (none if there is no file); a
+/// file that is not a JSON object is an error rather than overwritten.
+fn earlier_summary(path: &Path) -> Result<serde_json::Map<String, serde_json::Value>> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(serde_json::Map::new()),
+        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+    };
+    match serde_json::from_str::<serde_json::Value>(&text) {
+        Ok(serde_json::Value::Object(m)) => Ok(m),
+        Ok(_) => bail!(
+            "{}: not a JSON object; move it away to start a new summary",
+            path.display()
+        ),
+        Err(e) => bail!(
+            "{}: not JSON ({e}); move it away to start a new summary",
+            path.display()
+        ),
+    }
+}
+
 fn write_json(dir: &Path, name: &str, value: &serde_json::Value) -> Result<()> {
     let path = dir.join(format!("{name}.json"));
     std::fs::write(&path, serde_json::to_string_pretty(value)? + "\n")
@@ -112,11 +133,7 @@ pub(super) fn figures(args: &FiguresArgs) -> Result<()> {
     let mut summary = if args.only.is_empty() {
         serde_json::Map::new()
     } else {
-        std::fs::read_to_string(args.out.join("summary.json"))
-            .ok()
-            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-            .and_then(|v| v.as_object().cloned())
-            .unwrap_or_default()
+        earlier_summary(&args.out.join("summary.json"))?
     };
     summary.insert("t3d_slowdown".into(), json!(slowdown));
     summary.insert("cost_model".into(), serde_json::to_value(&cost)?);
@@ -769,4 +786,28 @@ fn fig_loadbalance(
     let v = serde_json::Value::Object(out);
     write_json(&args.out, "loadbalance", &v)?;
     Ok(v)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `--only` merges into an earlier summary: none is an empty one, an
+    /// object is kept, and anything else is an error naming the file.
+    #[test]
+    fn earlier_summary_is_kept_or_refused_never_overwritten() {
+        let dir = std::env::temp_dir().join(format!("paravol-summary-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("summary.json");
+        let _ = std::fs::remove_file(&path);
+        assert!(earlier_summary(&path).unwrap().is_empty());
+        std::fs::write(&path, r#"{"fpp": [1, 2]}"#).unwrap();
+        assert_eq!(earlier_summary(&path).unwrap()["fpp"], json!([1, 2]));
+        for bad in ["[1, 2]", "{not json"] {
+            std::fs::write(&path, bad).unwrap();
+            let e = format!("{:#}", earlier_summary(&path).unwrap_err());
+            assert!(e.contains("summary.json"), "{e}");
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }
