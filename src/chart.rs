@@ -114,6 +114,27 @@ pub struct Chart {
     pub legend_position: SeriesLabelPosition,
 }
 
+/// The size of a chart in pixels (the PNG) and in SVG units.
+const CHART_PIXELS: (u32, u32) = (900, 600);
+
+/// Writes an 8-bit RGB buffer of `w x h` pixels as a PNG file.
+fn write_rgb_png(path: &Path, w: u32, h: u32, rgb: &[u8]) -> Result<()> {
+    let file =
+        std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), w, h);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    let mut writer = enc
+        .write_header()
+        .map_err(|e| anyhow!("writing {}: {e}", path.display()))?;
+    writer
+        .write_image_data(rgb)
+        .map_err(|e| anyhow!("writing {}: {e}", path.display()))?;
+    writer
+        .finish()
+        .map_err(|e| anyhow!("writing {}: {e}", path.display()))
+}
+
 const COLOURS: [RGBColor; 8] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
@@ -145,14 +166,21 @@ impl Chart {
         let png = stem.with_extension("png");
         let svg = stem.with_extension("svg");
         {
-            let root = BitMapBackend::new(&png, (900, 600)).into_drawing_area();
-            self.draw(&root)
-                .with_context(|| format!("drawing {}", png.display()))?;
-            root.present()
-                .map_err(|e| anyhow!("writing {}: {e}", png.display()))?;
+            // Drawn into an RGB buffer and encoded with the png crate the
+            // frames use (plotters' own encoder would pull in `image`).
+            let (w, h) = CHART_PIXELS;
+            let mut rgb = vec![0u8; w as usize * h as usize * 3];
+            {
+                let root = BitMapBackend::with_buffer(&mut rgb, (w, h)).into_drawing_area();
+                self.draw(&root)
+                    .with_context(|| format!("drawing {}", png.display()))?;
+                root.present()
+                    .map_err(|e| anyhow!("drawing {}: {e}", png.display()))?;
+            }
+            write_rgb_png(&png, w, h, &rgb)?;
         }
         {
-            let root = SVGBackend::new(&svg, (900, 600)).into_drawing_area();
+            let root = SVGBackend::new(&svg, CHART_PIXELS).into_drawing_area();
             self.draw(&root)
                 .with_context(|| format!("drawing {}", svg.display()))?;
             root.present()
