@@ -415,6 +415,15 @@ mod tests {
         c.write(&dir.join("c")).unwrap();
         let png = std::fs::read(dir.join("c.png")).unwrap();
         assert_eq!(&png[1..4], b"PNG");
+        // It decodes to the chart's size and holds more than the background.
+        let mut reader = png::Decoder::new(std::io::Cursor::new(&png))
+            .read_info()
+            .unwrap();
+        let mut buf = vec![0u8; reader.output_buffer_size().unwrap()];
+        let info = reader.next_frame(&mut buf).unwrap();
+        assert_eq!((info.width, info.height), CHART_PIXELS);
+        let first = &buf[..3];
+        assert!(buf.chunks_exact(3).any(|p| p != first));
         let svg = std::fs::read_to_string(dir.join("c.svg")).unwrap();
         assert!(svg.contains("speedup") && svg.contains("<svg"));
         assert!(svg.contains("two") && svg.contains("marked"));
