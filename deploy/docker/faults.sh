@@ -157,15 +157,15 @@ say "networks $ctl_net ($ctl.0/24) and $peer_net ($peer.0/24, internal)"
 
 # ---------------------------------------------------------------- the job
 job="$work/job.toml"
-write_job() { # FRAMES NAME
+write_job() { # FRAMES NAME [IMAGE_SIDE, default 128]
     cat >"$job" <<EOF
 name = "faults: $2"
 [dataset]
 scene = "capsid"
 size = 128
 [image]
-width = 128
-height = 128
+width = ${3:-128}
+height = ${3:-128}
 [path]
 kind = "orbit"
 axis = "y"
@@ -182,10 +182,10 @@ cell_size = 16
 frames_per_phase = 1
 EOF
 }
-reference() { # FRAMES -> $work/ref-FRAMES
-    local out="$work/ref-$1"
+reference() { # FRAMES [IMAGE_SIDE] -> $work/ref-FRAMES-IMAGE_SIDE
+    local out="$work/ref-$1-${2:-128}"
     [ -d "$out" ] && return 0
-    write_job "$1" reference
+    write_job "$1" reference "${2:-128}"
     "$paravol" render --job "$job" --no-gif --out "$out" >"$work/render.log" 2>&1 \
         || { cat "$work/render.log"; fail "paravol render failed"; }
 }
@@ -260,8 +260,8 @@ for row in con.execute(sys.argv[2]):
     print("|".join(str(c) for c in row))
 EOF
 }
-submit() { # FRAMES NAME -> job id
-    write_job "$1" "$2"
+submit() { # FRAMES NAME [IMAGE_SIDE] -> job id
+    write_job "$1" "$2" "${3:-128}"
     "$paravol" submit "$job" --detach --json 2>"$work/submit.err" \
         | python3 -c 'import json, sys; print(json.load(sys.stdin)["id"])' \
         || { cat "$work/submit.err"; fail "paravol submit failed"; }
@@ -287,10 +287,10 @@ wait_finished() { # JOB TIMEOUT_S
         sleep 0.2
     done
 }
-verify() { # JOB FRAMES
-    local jobid=$1 frames=$2 out
-    reference "$frames"
-    out=$(python3 - "$state" "$jobid" "$frames" "$work/ref-$frames" <<'PY'
+verify() { # JOB FRAMES [IMAGE_SIDE]
+    local jobid=$1 frames=$2 side=${3:-128} out
+    reference "$frames" "$side"
+    out=$(python3 - "$state" "$jobid" "$frames" "$work/ref-$frames-$side" <<'PY'
 import hashlib, os, sqlite3, sys
 state, job, frames, ref = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
 con = sqlite3.connect(f"file:{state}/jobs.sqlite?mode=ro", uri=True, timeout=10)
@@ -427,7 +427,7 @@ scenario_partition() {
 
 scenario_coordinator() {
     local frames=$COORD_FRAMES jobid kills=0 t0 d worst=0 list=()
-    jobid=$(submit $frames coordinator)
+    jobid=$(submit $frames coordinator $COORD_SIDE)
     wait_frames "$jobid" 1 60
     while [ $kills -lt 20 ] && [ "$(job_state "$jobid")" != finished ]; do
         # A random point of the job: 0 to 0.8 s after every worker is back.
@@ -445,7 +445,7 @@ scenario_coordinator() {
     say "  $kills kill -9s of the coordinator, each restarted; workers back in median $d s, max $worst s"
     [ $kills -ge 20 ] || say "  (the job finished after $kills kills)"
     wait_finished "$jobid" 180
-    verify "$jobid" $frames
+    verify "$jobid" $frames $COORD_SIDE
     for x in "${list[@]}"; do record coordinator "$x"; done
 }
 
@@ -508,11 +508,16 @@ FRAMES=360
 # The coordinator scenario wants 20 kills inside one job: each costs about
 # 1-2 s (restart, every worker back, 0-0.8 s of work), and 240 frames
 # outran 20 kills in most runs (1-10 kills); 1440 gave 20 kills in 176 s at
-# load 15, 720 only 8 kills at load 3: five turns at 1 degree.
+# load 15, 720 only 8 kills at load 3: five turns at 1 degree. The job
+# hardly moves while the coordinator is being killed (on 2026-12-21 the 20
+# kills took 68 s and the 1800 frames at 128^2 took 162 s more after the
+# last), so its frames are 64^2: a quarter of the work after the kills and
+# of its reference, and the same kills.
 COORD_FRAMES=1800
+COORD_SIDE=64
 say "rendering the references on the host (paravol render --job)"
 reference $FRAMES
-reference $COORD_FRAMES
+reference $COORD_FRAMES $COORD_SIDE
 failures=0
 for run in $(seq 1 "$runs"); do
     for s in "${chosen[@]}"; do
