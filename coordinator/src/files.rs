@@ -9,8 +9,9 @@
 //!   the directory), so a crash never leaves a recorded frame without its
 //!   file;
 //! - file writes and reads never run on the runtime's threads;
-//! - the animation is built one frame at a time from the 8-bit PNGs (4
-//!   bytes a pixel at most), byte for byte what `GifWriter` writes;
+//! - the animation is built from the 8-bit PNGs in windows of frames
+//!   encoded in parallel (4 bytes a pixel for each frame of a window),
+//!   byte for byte what `GifWriter` writes one frame at a time;
 //! - a download is streamed in chunks of [`CHUNK_BYTES`], so a file of any
 //!   size travels within the message cap.
 
@@ -74,35 +75,87 @@ pub fn write_frame(shared: Shared, task: FrameTask) {
 /// Writes the animation from the frame files, then finishes the job.
 pub fn write_gif(shared: Shared, task: GifTask) {
     tokio::task::spawn_blocking(move || {
+        let started = std::time::Instant::now();
         let result = gif_from_frames(&task.frames, &task.path);
+        tracing::info!(
+            job = task.job,
+            frames = task.frames.len(),
+            ms = started.elapsed().as_secs_f64() * 1e3,
+            ok = result.is_ok(),
+            "animation written"
+        );
         let now = shared.now_ms();
         shared.lock().job_finished(task.job, result, now);
     });
 }
 
 /// The animation of `frames` (PNG files) at `path`, durably.
+///
+/// It is written when a job's last frame is, so the job waits for it: the
+/// frames are read, quantised and compressed on every core, a window of
+/// [`gif_window`] frames at a time, and written in order. The bytes are
+/// those of a one-frame-at-a-time encoder (`GifWriter`): each frame's
+/// palette and LZW stream depend on that frame alone.
 pub fn gif_from_frames(frames: &[PathBuf], path: &Path) -> Result<(), String> {
+    gif_from_frames_in_windows(frames, path, gif_window())
+}
+
+/// Frames in memory at once while the animation is built: two per core,
+/// so every core has work while the previous window is written.
+fn gif_window() -> usize {
+    2 * rayon::current_num_threads().max(1)
+}
+
+/// [`gif_from_frames`] with `window` frames (at least 1) encoded at once.
+fn gif_from_frames_in_windows(
+    frames: &[PathBuf],
+    path: &Path,
+    window: usize,
+) -> Result<(), String> {
     let tmp = path.with_extension("gif.tmp");
-    let file = std::fs::File::create(&tmp).map_err(|e| format!("{}: {e}", tmp.display()))?;
+    let result = write_animation(frames, &tmp, window);
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result?;
+    std::fs::rename(&tmp, path).map_err(|e| format!("{}: {e}", path.display()))?;
+    sync_dir(path)
+}
+
+/// Writes the animation of `frames` to `tmp` and fsyncs it.
+fn write_animation(frames: &[PathBuf], tmp: &Path, window: usize) -> Result<(), String> {
+    use rayon::prelude::*;
+    let file = std::fs::File::create(tmp).map_err(|e| format!("{}: {e}", tmp.display()))?;
     let mut out = Some(std::io::BufWriter::new(file));
     let mut encoder: Option<gif::Encoder<std::io::BufWriter<std::fs::File>>> = None;
-    for frame in frames {
-        let (width, height, mut rgba) = read_png_rgba(frame)?;
-        let too_big = || format!("{width}x{height} is larger than a GIF allows");
-        let (gw, gh) = (
-            u16::try_from(width).map_err(|_| too_big())?,
-            u16::try_from(height).map_err(|_| too_big())?,
-        );
-        if let Some(w) = out.take() {
-            let mut e = gif::Encoder::new(w, gw, gh, &[]).map_err(|e| e.to_string())?;
-            e.set_repeat(gif::Repeat::Infinite)
-                .map_err(|e| e.to_string())?;
-            encoder = Some(e);
-        }
-        let mut f = gif::Frame::from_rgba_speed(gw, gh, &mut rgba, 20);
-        f.delay = 4;
-        if let Some(e) = encoder.as_mut() {
-            e.write_frame(&f).map_err(|e| e.to_string())?;
+    let mut size = None;
+    for chunk in frames.chunks(window.max(1)) {
+        let encoded: Vec<Result<(u16, u16, gif::Frame<'static>), String>> =
+            chunk.par_iter().map(|frame| encoded_frame(frame)).collect();
+        for (frame, result) in chunk.iter().zip(encoded) {
+            let (gw, gh, f) = result?;
+            match size {
+                None => size = Some((gw, gh)),
+                Some(s) if s != (gw, gh) => {
+                    return Err(format!(
+                        "{} is {gw}x{gh}, the animation's first frame {}x{}",
+                        frame.display(),
+                        s.0,
+                        s.1
+                    ));
+                }
+                Some(_) => {}
+            }
+            if let Some(w) = out.take() {
+                let mut e = gif::Encoder::new(w, gw, gh, &[]).map_err(|e| e.to_string())?;
+                e.set_repeat(gif::Repeat::Infinite)
+                    .map_err(|e| e.to_string())?;
+                encoder = Some(e);
+            }
+            if let Some(e) = encoder.as_mut() {
+                e.write_lzw_pre_encoded_frame(&f)
+                    .map_err(|e| e.to_string())?;
+            }
         }
     }
     let writer = match encoder {
@@ -113,10 +166,22 @@ pub fn gif_from_frames(frames: &[PathBuf], path: &Path) -> Result<(), String> {
         .into_inner()
         .map_err(|e| format!("{}: {e}", tmp.display()))?;
     file.sync_all()
-        .map_err(|e| format!("{}: {e}", tmp.display()))?;
-    drop(file);
-    std::fs::rename(&tmp, path).map_err(|e| format!("{}: {e}", path.display()))?;
-    sync_dir(path)
+        .map_err(|e| format!("{}: {e}", tmp.display()))
+}
+
+/// One frame of the animation from its PNG: quantised to 256 colours and
+/// LZW-compressed, with its size.
+fn encoded_frame(frame: &Path) -> Result<(u16, u16, gif::Frame<'static>), String> {
+    let (width, height, mut rgba) = read_png_rgba(frame)?;
+    let too_big = || format!("{width}x{height} is larger than a GIF allows");
+    let (gw, gh) = (
+        u16::try_from(width).map_err(|_| too_big())?,
+        u16::try_from(height).map_err(|_| too_big())?,
+    );
+    let mut f = gif::Frame::from_rgba_speed(gw, gh, &mut rgba, 20);
+    f.delay = 4;
+    f.make_lzw_pre_encoded();
+    Ok((gw, gh, f))
 }
 
 /// Reads an 8-bit RGB or RGBA PNG as opaque 8-bit RGBA.
@@ -192,11 +257,11 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("paravol-files-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
-        let images: Vec<Image> = (0..3)
+        let images: Vec<Image> = (0..7)
             .map(|k| {
                 let mut img = Image::new(5, 4, [0.0; 4]);
                 for (i, p) in img.pixels.iter_mut().enumerate() {
-                    *p = [(i as f32) / 20.0, k as f32 / 3.0, 0.5, 1.0];
+                    *p = [(i as f32) / 20.0, k as f32 / 7.0, 0.5, 1.0];
                 }
                 img
             })
@@ -209,6 +274,12 @@ mod tests {
         }
         let gif = dir.join("animation.gif");
         gif_from_frames(&paths, &gif).unwrap();
+        // Windows of one, two (the last one short) and all frames.
+        for window in [1, 2, 7] {
+            let other = dir.join(format!("window_{window}.gif"));
+            gif_from_frames_in_windows(&paths, &other, window).unwrap();
+            assert_eq!(std::fs::read(&other).unwrap(), std::fs::read(&gif).unwrap());
+        }
         let mut want = Vec::new();
         {
             let mut w = GifWriter::new(&mut want, 5, 4, 4).unwrap();
@@ -236,6 +307,34 @@ mod tests {
         assert_eq!(std::fs::read(&gif).unwrap(), want);
         assert!(!dir.join("animation.gif.tmp").exists());
         assert!(!dir.join("frame_0000.png.tmp").exists());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn frames_of_two_sizes_are_refused_and_leave_no_animation() {
+        let dir = std::env::temp_dir().join(format!("paravol-files-size-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let paths: Vec<PathBuf> = [(5, 4), (5, 4), (4, 5)]
+            .iter()
+            .enumerate()
+            .map(|(k, &(w, h))| {
+                let p = dir.join(format!("frame_{k:04}.png"));
+                write_durably(
+                    &p,
+                    &Image::new(w, h, [0.2, 0.4, 0.6, 1.0]).to_png().unwrap(),
+                )
+                .unwrap();
+                p
+            })
+            .collect();
+        let gif = dir.join("animation.gif");
+        let err = gif_from_frames_in_windows(&paths, &gif, 2).unwrap_err();
+        assert!(
+            err.contains("frame_0002.png is 4x5") && err.contains("5x4"),
+            "{err}"
+        );
+        assert!(!gif.exists() && !dir.join("animation.gif.tmp").exists());
         let _ = std::fs::remove_dir_all(&dir);
     }
 }
