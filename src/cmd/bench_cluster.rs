@@ -50,6 +50,10 @@ pub struct BenchClusterArgs {
     /// buys.
     #[arg(long, value_parser = clap::value_parser!(u16).range(1..=256))]
     pub threads_per_worker: Option<u16>,
+    /// Keep each cluster's logs (coordinator and workers) in
+    /// `DIR/workers-N` instead of removing them with the cluster.
+    #[arg(long, value_name = "DIR")]
+    pub keep_logs: Option<std::path::PathBuf>,
 }
 
 /// The figures of one cluster configuration.
@@ -83,10 +87,16 @@ struct Report {
     /// `paravol render` of the same frames in this process, all cores,
     /// with every cell already made (warm).
     single_process_ms_per_frame: Spread,
-    /// The same job from scratch in this process, as the cluster runs it:
-    /// a new source and renderer, cells made on demand, all frames; wall
-    /// time per frame over `runs` runs. The cluster rows compare with this.
+    /// `paravol render` of the same job from scratch, in this process: a
+    /// new source and renderer, cells made on demand, every frame written
+    /// as PNG and the animation built (on the writer thread `paravol
+    /// render` uses, into a temporary directory), as the cluster's job
+    /// writes them; wall time per frame over `runs` runs. The cluster rows
+    /// compare with this.
     single_process_cold_ms_per_frame: Spread,
+    /// The same job from scratch without writing any file: the renderer
+    /// alone, per frame.
+    single_process_renderer_cold_ms_per_frame: Spread,
     /// Error of frame 0 (single process, so of every row: they are
     /// byte-identical) against the f64 reference at 1/8-voxel steps.
     psnr_db: f64,
@@ -209,7 +219,11 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
         times.push(t.elapsed().as_secs_f64() * 1e3);
     }
     let single = Spread::of(&times);
+    let per_frame =
+        |t: Instant| t.elapsed().as_secs_f64() * 1e3 / resolved.cameras.len().max(1) as f64;
+    let mut renderer_cold = Vec::new();
     let mut cold = Vec::new();
+    let out = std::env::temp_dir().join(format!("paravol-bench-render-{}", std::process::id()));
     for _ in 0..args.runs.max(1) {
         let t = Instant::now();
         let source = resolved.open_source()?;
@@ -218,9 +232,16 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
         for c in &resolved.cameras {
             renderer.render(c, resolved.width, resolved.height)?;
         }
-        cold.push(t.elapsed().as_secs_f64() * 1e3 / resolved.cameras.len().max(1) as f64);
+        renderer_cold.push(per_frame(t));
+        let _ = std::fs::remove_dir_all(&out);
+        std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+        let t = Instant::now();
+        super::render::render_in_core(&resolved, resolved.open_source()?, &out, true, false)?;
+        cold.push(per_frame(t));
     }
+    let _ = std::fs::remove_dir_all(&out);
     let cold = Spread::of(&cold);
+    let renderer_cold = Spread::of(&renderer_cold);
     tracing::info!(
         warm_ms = single.median,
         cold_ms = cold.median,
@@ -284,6 +305,11 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
             Ok(())
         });
         drop(cluster);
+        if let Some(keep) = &args.keep_logs {
+            let to = keep.join(format!("workers-{n}"));
+            keep_logs(&dir, &to)
+                .with_context(|| format!("keeping the logs in {}", to.display()))?;
+        }
         let _ = std::fs::remove_dir_all(&dir);
         result?;
     }
@@ -294,6 +320,7 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
         cores,
         single_process_ms_per_frame: single,
         single_process_cold_ms_per_frame: cold,
+        single_process_renderer_cold_ms_per_frame: renderer_cold,
         psnr_db: err.psnr_db,
         max_abs_error: err.max_abs,
         rows,
@@ -314,6 +341,20 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
     Ok(())
 }
 
+/// Copies the `*.log` files of a cluster's directory into `to`.
+fn keep_logs(dir: &std::path::Path, to: &std::path::Path) -> Result<()> {
+    std::fs::create_dir_all(to)?;
+    for entry in std::fs::read_dir(dir)? {
+        let path = entry?.path();
+        if path.extension().is_some_and(|e| e == "log")
+            && let Some(name) = path.file_name()
+        {
+            std::fs::copy(&path, to.join(name))?;
+        }
+    }
+    Ok(())
+}
+
 fn print_table(args: &BenchClusterArgs, report: &Report) {
     let cores = report.cores;
     output::line(&format!(
@@ -325,7 +366,8 @@ fn print_table(args: &BenchClusterArgs, report: &Report) {
     ));
     output::line(&format!(
         "paravol render (one process, {} threads): {:.1} ms/frame with every cell made (p10 {:.1}, p90 {:.1}); \
-         {:.1} ms/frame for the whole job from scratch, as the cluster runs it (min {:.1}, max {:.1})",
+         {:.1} ms/frame for the whole job from scratch with its PNG frames and animation, as the cluster writes them (min {:.1}, max {:.1}); \
+         {:.1} ms/frame from scratch writing nothing (min {:.1}, max {:.1})",
         rayon::current_num_threads(),
         report.single_process_ms_per_frame.median,
         report.single_process_ms_per_frame.p10,
@@ -333,6 +375,9 @@ fn print_table(args: &BenchClusterArgs, report: &Report) {
         report.single_process_cold_ms_per_frame.median,
         report.single_process_cold_ms_per_frame.min,
         report.single_process_cold_ms_per_frame.max,
+        report.single_process_renderer_cold_ms_per_frame.median,
+        report.single_process_renderer_cold_ms_per_frame.min,
+        report.single_process_renderer_cold_ms_per_frame.max,
     ));
     output::line(&format!(
         "error of every frame below vs the f64 reference (frame 0): PSNR {:.1} dB, max abs {:.4}",
@@ -369,7 +414,7 @@ fn print_table(args: &BenchClusterArgs, report: &Report) {
     output::line(
         "ms/frame: submission to last frame written, per frame (median run); \
          threads: render threads of each worker; \
-         blocked: workers' time waiting for cells over busy + blocked; time/render: ms/frame over the single-process job from scratch",
+         blocked: workers' time waiting for cells over busy + blocked; time/render: ms/frame over paravol render of the job from scratch, files included",
     );
     output::line(&format!(
         "frame 0 of every run {} byte-identical to the single-process render, so every row has its error",

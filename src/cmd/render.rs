@@ -508,8 +508,34 @@ pub fn run(args: RenderArgs) -> Result<()> {
     run_in_core(&args, &job, source)
 }
 
-/// The in-core render: one [`FrameRenderer`] with the job's cache budget.
-fn run_in_core(args: &RenderArgs, job: &ResolvedJob, source: Arc<dyn CellSource>) -> Result<()> {
+/// What an in-core render did.
+pub(crate) struct InCoreRun {
+    /// Render time of each frame, ms (without waiting for its files).
+    pub times: Vec<f64>,
+    /// The kernel's counters over every frame.
+    pub total: FrameStats,
+    /// Cells in the grid, and of those empty for the transfer function.
+    pub n_cells: usize,
+    pub n_empty: usize,
+    /// The renderer's cache counters.
+    pub cache: paravol_common::render::cache::CacheStats,
+    /// From the first frame's start to the last file written, seconds.
+    pub wall: f64,
+    /// The frame writer's note for the summary (the animation's path).
+    pub written: String,
+}
+
+/// The in-core render of `job` into `out`: one [`FrameRenderer`] with the
+/// job's cache budget, frames written as PNG (and the animation when
+/// `gif`) on a thread of their own, overlapping rendering. `paravol
+/// render` and `paravol bench cluster`'s single-process figure both run it.
+pub(crate) fn render_in_core(
+    job: &ResolvedJob,
+    source: Arc<dyn CellSource>,
+    out: &Path,
+    gif: bool,
+    progress: bool,
+) -> Result<InCoreRun> {
     let (width, height) = (job.width, job.height);
     let cache_bytes = usize::try_from(job.params.cache_bytes).unwrap_or(usize::MAX);
     let renderer = FrameRenderer::new(
@@ -532,11 +558,14 @@ fn run_in_core(args: &RenderArgs, job: &ResolvedJob, source: Arc<dyn CellSource>
         "rendering"
     );
 
-    let bar = progress_bar(cameras.len());
+    let bar = if progress {
+        progress_bar(cameras.len())
+    } else {
+        ProgressBar::hidden()
+    };
     // PNG and GIF encoding run on their own thread, overlapping rendering.
     let (tx, rx) = mpsc::sync_channel::<(usize, Image)>(4);
-    let out_dir = args.out.clone();
-    let gif = !args.no_gif;
+    let out_dir = out.to_path_buf();
     let writer = std::thread::spawn(move || write_frames(&out_dir, rx, gif, width, height));
 
     let mut times = Vec::with_capacity(cameras.len());
@@ -560,11 +589,26 @@ fn run_in_core(args: &RenderArgs, job: &ResolvedJob, source: Arc<dyn CellSource>
     let written = writer
         .join()
         .map_err(|_| anyhow::anyhow!("the frame writer thread panicked"))??;
-    let wall = started.elapsed().as_secs_f64();
+    Ok(InCoreRun {
+        times,
+        total,
+        n_cells,
+        n_empty,
+        cache: renderer.cache_stats(),
+        wall: started.elapsed().as_secs_f64(),
+        written,
+    })
+}
 
-    let spread = Spread::of(&times);
+/// The in-core render of `paravol render`, with its summary.
+fn run_in_core(args: &RenderArgs, job: &ResolvedJob, source: Arc<dyn CellSource>) -> Result<()> {
+    let (width, height) = (job.width, job.height);
+    let cameras = &job.cameras;
+    let run = render_in_core(job, Arc::clone(&source), &args.out, !args.no_gif, true)?;
+    let (n_cells, n_empty, total, cache, wall) =
+        (run.n_cells, run.n_empty, run.total, run.cache, run.wall);
+    let spread = Spread::of(&run.times);
     let n = cameras.len().max(1) as f64;
-    let cache = renderer.cache_stats();
     if args.json {
         output::line(&serde_json::to_string(&serde_json::json!({
             "frames": cameras.len(), "width": width, "height": height,
@@ -589,7 +633,7 @@ fn run_in_core(args: &RenderArgs, job: &ResolvedJob, source: Arc<dyn CellSource>
         cache.loads,
         cache.peak_bytes as f64 / (1024.0 * 1024.0),
     ));
-    output::line(&format!("frames in {}{}", args.out.display(), written));
+    output::line(&format!("frames in {}{}", args.out.display(), run.written));
     Ok(())
 }
 
