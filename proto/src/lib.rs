@@ -86,11 +86,53 @@ pub enum Incoming {
     },
 }
 
+/// Compresses `raw` at [`WIRE_ZSTD_LEVEL`] with this thread's zstd context,
+/// kept from one message to the next: setting up a context cost about as
+/// much as compressing a 64² tile (a profile of a 1-worker job had
+/// `ZSTD_createCCtx` at 2.7% of the worker's time). The bytes are those of
+/// `zstd::bulk::compress` (a one-shot compression with the same parameters
+/// on a reset context).
+fn compress_wire(raw: &[u8]) -> Vec<u8> {
+    thread_local! {
+        static COMPRESSOR: std::cell::RefCell<Option<zstd::bulk::Compressor<'static>>> =
+            const { std::cell::RefCell::new(None) };
+    }
+    COMPRESSOR
+        .with(|c| {
+            let mut c = c.borrow_mut();
+            if c.is_none() {
+                *c = zstd::bulk::Compressor::new(WIRE_ZSTD_LEVEL).ok();
+            }
+            match c.as_mut() {
+                Some(z) => z.compress(raw),
+                None => zstd::bulk::compress(raw, WIRE_ZSTD_LEVEL),
+            }
+        })
+        .expect("invariant: compressing to a growable buffer cannot fail")
+}
+
+/// Decompresses at most `capacity` bytes with this thread's zstd context
+/// (as `zstd::bulk::decompress`, which fails on anything larger).
+fn decompress_wire(bytes: &[u8], capacity: usize) -> std::io::Result<Vec<u8>> {
+    thread_local! {
+        static DECOMPRESSOR: std::cell::RefCell<Option<zstd::bulk::Decompressor<'static>>> =
+            const { std::cell::RefCell::new(None) };
+    }
+    DECOMPRESSOR.with(|d| {
+        let mut d = d.borrow_mut();
+        if d.is_none() {
+            *d = zstd::bulk::Decompressor::new().ok();
+        }
+        match d.as_mut() {
+            Some(z) => z.decompress(bytes, capacity),
+            None => zstd::bulk::decompress(bytes, capacity),
+        }
+    })
+}
+
 /// Compresses a cell's native voxels for the wire.
 pub fn encode_cell(cell: &PreparedCell, ty: VoxelType) -> Vec<u8> {
-    let raw = cell.to_cell_data(ty).voxels.to_le_bytes();
-    zstd::bulk::compress(&raw, WIRE_ZSTD_LEVEL)
-        .expect("invariant: compressing to a growable buffer cannot fail")
+    compress_wire(&cell.to_cell_data(ty).voxels.to_le_bytes())
 }
 
 /// Decompresses a cell, refusing anything but exactly one block of the
@@ -112,7 +154,7 @@ pub fn decode_cell(
         what: format!("{cell}"),
         reason,
     };
-    let raw = zstd::bulk::decompress(bytes, want).map_err(|e| corrupt(format!("zstd: {e}")))?;
+    let raw = decompress_wire(bytes, want).map_err(|e| corrupt(format!("zstd: {e}")))?;
     if raw.len() != want {
         return Err(corrupt(format!(
             "decompresses to {} bytes, not the block's {want}",
@@ -338,8 +380,7 @@ pub fn encode_pixels(pixels: &[[f32; 4]]) -> Vec<u8> {
     for c in pixels.iter().flatten() {
         raw.extend_from_slice(&c.to_le_bytes());
     }
-    zstd::bulk::compress(&raw, WIRE_ZSTD_LEVEL)
-        .expect("invariant: compressing to a growable buffer cannot fail")
+    compress_wire(&raw)
 }
 
 /// Decompresses a tile's pixels, refusing anything but `n_pixels` pixels.
@@ -349,7 +390,7 @@ pub fn decode_pixels(bytes: &[u8], n_pixels: usize) -> Result<Vec<[f32; 4]>, Wir
         what: "tile pixels".into(),
         reason,
     };
-    let raw = zstd::bulk::decompress(bytes, want).map_err(|e| corrupt(format!("zstd: {e}")))?;
+    let raw = decompress_wire(bytes, want).map_err(|e| corrupt(format!("zstd: {e}")))?;
     if raw.len() != want {
         return Err(corrupt(format!("{} bytes, not {want}", raw.len())));
     }
@@ -376,6 +417,32 @@ pub fn incarnation_from_wire(lo: u64, hi: u64) -> u128 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn reused_contexts_give_the_one_shot_bytes_and_keep_the_size_bound() {
+        let inputs: Vec<Vec<u8>> = vec![
+            vec![0u8; 4096],
+            (0..70_000u32)
+                .flat_map(|i| i.wrapping_mul(2_654_435_761).to_le_bytes())
+                .collect(),
+            b"a short message".to_vec(),
+            Vec::new(),
+            vec![7u8; 1 << 20],
+        ];
+        // Twice over, so every input after the first meets a used context.
+        for raw in inputs.iter().chain(&inputs) {
+            let z = compress_wire(raw);
+            assert_eq!(z, zstd::bulk::compress(raw, WIRE_ZSTD_LEVEL).unwrap());
+            assert_eq!(&decompress_wire(&z, raw.len()).unwrap(), raw);
+            if !raw.is_empty() {
+                assert!(decompress_wire(&z, raw.len() - 1).is_err());
+            }
+        }
+        // A failed decompression leaves the context usable.
+        assert!(decompress_wire(b"garbage", 100).is_err());
+        let z = compress_wire(&inputs[0]);
+        assert_eq!(decompress_wire(&z, 4096).unwrap(), inputs[0]);
+    }
 
     #[test]
     fn incarnations_travel_as_two_halves() {
