@@ -508,11 +508,13 @@ FRAMES=360
 # The coordinator scenario wants 20 kills inside one job: each costs about
 # 1-2 s (restart, every worker back, 0-0.8 s of work), and 240 frames
 # outran 20 kills in most runs (1-10 kills); 1440 gave 20 kills in 176 s at
-# load 15, 720 only 8 kills at load 3: five turns at 1 degree. The job
-# hardly moves while the coordinator is being killed (on 2026-12-21 the 20
-# kills took 68 s and the 1800 frames at 128^2 took 162 s more after the
-# last), so its frames are 64^2: a quarter of the work after the kills and
-# of its reference, and the same kills.
+# load 15, 720 only 8 kills at load 3: five turns at 1 degree. On
+# 2026-12-21 the 20 kills took 68 s, then the 1800 frames at 128^2 took
+# 162 s more, about what the whole job takes at the 11 frames/s of the
+# 360-frame scenarios: little of it is rendered between kills. So its
+# frames are 64^2, a quarter of the pixels after the kills and in its
+# reference; the next run had 20 kills in 65 s and the scenario took 104 s
+# (229 s before).
 COORD_FRAMES=1800
 COORD_SIDE=64
 say "rendering the references on the host (paravol render --job)"

@@ -87,11 +87,12 @@ pub enum Incoming {
 }
 
 /// Compresses `raw` at [`WIRE_ZSTD_LEVEL`] with this thread's zstd context,
-/// kept from one message to the next: setting up a context cost about as
-/// much as compressing a 64² tile (a profile of a 1-worker job had
-/// `ZSTD_createCCtx` at 2.7% of the worker's time). The bytes are those of
+/// kept from one message to the next (a `perf` profile of a 1-worker job
+/// had `ZSTD_createCCtx`, a new context per tile, at 2.7% of the worker's
+/// samples, beside 2.5% for compressing the blocks; reusing it changed the
+/// job's wall time by less than the VM's noise). The bytes are those of
 /// `zstd::bulk::compress` (a one-shot compression with the same parameters
-/// on a reset context).
+/// on a reset context). One context stays allocated per thread that sends.
 fn compress_wire(raw: &[u8]) -> Vec<u8> {
     thread_local! {
         static COMPRESSOR: std::cell::RefCell<Option<zstd::bulk::Compressor<'static>>> =
