@@ -622,6 +622,11 @@ impl CellManager {
         v
     }
 
+    /// Every cell held, least recently used first (for invariant checks).
+    pub fn recency(&self) -> Vec<CellId> {
+        self.lru.values().copied().collect()
+    }
+
     /// Every cell held.
     pub fn held(&self) -> Vec<CellId> {
         let mut v: Vec<CellId> = self.cache.keys().copied().collect();

@@ -256,11 +256,16 @@ impl RayCost {
 
 /// Advances a batch of rays on rayon, each through every cell the node
 /// holds until it ends or needs a missing one, and returns their outcomes in
-/// batch order; their work is added to `cost` and `march`. Nothing changes the cells while the batch runs; afterwards
-/// the cells each ray looked up are marked recently used in batch order,
-/// which leaves the cache as advancing the rays one after another would.
-/// Each ray's samples are its own, so the pixels do not depend on the
-/// batch or the thread count.
+/// batch order; their work is added to `cost` and `march`. Nothing changes
+/// the cells while the batch runs; afterwards the cells the rays looked up
+/// are marked recently used as advancing the rays one after another would
+/// have left the cache ([`touch_in_order`]). Each ray's samples are its own,
+/// so the pixels do not depend on the batch or the thread count.
+///
+/// The rays run in contiguous chunks, a few per thread, each with one list
+/// of looked-up cells and one set of counters (a list per ray was an
+/// allocation per ray); the chunks are joined in batch order, so the
+/// outcomes, counters and recency are those of one ray after another.
 pub fn advance_batch(
     cells: &mut CellManager,
     traversal: &Traversal,
@@ -271,26 +276,54 @@ pub fn advance_batch(
 ) -> Vec<RayOutcome> {
     use rayon::prelude::*;
     let held: &CellManager = cells;
-    let results: Vec<(RayOutcome, MarchStats, Vec<CellId>)> = batch
-        .par_iter_mut()
-        .map(|ray| {
-            let mut stats = MarchStats::default();
-            let mut looked = Vec::new();
-            let outcome = ray.advance(held, traversal, params, &mut stats, &mut looked);
-            (outcome, stats, looked)
-        })
+    let run = |rays: &mut [OwnedRay]| {
+        let mut stats = MarchStats::default();
+        let mut looked = Vec::new();
+        let outcomes: Vec<RayOutcome> = rays
+            .iter_mut()
+            .map(|ray| ray.advance(held, traversal, params, &mut stats, &mut looked))
+            .collect();
+        (outcomes, stats, looked)
+    };
+    let threads = rayon::current_num_threads().max(1);
+    let chunks: Vec<(Vec<RayOutcome>, MarchStats, Vec<CellId>)> = if threads == 1 {
+        // One render thread: march here rather than hand the batch to it
+        // and wait (each hand-over wakes a sleeping thread twice).
+        vec![run(batch)]
+    } else {
+        let chunk = batch.len().div_ceil(4 * threads).max(1);
+        batch.par_chunks_mut(chunk).map(run).collect()
+    };
+    let mut outcomes = Vec::with_capacity(batch.len());
+    let mut looked = Vec::new();
+    let mut stats = MarchStats::default();
+    for (o, s, l) in chunks {
+        outcomes.extend(o);
+        stats.add(&s);
+        looked.extend(l);
+    }
+    cost.add(batch.len(), &stats);
+    march.add(&stats);
+    touch_in_order(cells, &looked);
+    outcomes
+}
+
+/// Marks `looked` recently used in order, as touching each in turn would:
+/// a cache's recency order after a sequence of touches is the order of
+/// each cell's last touch, so only last touches are replayed (one lookup
+/// per entry instead of an update of the recency list per entry).
+fn touch_in_order(cells: &mut CellManager, looked: &[CellId]) {
+    let mut seen: crate::render::cache::IdMap<CellId, ()> = Default::default();
+    let mut last: Vec<CellId> = looked
+        .iter()
+        .rev()
+        .filter(|id| seen.insert(**id, ()).is_none())
+        .copied()
         .collect();
-    results
-        .into_iter()
-        .map(|(outcome, stats, looked)| {
-            cost.add(1, &stats);
-            march.add(&stats);
-            for id in looked {
-                cells.touch(id);
-            }
-            outcome
-        })
-        .collect()
+    last.reverse();
+    for id in last {
+        cells.touch(id);
+    }
 }
 
 /// Kernel parameters of one frame of a plan.
@@ -470,26 +503,37 @@ pub fn frame_rays_from(
     sink: &mut TileSink,
     out: &mut Vec<Action>,
 ) -> Vec<OwnedRay> {
+    use rayon::prelude::*;
     let geometry = &plan.frames[frame as usize];
     let assignment = if stripes { &plan.stripes } else { &plan.tiles };
-    let mut rays = Vec::new();
-    for (ti, &t) in regions.iter().enumerate() {
-        let rect = assignment.tiles[t as usize];
-        let slot = sink.slot(frame_i, first + ti);
-        let pixels: Vec<u32> = match order {
-            None | Some(crate::tile::TileOrder::Scanline) => (0..rect.n_pixels() as u32).collect(),
-            Some(o) => crate::tile::TileGrid::new(rect.w, rect.h, 1)
-                .order(o)
-                .into_iter()
-                .map(|t| t.0)
-                .collect(),
-        };
-        for p in pixels {
-            let (x, y) = (rect.x + p % rect.w, rect.y + p / rect.w);
-            if let Some(setup) = geometry.ray(x, y) {
-                sink.expect(slot);
-                rays.push(OwnedRay::new(setup, slot, p as usize));
+    // Each region's rays are set up on rayon (a ray's set-up is its own, so
+    // this changes no bit); the sink learns of them in region order.
+    let per_region: Vec<Vec<(u32, crate::camera::RaySetup)>> = regions
+        .par_iter()
+        .map(|&t| {
+            let rect = assignment.tiles[t as usize];
+            let ray = |p: u32| {
+                let (x, y) = (rect.x + p % rect.w, rect.y + p / rect.w);
+                geometry.ray(x, y).map(|setup| (p, setup))
+            };
+            match order {
+                None | Some(crate::tile::TileOrder::Scanline) => {
+                    (0..rect.n_pixels() as u32).filter_map(ray).collect()
+                }
+                Some(o) => crate::tile::TileGrid::new(rect.w, rect.h, 1)
+                    .order(o)
+                    .into_iter()
+                    .filter_map(|t| ray(t.0))
+                    .collect(),
             }
+        })
+        .collect();
+    let mut rays = Vec::with_capacity(per_region.iter().map(Vec::len).sum());
+    for (ti, setups) in per_region.into_iter().enumerate() {
+        let slot = sink.slot(frame_i, first + ti);
+        for (p, setup) in setups {
+            sink.expect(slot);
+            rays.push(OwnedRay::new(setup, slot, p as usize));
         }
         sink.flush_slot(slot, out);
     }
@@ -638,5 +682,55 @@ impl InOrderFrames {
     /// Unpins the cell the next ray waits for, if any.
     pub fn release(&mut self, cells: &mut CellManager) {
         self.rays.release(cells);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use super::*;
+    use crate::cell::{CellData, CellGrid};
+    use crate::render::sample::PreparedCell;
+    use crate::schedule::plan::{Homes, NodeId};
+    use crate::volume::VoxelData;
+
+    /// A node holding cells 0..8 of a 2x2x2 grid, loaded in id order.
+    fn holding_eight() -> CellManager {
+        let grid = CellGrid::new(glam::UVec3::splat(8), 4).unwrap();
+        let mut m = CellManager::new(NodeId(0), Homes::new(&[NodeId(0)], 7), 1 << 30, 1000);
+        m.set_grid(grid.clone());
+        let mut out = Vec::new();
+        for id in grid.ids() {
+            let voxels = VoxelData::U8(vec![id.0 as u8; grid.block_voxels()]);
+            let data = CellData::from_block(id, grid.coords(id), grid.cell_size(), voxels);
+            m.home_loaded(Arc::new(PreparedCell::new(&data, None)), &mut out);
+        }
+        m
+    }
+
+    #[test]
+    fn replaying_last_touches_leaves_the_recency_of_every_touch() {
+        let mut rng = 0x9e37_79b9_7f4a_7c15u64;
+        for round in 0..200 {
+            let len = round % 40;
+            // Cells 0..10: 8 and 9 are not held, as a ray's look-ups may be.
+            let looked: Vec<CellId> = (0..len)
+                .map(|_| {
+                    rng = rng
+                        .wrapping_mul(6_364_136_223_846_793_005)
+                        .wrapping_add(1_442_695_040_888_963_407);
+                    CellId(((rng >> 33) % 10) as u32)
+                })
+                .collect();
+            let mut one_by_one = holding_eight();
+            let mut replayed = holding_eight();
+            assert_eq!(one_by_one.recency().len(), 8);
+            for id in &looked {
+                one_by_one.touch(*id);
+            }
+            touch_in_order(&mut replayed, &looked);
+            assert_eq!(one_by_one.recency(), replayed.recency(), "{looked:?}");
+        }
     }
 }
