@@ -184,6 +184,11 @@ impl RayQueues {
         v.into_iter().take(n).map(|(_, id)| id).collect()
     }
 
+    /// Rays waiting at `id`.
+    pub fn waiting_at(&self, id: CellId) -> usize {
+        self.queues.get(&id).map_or(0, Vec::len)
+    }
+
     /// Activates the next cell with its data: every ray waiting there is
     /// advanced through it with `params[param_of(tag)]` and queued at its
     /// next non-empty cell; rays that finish are pushed to `finished`.
@@ -199,12 +204,40 @@ impl RayQueues {
         stats: &mut MarchStats,
         finished: &mut Vec<u32>,
     ) -> Option<CellId> {
+        self.activate_split(
+            cell,
+            order,
+            traversal,
+            params,
+            param_of,
+            stats,
+            finished,
+            PARALLEL_QUEUE,
+        )
+    }
+
+    /// [`RayQueues::activate`], with the rays on rayon when at least
+    /// `parallel_at` wait at the cell (for callers that run few fronts at
+    /// once, so that one long queue does not leave threads idle). The
+    /// front's state and every bit are the same either way.
+    #[allow(clippy::too_many_arguments)]
+    pub fn activate_split(
+        &mut self,
+        cell: &PreparedCell,
+        order: &FtbOrder,
+        traversal: &Traversal,
+        params: &[KernelParams<'_>],
+        param_of: impl Fn(u64) -> usize + Sync,
+        stats: &mut MarchStats,
+        finished: &mut Vec<u32>,
+        parallel_at: usize,
+    ) -> Option<CellId> {
         let Reverse((_, id)) = self.heap.pop()?;
         debug_assert_eq!(id, cell.id, "activate must be given the peeked cell");
         let mut queue = self.queues.remove(&id).unwrap_or_default();
         self.activations += 1;
         let c = traversal.grid().coords(id);
-        if queue.len() >= PARALLEL_QUEUE {
+        if queue.len() >= parallel_at.max(1) {
             self.activate_parallel(
                 &queue, c, cell, order, traversal, params, &param_of, stats, finished,
             );

@@ -52,6 +52,12 @@ use crate::schedule::{
     Action, Ctx, Phase, PhasePoll, TileSink, Work, background, tag, untag, walk_cells,
 };
 
+/// A group's rays waiting at the active cell are themselves split on rayon
+/// from this many: a poll activates one cell for a few groups (as many as
+/// its budget pays for), too few to keep every thread busy when their
+/// costs differ (profiled: a 1-worker job left 15-20% of two cores idle).
+const SPLIT_GROUP: usize = 64;
+
 /// The RayFront state of one phase on one node.
 #[derive(Debug)]
 pub struct RayFrontPhase {
@@ -416,7 +422,9 @@ impl RayFrontPhase {
                 break;
             }
             self.ready.pop();
-            est += per_ray * u64::from(self.group_rays[g as usize]);
+            // The rays of the group that wait at this cell, each at most
+            // a cell's width of samples.
+            est += per_ray * self.groups[g as usize].waiting_at(next).max(1) as u64;
             batch.push(g);
         }
         let plan = ctx.plan;
@@ -442,7 +450,7 @@ impl RayFrontPhase {
                 let fi = group_frame[*g as usize] as usize;
                 let mut march = MarchStats::default();
                 let mut finished = Vec::new();
-                queues.activate(
+                queues.activate_split(
                     &cell,
                     order,
                     traversal,
@@ -450,6 +458,7 @@ impl RayFrontPhase {
                     |_| fi,
                     &mut march,
                     &mut finished,
+                    SPLIT_GROUP,
                 );
                 (march, finished)
             })
