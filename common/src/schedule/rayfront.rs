@@ -444,25 +444,32 @@ impl RayFrontPhase {
             .map(|&g| (g, std::mem::take(&mut self.groups[g as usize])))
             .collect();
         let (order, traversal, group_frame) = (&self.order, ctx.traversal, &self.group_frame);
-        let results: Vec<(MarchStats, Vec<u32>)> = taken
-            .par_iter_mut()
-            .map(|(g, queues)| {
-                let fi = group_frame[*g as usize] as usize;
-                let mut march = MarchStats::default();
-                let mut finished = Vec::new();
-                queues.activate_split(
-                    &cell,
-                    order,
-                    traversal,
-                    &params,
-                    |_| fi,
-                    &mut march,
-                    &mut finished,
-                    SPLIT_GROUP,
-                );
-                (march, finished)
-            })
-            .collect();
+        // One lane (a one-thread worker, a simulated node): march here, as
+        // handing each group to a one-thread pool and waiting costs two
+        // wake-ups a group and buys nothing.
+        let one_lane = ctx.lanes <= 1;
+        let split = if one_lane { usize::MAX } else { SPLIT_GROUP };
+        let advance = |(g, queues): &mut (u32, RayQueues)| {
+            let fi = group_frame[*g as usize] as usize;
+            let mut march = MarchStats::default();
+            let mut finished = Vec::new();
+            queues.activate_split(
+                &cell,
+                order,
+                traversal,
+                &params,
+                |_| fi,
+                &mut march,
+                &mut finished,
+                split,
+            );
+            (march, finished)
+        };
+        let results: Vec<(MarchStats, Vec<u32>)> = if one_lane {
+            taken.iter_mut().map(advance).collect()
+        } else {
+            taken.par_iter_mut().map(advance).collect()
+        };
         let mut march = MarchStats::default();
         let bg = glam::Vec3::from(plan.settings.background);
         for ((g, queues), (m, finished)) in taken.into_iter().zip(results) {
