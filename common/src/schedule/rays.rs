@@ -699,7 +699,7 @@ mod tests {
     fn holding_eight() -> CellManager {
         let grid = CellGrid::new(glam::UVec3::splat(8), 4).unwrap();
         let mut m = CellManager::new(NodeId(0), Homes::new(&[NodeId(0)], 7), 1 << 30, 1000);
-        m.set_grid(grid.clone());
+        m.set_grid(grid);
         let mut out = Vec::new();
         for id in grid.ids() {
             let voxels = VoxelData::U8(vec![id.0 as u8; grid.block_voxels()]);
