@@ -28,8 +28,9 @@ use crate::render::cache::IdMap;
 use crate::render::kernel::{KernelParams, MarchStats, RayState, Traversal, march};
 use crate::render::sample::{PreparedCell, floor_ivec3};
 
-/// Queues at least this long are advanced on rayon.
-const PARALLEL_QUEUE: usize = 512;
+/// Queues at least this long are advanced on rayon when many fronts run at
+/// once ([`RayQueues::activate`]).
+pub const PARALLEL_QUEUE: usize = 512;
 
 /// A front-to-back rank of cells valid for a set of views.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -193,35 +194,14 @@ impl RayQueues {
     /// advanced through it with `params[param_of(tag)]` and queued at its
     /// next non-empty cell; rays that finish are pushed to `finished`.
     /// Returns the activated cell, or `None` when the front is done.
-    #[allow(clippy::too_many_arguments)]
-    pub fn activate(
-        &mut self,
-        cell: &PreparedCell,
-        order: &FtbOrder,
-        traversal: &Traversal,
-        params: &[KernelParams<'_>],
-        param_of: impl Fn(u64) -> usize + Sync,
-        stats: &mut MarchStats,
-        finished: &mut Vec<u32>,
-    ) -> Option<CellId> {
-        self.activate_split(
-            cell,
-            order,
-            traversal,
-            params,
-            param_of,
-            stats,
-            finished,
-            PARALLEL_QUEUE,
-        )
-    }
-
-    /// [`RayQueues::activate`], with the rays on rayon when at least
-    /// `parallel_at` wait at the cell (for callers that run few fronts at
-    /// once, so that one long queue does not leave threads idle). The
+    ///
+    /// The rays are marched on rayon when at least `parallel_at` wait at
+    /// the cell: [`PARALLEL_QUEUE`] for callers that run many fronts at once
+    /// (a frame's tiles), fewer for callers that run few (RayFront's batch
+    /// of groups), so that one long queue does not leave threads idle. The
     /// front's state and every bit are the same either way.
     #[allow(clippy::too_many_arguments)]
-    pub fn activate_split(
+    pub fn activate(
         &mut self,
         cell: &PreparedCell,
         order: &FtbOrder,

@@ -354,6 +354,7 @@ impl FrameRenderer {
                 |_| 0,
                 &mut stats.march,
                 &mut finished,
+                crate::render::front::PARALLEL_QUEUE,
             );
         }
         let mut pixels = vec![ctx.background_pixel(); rect.n_pixels()];

@@ -453,7 +453,7 @@ impl RayFrontPhase {
             let fi = group_frame[*g as usize] as usize;
             let mut march = MarchStats::default();
             let mut finished = Vec::new();
-            queues.activate_split(
+            queues.activate(
                 &cell,
                 order,
                 traversal,
