@@ -413,7 +413,12 @@ impl RayFrontPhase {
         // A batch of the groups waiting at this cell, within the budget
         // (estimated from their ray counts, so the batch is the same on any
         // thread count).
-        let per_ray = u64::from(ctx.plan.grid.cell_size()).max(1);
+        // A ray crosses a cell in at most its diagonal over the step in
+        // samples, plus one segment: so a batch stays within the budget
+        // but for its last group.
+        let step = ctx.plan.settings.step_voxels.max(0.01);
+        let diagonal = 3f32.sqrt() * ctx.plan.grid.cell_size() as f32;
+        let per_ray = (diagonal / step).ceil() as u64 + 1;
         let budget = ctx.budget.max(1);
         let mut batch: Vec<u32> = Vec::new();
         let mut est = 0u64;
@@ -422,8 +427,7 @@ impl RayFrontPhase {
                 break;
             }
             self.ready.pop();
-            // The rays of the group that wait at this cell, each at most
-            // a cell's width of samples.
+            // The rays of the group that wait at this cell.
             est += per_ray * self.groups[g as usize].waiting_at(next).max(1) as u64;
             batch.push(g);
         }
@@ -444,10 +448,10 @@ impl RayFrontPhase {
             .map(|&g| (g, std::mem::take(&mut self.groups[g as usize])))
             .collect();
         let (order, traversal, group_frame) = (&self.order, ctx.traversal, &self.group_frame);
-        // One lane (a one-thread worker, a simulated node): march here, as
-        // handing each group to a one-thread pool and waiting costs two
-        // wake-ups a group and buys nothing.
-        let one_lane = ctx.lanes <= 1;
+        // A one-thread pool (a one-thread worker): march here, as handing
+        // each group to it and waiting costs two wake-ups a group and buys
+        // nothing. Which path runs changes no bit and no counter.
+        let one_lane = rayon::current_num_threads() <= 1;
         let split = if one_lane { usize::MAX } else { SPLIT_GROUP };
         let advance = |(g, queues): &mut (u32, RayQueues)| {
             let fi = group_frame[*g as usize] as usize;
