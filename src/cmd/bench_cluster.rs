@@ -95,7 +95,8 @@ struct Report {
     /// compare with this.
     single_process_cold_ms_per_frame: Spread,
     /// The same job from scratch without writing any file: the renderer
-    /// alone, per frame.
+    /// alone (the job's tile size and cache, as `paravol render`), per
+    /// frame.
     single_process_renderer_cold_ms_per_frame: Spread,
     /// Error of frame 0 (single process, so of every row: they are
     /// byte-identical) against the f64 reference at 1/8-voxel steps.
@@ -223,23 +224,32 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
         |t: Instant| t.elapsed().as_secs_f64() * 1e3 / resolved.cameras.len().max(1) as f64;
     let mut renderer_cold = Vec::new();
     let mut cold = Vec::new();
-    let out = std::env::temp_dir().join(format!("paravol-bench-render-{}", std::process::id()));
+    let out = RemovedOnDrop(
+        std::env::temp_dir().join(format!("paravol-bench-render-{}", std::process::id())),
+    );
+    let out = &out.0;
+    let job_cache = usize::try_from(resolved.params.cache_bytes).unwrap_or(usize::MAX);
     for _ in 0..args.runs.max(1) {
         let t = Instant::now();
         let source = resolved.open_source()?;
-        let renderer =
-            FrameRenderer::new(source, &resolved.tf, resolved.settings.clone(), 16, 1 << 30)?;
+        // The job's tile size and cache, as `paravol render` uses.
+        let renderer = FrameRenderer::new(
+            source,
+            &resolved.tf,
+            resolved.settings.clone(),
+            resolved.tile_size,
+            job_cache,
+        )?;
         for c in &resolved.cameras {
             renderer.render(c, resolved.width, resolved.height)?;
         }
         renderer_cold.push(per_frame(t));
-        let _ = std::fs::remove_dir_all(&out);
-        std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+        let _ = std::fs::remove_dir_all(out);
+        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
         let t = Instant::now();
-        super::render::render_in_core(&resolved, resolved.open_source()?, &out, true, false)?;
+        super::render::render_in_core(&resolved, resolved.open_source()?, out, true, false)?;
         cold.push(per_frame(t));
     }
-    let _ = std::fs::remove_dir_all(&out);
     let cold = Spread::of(&cold);
     let renderer_cold = Spread::of(&renderer_cold);
     tracing::info!(
@@ -252,11 +262,14 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
         .build()?;
     let mut rows = Vec::new();
     for &n in &args.workers {
-        let dir = std::env::temp_dir().join(format!("paravol-bench-{}-{n}", std::process::id()));
+        let dir = RemovedOnDrop(
+            std::env::temp_dir().join(format!("paravol-bench-{}-{n}", std::process::id())),
+        );
+        let dir = &dir.0;
         let threads = args
             .threads_per_worker
             .map_or((cores / n as usize).max(1), usize::from);
-        let cluster = LocalCluster::start(&dir, n, threads)?;
+        let cluster = LocalCluster::start(dir, n, threads)?;
         let result: Result<()> = rt.block_on(async {
             let mut client = connect_retry(&cluster.access).await?;
             wait_for_workers(&mut client, n as usize, Duration::from_secs(60)).await?;
@@ -307,10 +320,8 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
         drop(cluster);
         if let Some(keep) = &args.keep_logs {
             let to = keep.join(format!("workers-{n}"));
-            keep_logs(&dir, &to)
-                .with_context(|| format!("keeping the logs in {}", to.display()))?;
+            keep_logs(dir, &to).with_context(|| format!("keeping the logs in {}", to.display()))?;
         }
-        let _ = std::fs::remove_dir_all(&dir);
         result?;
     }
     let report = Report {
@@ -339,6 +350,16 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// A temporary directory, removed however the bench ends (an error
+/// included).
+struct RemovedOnDrop(std::path::PathBuf);
+
+impl Drop for RemovedOnDrop {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
 }
 
 /// Copies the `*.log` files of a cluster's directory into `to`.
