@@ -108,6 +108,17 @@ impl VoxelData {
         self.len() == 0
     }
 
+    /// Every voxel widened to f32, in order (the values of
+    /// [`VoxelData::get_f32`]; one type dispatch for the whole buffer, so
+    /// the conversion vectorises).
+    pub fn to_f32_vec(&self) -> Vec<f32> {
+        match self {
+            VoxelData::U8(v) => v.iter().map(|&x| f32::from(x)).collect(),
+            VoxelData::U16(v) => v.iter().map(|&x| f32::from(x)).collect(),
+            VoxelData::F32(v) => v.clone(),
+        }
+    }
+
     /// Voxel `idx` widened to f32 (exact for u8 and u16).
     #[inline]
     pub fn get_f32(&self, idx: usize) -> f32 {

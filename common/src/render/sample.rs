@@ -19,12 +19,13 @@ use std::ops::{Add, Mul, Sub};
 
 use glam::{IVec3, UVec3, Vec3, Vec3A, Vec4};
 use serde::{Deserialize, Serialize};
+use wide::i16x8;
 
 use crate::cell::{APRON, CellData, CellId};
 use crate::render::Quality;
 use crate::render::normals::{ZERO_NORMAL, normal_index};
 use crate::tf::Lut;
-use crate::volume::{ValueRange, Volume};
+use crate::volume::{ValueRange, Volume, VoxelData};
 
 /// How values between voxel centres are found.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
@@ -129,11 +130,11 @@ impl PreparedCell {
     pub fn new(cell: &CellData, lut: Option<&Lut>) -> PreparedCell {
         let side = cell.side();
         let n = (side * side * side) as usize;
-        let values: Vec<f32> = (0..n).map(|i| cell.voxels.get_f32(i)).collect();
+        let values = cell.voxels.to_f32_vec();
         let occupancy = match lut {
             None => vec![OCCUPIED; n],
             Some(lut) => {
-                let mut occupancy = corner_occupancy(&values, side as usize, lut);
+                let mut occupancy = corner_occupancy(&values, &cell.voxels, side as usize, lut);
                 add_leap_radii(&mut occupancy, side as usize);
                 occupancy
             }
@@ -414,47 +415,129 @@ pub(crate) const MAX_LEAP: u32 = 63;
 /// [`FLAT`] as defined there. Minima and maxima are taken separably, one
 /// axis at a time; entries of corners outside `1..=side-3` stay 0 and are
 /// never looked up (corners are clamped into that range).
-fn corner_occupancy(values: &[f32], s: usize, lut: &Lut) -> Vec<u8> {
+///
+/// `raw` is the cell's own voxels: a u8 cell's table entries come from a
+/// 256-entry table of [`Lut::entry`] (the same entries, one float
+/// conversion per value instead of per voxel). The passes run in
+/// per-thread scratch buffers; what a pass leaves past its end (the last
+/// `stride` entries, stale from an earlier pass or cell) is never read for
+/// a corner in `1..=side-3` (`i12_occupancy_equals_its_definition` checks
+/// the bytes against the definition, corner by corner).
+fn corner_occupancy(values: &[f32], raw: &VoxelData, s: usize, lut: &Lut) -> Vec<u8> {
     let n = values.len();
-    // Table entries are monotone in the value, so the footprint's extreme
-    // entries are the entries of its extreme values: extremes over
-    // `i..=i+1` per axis.
-    let entries: Vec<i16> = values.iter().map(|&v| lut.entry(v) as i16).collect();
-    let (mut lo, mut hi) = (entries.clone(), entries);
-    let (mut tmp_lo, mut tmp_hi) = (vec![0i16; n], vec![0i16; n]);
-    for stride in [1, s, s * s] {
-        pairwise(&mut tmp_lo, &lo, stride, i16::min);
-        pairwise(&mut tmp_hi, &hi, stride, i16::max);
-        std::mem::swap(&mut lo, &mut tmp_lo);
-        std::mem::swap(&mut hi, &mut tmp_hi);
-    }
-    // Extremes of the values' bit patterns over `i-1..=i+2` per axis (pairs,
-    // then pairs of pairs): equal exactly when every value there is.
-    let bits: Vec<i32> = values.iter().map(|v| v.to_bits() as i32).collect();
-    let (mut vlo, mut vhi) = (bits.clone(), bits);
-    let (mut pair_lo, mut pair_hi) = (vec![0i32; n], vec![0i32; n]);
-    for stride in [1, s, s * s] {
-        pairwise(&mut pair_lo, &vlo, stride, i32::min);
-        pairwise(&mut pair_hi, &vhi, stride, i32::max);
-        pairwise(&mut vlo[stride..], &pair_lo, 2 * stride, i32::min);
-        pairwise(&mut vhi[stride..], &pair_hi, 2 * stride, i32::max);
-    }
-    let mut occupancy = vec![0u8; n];
-    for z in 1..s - 2 {
-        for y in 1..s - 2 {
-            let row = (z * s + y) * s;
-            let range = row + 1..row + s - 2;
-            let cells = occupancy[range.clone()].iter_mut();
-            let extremes = lo[range.clone()].iter().zip(&hi[range.clone()]);
-            let flat = vlo[range.clone()].iter().zip(&vhi[range]);
-            for (o, ((&lo, &hi), (vlo, vhi))) in cells.zip(extremes.zip(flat)) {
-                if !lut.entries_transparent(lo as u16, hi as u16) {
-                    *o = OCCUPIED | if vlo == vhi { FLAT } else { 0 };
+    SCRATCH.with(|scratch| {
+        let mut guard = scratch.borrow_mut();
+        let OccupancyScratch {
+            lo,
+            hi,
+            tmp_lo,
+            tmp_hi,
+            eq,
+            flat,
+            tmp_flat,
+        } = &mut *guard;
+        // Table entries are monotone in the value, so the footprint's
+        // extreme entries are the entries of its extreme values: extremes
+        // over `i..=i+1` per axis.
+        lo.clear();
+        match raw {
+            VoxelData::U8(v) if v.len() == n => {
+                let table: [i16; 256] = std::array::from_fn(|b| lut.entry(b as f32) as i16);
+                lo.extend(v.iter().map(|&b| table[usize::from(b)]));
+            }
+            _ => lo.extend(values.iter().map(|&v| lut.entry(v) as i16)),
+        }
+        hi.clear();
+        hi.extend_from_slice(lo);
+        for buf in [&mut *tmp_lo, &mut *tmp_hi] {
+            buf.resize(n, 0);
+        }
+        for stride in [1, s, s * s] {
+            window_min_max(tmp_lo, tmp_hi, lo, hi, stride);
+            std::mem::swap(lo, tmp_lo);
+            std::mem::swap(hi, tmp_hi);
+        }
+        // Flat: one bit pattern over `i-1..=i+2` on every axis. `eq` holds,
+        // per voxel, whether its bits equal its +x, +y and +z neighbour's
+        // (bits 0, 1, 2); a window is constant along an axis when its three
+        // neighbouring pairs are, and the constant rows (then planes) of a
+        // window agree when their first voxels' pairs do.
+        eq.clear();
+        eq.resize(n, 0);
+        for (bit, stride) in [(0u32, 1), (1, s), (2, s * s)] {
+            let m = n.saturating_sub(stride);
+            let (a, b, e) = (&values[..m], &values[stride..stride + m], &mut eq[..m]);
+            for ((e, a), b) in e.iter_mut().zip(a).zip(b) {
+                *e |= u8::from(a.to_bits() == b.to_bits()) << bit;
+            }
+        }
+        // Along x: `eq` bit 0 at i-1, i, i+1.
+        flat.clear();
+        flat.resize(n, 0);
+        if n >= 3 {
+            let m = n - 2;
+            let (e0, e1, e2, f) = (&eq[..m], &eq[1..m + 1], &eq[2..m + 2], &mut flat[1..m + 1]);
+            for i in 0..m {
+                f[i] = e0[i] & e1[i] & e2[i] & 1;
+            }
+        }
+        // Along y, then z: the window's four constant rows (planes), and
+        // their first voxels' pairs at -1, 0, +1.
+        for (bit, stride) in [(1u32, s), (2, s * s)] {
+            tmp_flat.clear();
+            tmp_flat.resize(n, 0);
+            if n >= 3 * stride {
+                let m = n - 3 * stride;
+                let (f0, f1, f2, f3) = (
+                    &flat[..m],
+                    &flat[stride..stride + m],
+                    &flat[2 * stride..2 * stride + m],
+                    &flat[3 * stride..3 * stride + m],
+                );
+                let (e0, e1, e2) = (
+                    &eq[..m],
+                    &eq[stride..stride + m],
+                    &eq[2 * stride..2 * stride + m],
+                );
+                let out = &mut tmp_flat[stride..stride + m];
+                for i in 0..m {
+                    out[i] = f0[i] & f1[i] & f2[i] & f3[i] & (e0[i] & e1[i] & e2[i]) >> bit & 1;
+                }
+            }
+            std::mem::swap(flat, tmp_flat);
+        }
+        let mut occupancy = vec![0u8; n];
+        for z in 1..s - 2 {
+            for y in 1..s - 2 {
+                let row = (z * s + y) * s;
+                let range = row + 1..row + s - 2;
+                let cells = occupancy[range.clone()].iter_mut();
+                let extremes = lo[range.clone()].iter().zip(&hi[range.clone()]);
+                for (o, ((&lo, &hi), &flat)) in cells.zip(extremes.zip(&flat[range])) {
+                    if !lut.entries_transparent(lo as u16, hi as u16) {
+                        *o = OCCUPIED | if flat != 0 { FLAT } else { 0 };
+                    }
                 }
             }
         }
-    }
-    occupancy
+        occupancy
+    })
+}
+
+/// The working buffers of [`corner_occupancy`], reused from cell to cell.
+#[derive(Default)]
+struct OccupancyScratch {
+    lo: Vec<i16>,
+    hi: Vec<i16>,
+    tmp_lo: Vec<i16>,
+    tmp_hi: Vec<i16>,
+    eq: Vec<u8>,
+    flat: Vec<u8>,
+    tmp_flat: Vec<u8>,
+}
+
+thread_local! {
+    static SCRATCH: std::cell::RefCell<OccupancyScratch> = std::cell::RefCell::default();
 }
 
 /// The records of [`PreparedCell::records`] for a block of side `s`.
@@ -504,10 +587,14 @@ fn add_leap_radii(occupancy: &mut [u8], s: usize) {
     let mut covered: Vec<u64> = (0..s * s)
         .map(|row| {
             let bytes = &occupancy[row * s..row * s + s];
-            bytes
-                .iter()
-                .enumerate()
-                .fold(0u64, |m, (x, &b)| m | (u64::from(b & OCCUPIED) << x))
+            // Eight bytes' OCCUPIED bits at a time, gathered into the top
+            // byte by a multiply (no two partial products meet).
+            bytes.chunks(8).enumerate().fold(0u64, |m, (c, chunk)| {
+                let mut word = [0u8; 8];
+                word[..chunk.len()].copy_from_slice(chunk);
+                let bits = u64::from_le_bytes(word) & 0x0101_0101_0101_0101;
+                m | (bits.wrapping_mul(0x0102_0408_1020_4080) >> 56) << (8 * c)
+            })
         })
         .collect();
     let mut distance = vec![u8::MAX; s * s * s];
@@ -544,32 +631,57 @@ fn add_leap_radii(occupancy: &mut [u8], s: usize) {
         }
         std::mem::swap(&mut covered, &mut tmp);
     }
+    // Per coordinate, the distance to the faces of the core's corners.
+    let face: Vec<usize> = (0..s)
+        .map(|c| {
+            if (3..core).contains(&c) {
+                (c - 2).min(core - c)
+            } else {
+                0
+            }
+        })
+        .collect();
     for z in 3..core {
         for y in 3..core {
-            for x in 3..core {
-                let i = (z * s + y) * s + x;
-                if occupancy[i] & OCCUPIED != 0 {
+            let row = (z * s + y) * s;
+            let face_zy = face[z].min(face[y]);
+            let bytes = &mut occupancy[row + 3..row + core];
+            let dist = &distance[row + 3..row + core];
+            for ((byte, &d), &face_x) in bytes.iter_mut().zip(dist).zip(&face[3..core]) {
+                if *byte & OCCUPIED != 0 {
                     continue;
                 }
-                let face = [x, y, z]
-                    .iter()
-                    .map(|&c| (c - 2).min(core - c))
-                    .min()
-                    .unwrap_or(0);
-                let d = usize::from(distance[i]);
-                let radius = d.saturating_sub(1).min(face).min(MAX_LEAP as usize);
-                occupancy[i] |= (radius as u8) << LEAP_SHIFT;
+                let radius = usize::from(d)
+                    .saturating_sub(1)
+                    .min(face_zy.min(face_x))
+                    .min(MAX_LEAP as usize);
+                *byte |= (radius as u8) << LEAP_SHIFT;
             }
         }
     }
 }
 
-/// `out[i] = f(a[i], a[i + offset])` wherever both exist (the rest of `out`
-/// keeps its values).
+/// `lo_out[i] = min(lo[i], lo[i + offset])` and `hi_out[i] = max(hi[i],
+/// hi[i + offset])` wherever both exist (the rest of the outputs keeps its
+/// values), eight lanes at a time.
 #[inline]
-fn pairwise<T: Copy>(out: &mut [T], a: &[T], offset: usize, f: impl Fn(T, T) -> T) {
-    for (o, (&x, &y)) in out.iter_mut().zip(a.iter().zip(&a[offset..])) {
-        *o = f(x, y);
+fn window_min_max(lo_out: &mut [i16], hi_out: &mut [i16], lo: &[i16], hi: &[i16], offset: usize) {
+    let m = lo.len().min(hi.len()).saturating_sub(offset);
+    let (lo_out, hi_out) = (&mut lo_out[..m], &mut hi_out[..m]);
+    let (lo_a, lo_b) = (&lo[..m], &lo[offset..offset + m]);
+    let (hi_a, hi_b) = (&hi[..m], &hi[offset..offset + m]);
+    let lanes = |v: &[i16]| i16x8::new(v.try_into().expect("invariant: chunks of 8"));
+    let whole = m - m % 8;
+    let outs = lo_out.chunks_exact_mut(8).zip(hi_out.chunks_exact_mut(8));
+    let los = lo_a.chunks_exact(8).zip(lo_b.chunks_exact(8));
+    let his = hi_a.chunks_exact(8).zip(hi_b.chunks_exact(8));
+    for ((lo_o, hi_o), ((la, lb), (ha, hb))) in outs.zip(los.zip(his)) {
+        lo_o.copy_from_slice(&lanes(la).min(lanes(lb)).to_array());
+        hi_o.copy_from_slice(&lanes(ha).max(lanes(hb)).to_array());
+    }
+    for i in whole..m {
+        lo_out[i] = lo_a[i].min(lo_b[i]);
+        hi_out[i] = hi_a[i].max(hi_b[i]);
     }
 }
 
@@ -780,6 +892,116 @@ mod tests {
             }
         }
         assert!(leaps > 1000, "{leaps} corners with a leap radius");
+    }
+
+    /// A volume of constant blocks of five voxels (so some 4³
+    /// neighbourhoods are all one value), three levels, or plain noise
+    /// (`kind` 3), in u8, u16 or f32 by `kind % 3`.
+    fn blocky_volume(dims: UVec3, kind: u8, seed: u64) -> Volume {
+        let n = voxel_count(dims);
+        let noise = random_volume(dims, kind % 3, seed);
+        let level = |i: usize| {
+            let (x, y, z) = (
+                i as u32 % dims.x,
+                (i as u32 / dims.x) % dims.y,
+                i as u32 / (dims.x * dims.y),
+            );
+            let h =
+                (x / 5 * 73_856_093) ^ (y / 5 * 19_349_663) ^ (z / 5 * 83_492_791) ^ seed as u32;
+            h % 3
+        };
+        if kind == 3 {
+            return noise;
+        }
+        let data = match kind % 3 {
+            0 => VoxelData::U8((0..n).map(|i| level(i) as u8 * 100).collect()),
+            1 => VoxelData::U16((0..n).map(|i| level(i) as u16 * 1000).collect()),
+            _ => VoxelData::F32((0..n).map(|i| level(i) as f32 * 90.5 - 40.0).collect()),
+        };
+        Volume::new(dims, Vec3::ONE, data).unwrap()
+    }
+
+    /// The occupancy bytes' [`OCCUPIED`] and [`FLAT`] bits are their
+    /// definition, corner by corner: occupied unless the 2³ footprint's
+    /// table entries span only transparent intervals, flat when the 4³
+    /// neighbourhood's values have one bit pattern, nothing outside
+    /// `1..=side-3`. Every voxel type, blocks and noise, a table with
+    /// steps, several cell sizes (prepared one after the other, so the
+    /// per-thread scratch carries stale entries from cell to cell).
+    #[test]
+    fn i12_occupancy_equals_its_definition() {
+        let dims = UVec3::new(23, 19, 17);
+        let step_tf = crate::tf::TransferFunction {
+            opacity: vec![
+                [0.0, 0.0],
+                [100.0, 0.0],
+                [100.0, 0.4],
+                [150.0, 0.1],
+                [1000.0, 0.0],
+            ],
+            color: vec![[0.0, 0.2, 0.5, 0.9]],
+        };
+        let ramp = crate::tf::TransferFunction::ramp(20.0, 200.0, 0.3, [0.2, 0.5, 0.9]);
+        let mut flats = 0usize;
+        let mut occupied = 0usize;
+        for (kind, seed) in [(0u8, 3u64), (1, 5), (2, 7), (3, 11), (3, 13)] {
+            let vol = blocky_volume(dims, kind, seed);
+            for tf in [&step_tf, &ramp] {
+                let lut = Lut::new(tf, 1.0);
+                for cell_size in [12u32, 4, 7] {
+                    let grid = CellGrid::new(dims, cell_size).unwrap();
+                    for id in grid.ids() {
+                        let cell = PreparedCell::new(&cut_cell(&vol, &grid, id), Some(&lut));
+                        let s = cell.side as i32;
+                        let at =
+                            |x: i32, y: i32, z: i32| cell.values[cell.index(IVec3::new(x, y, z))];
+                        for z in 0..s {
+                            for y in 0..s {
+                                for x in 0..s {
+                                    let l = IVec3::new(x, y, z);
+                                    let byte = cell.occupancy_at(cell.index(l)) & (OCCUPIED | FLAT);
+                                    let corner = l.min_element() >= 1 && l.max_element() <= s - 3;
+                                    let mut expect = 0;
+                                    if corner {
+                                        let (mut lo, mut hi) = (u16::MAX, 0u16);
+                                        for d in 0..8 {
+                                            let e = lut.entry(at(
+                                                x + (d & 1),
+                                                y + (d >> 1 & 1),
+                                                z + (d >> 2),
+                                            ));
+                                            lo = lo.min(e);
+                                            hi = hi.max(e);
+                                        }
+                                        if !lut.entries_transparent(lo, hi) {
+                                            let bits = at(x, y, z).to_bits();
+                                            let flat = (-1..=2).all(|dz| {
+                                                (-1..=2).all(|dy| {
+                                                    (-1..=2).all(|dx| {
+                                                        at(x + dx, y + dy, z + dz).to_bits() == bits
+                                                    })
+                                                })
+                                            });
+                                            expect = OCCUPIED | if flat { FLAT } else { 0 };
+                                        }
+                                    }
+                                    assert_eq!(
+                                        byte, expect,
+                                        "kind {kind} cell {id:?} size {cell_size} corner {l}"
+                                    );
+                                    flats += usize::from(byte & FLAT != 0);
+                                    occupied += usize::from(byte & OCCUPIED != 0);
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        assert!(
+            flats > 100 && occupied > flats,
+            "{flats} flat of {occupied} occupied corners"
+        );
     }
 
     #[test]
