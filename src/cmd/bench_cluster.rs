@@ -73,6 +73,16 @@ struct Row {
     blocked_ms_per_frame: f64,
     /// Blocked share of the workers' (busy + blocked) time.
     blocked_share: f64,
+    /// CPU time (user + system) the workers used in the median run, over
+    /// its wall time: cores kept busy. Near the machine's core count the
+    /// cluster is CPU-bound, and its blocked time is largely workers waiting
+    /// for peers that wait for a core. `None` where /proc is missing.
+    worker_cores: Option<f64>,
+    /// The same for the coordinator (tile decoding, PNG and GIF encoding).
+    coordinator_cores: Option<f64>,
+    /// Worker plus coordinator CPU of the median run, over the CPU of
+    /// `paravol render` of the job from scratch (median run).
+    cpu_over_render: Option<f64>,
     /// Frame 0 of every run was byte-identical to the single-process PNG.
     identical: bool,
 }
@@ -98,6 +108,10 @@ struct Report {
     /// alone (the job's tile size and cache, as `paravol render`), per
     /// frame.
     single_process_renderer_cold_ms_per_frame: Spread,
+    /// CPU time of this process (user + system) per `paravol render` job
+    /// from scratch, files included, in ms (median of the runs); `None`
+    /// where /proc is missing.
+    single_process_cold_cpu_ms: Option<f64>,
     /// Error of frame 0 (single process, so of every row: they are
     /// byte-identical) against the f64 reference at 1/8-voxel steps.
     psnr_db: f64,
@@ -224,6 +238,7 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
         |t: Instant| t.elapsed().as_secs_f64() * 1e3 / resolved.cameras.len().max(1) as f64;
     let mut renderer_cold = Vec::new();
     let mut cold = Vec::new();
+    let mut cold_cpu = Vec::new();
     let out = RemovedOnDrop(
         std::env::temp_dir().join(format!("paravol-bench-render-{}", std::process::id())),
     );
@@ -247,9 +262,14 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
         let _ = std::fs::remove_dir_all(out);
         std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
         let t = Instant::now();
+        let cpu = cpu_ms(std::process::id());
         super::render::render_in_core(&resolved, resolved.open_source()?, out, true, false)?;
         cold.push(per_frame(t));
+        if let (Some(a), Some(b)) = (cpu, cpu_ms(std::process::id())) {
+            cold_cpu.push(b - a);
+        }
     }
+    let cold_cpu = (!cold_cpu.is_empty()).then(|| Spread::of(&cold_cpu).median);
     let cold = Spread::of(&cold);
     let renderer_cold = Spread::of(&renderer_cold);
     tracing::info!(
@@ -270,6 +290,7 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
             .threads_per_worker
             .map_or((cores / n as usize).max(1), usize::from);
         let cluster = LocalCluster::start(dir, n, threads)?;
+        let pids = cluster.process_ids();
         let result: Result<()> = rt.block_on(async {
             let mut client = connect_retry(&cluster.access).await?;
             wait_for_workers(&mut client, n as usize, Duration::from_secs(60)).await?;
@@ -280,13 +301,26 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
                     let mut all = Vec::new();
                     let mut identical = true;
                     for _ in 0..args.runs.max(1) {
+                        let before = pids.iter().map(|&p| cpu_ms(p)).collect::<Vec<_>>();
+                        let started = Instant::now();
                         let (w, st, png) = one_job(&mut client, &text).await?;
+                        let elapsed_ms = started.elapsed().as_secs_f64() * 1e3;
+                        let used = |range: std::ops::Range<usize>| -> Option<f64> {
+                            range
+                                .map(|i| Some(cpu_ms(pids[i])? - before[i]?))
+                                .sum::<Option<f64>>()
+                        };
+                        let cores = (
+                            used(1..pids.len()).map(|ms| ms / elapsed_ms),
+                            used(0..1).map(|ms| ms / elapsed_ms),
+                            used(0..pids.len()),
+                        );
                         identical &= png == first_png;
                         wall.push(w);
-                        all.push((w, st));
+                        all.push((w, st, cores));
                     }
                     all.sort_by(|a, b| a.0.total_cmp(&b.0));
-                    let st = &all[all.len() / 2].1;
+                    let (_, st, (worker_cores, coordinator_cores, cpu)) = &all[all.len() / 2];
                     let f = f64::from(args.frames);
                     let worker_ms = (st.busy_ms + st.blocked_ms) as f64;
                     let row = Row {
@@ -303,6 +337,9 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
                         } else {
                             0.0
                         },
+                        worker_cores: *worker_cores,
+                        coordinator_cores: *coordinator_cores,
+                        cpu_over_render: cpu.zip(cold_cpu).map(|(c, r)| c / r),
                         identical,
                     };
                     tracing::info!(
@@ -332,6 +369,7 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
         single_process_ms_per_frame: single,
         single_process_cold_ms_per_frame: cold,
         single_process_renderer_cold_ms_per_frame: renderer_cold,
+        single_process_cold_cpu_ms: cold_cpu,
         psnr_db: err.psnr_db,
         max_abs_error: err.max_abs,
         rows,
@@ -376,6 +414,24 @@ fn keep_logs(dir: &std::path::Path, to: &std::path::Path) -> Result<()> {
     Ok(())
 }
 
+/// Clock ticks per second of the times in `/proc/<pid>/stat` (`USER_HZ`,
+/// which Linux keeps at 100 on every architecture it runs this on, whatever
+/// the kernel's own tick rate).
+const USER_HZ: f64 = 100.0;
+
+/// User plus system CPU time of process `pid` and all its threads, in ms,
+/// from `/proc/<pid>/stat` (fields 14 and 15); `None` where it cannot be
+/// read (no /proc, or the process is gone).
+fn cpu_ms(pid: u32) -> Option<f64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // The command name (field 2) is in parentheses and may hold spaces.
+    let rest = &stat[stat.rfind(')')? + 1..];
+    let mut fields = rest.split_ascii_whitespace().skip(11);
+    let utime: f64 = fields.next()?.parse().ok()?;
+    let stime: f64 = fields.next()?.parse().ok()?;
+    Some((utime + stime) * 1e3 / USER_HZ)
+}
+
 fn print_table(args: &BenchClusterArgs, report: &Report) {
     let cores = report.cores;
     output::line(&format!(
@@ -400,12 +456,19 @@ fn print_table(args: &BenchClusterArgs, report: &Report) {
         report.single_process_renderer_cold_ms_per_frame.min,
         report.single_process_renderer_cold_ms_per_frame.max,
     ));
+    if let Some(cpu) = report.single_process_cold_cpu_ms {
+        output::line(&format!(
+            "paravol render from scratch used {:.2} s of CPU per job ({:.2} cores over its wall time)",
+            cpu / 1e3,
+            cpu / (report.single_process_cold_ms_per_frame.median * f64::from(args.frames))
+        ));
+    }
     output::line(&format!(
         "error of every frame below vs the f64 reference (frame 0): PSNR {:.1} dB, max abs {:.4}",
         report.psnr_db, report.max_abs_error
     ));
     output::line(&format!(
-        "{:>7} {:>7} {:<9} {:<10} {:>9} {:>15} {:>11} {:>12} {:>8} {:>9}",
+        "{:>7} {:>7} {:<9} {:<10} {:>9} {:>15} {:>11} {:>12} {:>8} {:>9} {:>11} {:>8}",
         "workers",
         "threads",
         "transport",
@@ -415,11 +478,13 @@ fn print_table(args: &BenchClusterArgs, report: &Report) {
         "cells/frame",
         "KiB/frame",
         "blocked",
-        "time/render"
+        "time/render",
+        "cores w+c",
+        "cpu/render"
     ));
     for r in &report.rows {
         output::line(&format!(
-            "{:>7} {:>7} {:<9} {:<10} {:>9.1} {:>15} {:>11.1} {:>12.1} {:>7.0}% {:>8.2}x",
+            "{:>7} {:>7} {:<9} {:<10} {:>9.1} {:>15} {:>11.1} {:>12.1} {:>7.0}% {:>8.2}x {:>11} {:>8}",
             r.workers,
             r.threads_per_worker,
             r.transport,
@@ -429,13 +494,20 @@ fn print_table(args: &BenchClusterArgs, report: &Report) {
             r.cells_per_frame,
             r.kib_per_frame,
             100.0 * r.blocked_share,
-            r.ms_per_frame.median / report.single_process_cold_ms_per_frame.median
+            r.ms_per_frame.median / report.single_process_cold_ms_per_frame.median,
+            match (r.worker_cores, r.coordinator_cores) {
+                (Some(w), Some(c)) => format!("{w:.2}+{c:.2}"),
+                _ => "-".into(),
+            },
+            r.cpu_over_render.map_or("-".into(), |x| format!("{x:.2}x")),
         ));
     }
     output::line(
         "ms/frame: submission to last frame written, per frame (median run); \
          threads: render threads of each worker; \
-         blocked: workers' time waiting for cells over busy + blocked; time/render: ms/frame over paravol render of the job from scratch, files included",
+         blocked: workers' time waiting for cells over busy + blocked; time/render: ms/frame over paravol render of the job from scratch, files included; \
+         cores w+c: CPU time of the workers and of the coordinator over the job's wall time (median run; near the core count the cluster is CPU-bound, and blocked time is then mostly waiting for peers that wait for a core); \
+         cpu/render: their CPU time over paravol render's for the same job",
     );
     output::line(&format!(
         "frame 0 of every run {} byte-identical to the single-process render, so every row has its error",

@@ -72,6 +72,14 @@ pub struct LocalCluster {
     pub dir: PathBuf,
 }
 
+impl LocalCluster {
+    /// The process ids of the coordinator (first) and the workers, in the
+    /// order they were started.
+    pub fn process_ids(&self) -> Vec<u32> {
+        self.children.iter().map(Child::id).collect()
+    }
+}
+
 impl Drop for LocalCluster {
     fn drop(&mut self) {
         for c in &mut self.children {
