@@ -421,6 +421,35 @@ fn print_job_names_input_files_relative_to_a_data_root() {
     assert!(text(&o).0.contains("frames: 2"), "{}", text(&o).0);
 }
 
+/// Negative orbit angles are numbers, not flags: `--orbit-start -17
+/// --orbit-step -2.5` reach the job (clap took `-17` for an unknown flag).
+#[test]
+fn negative_orbit_angles_are_accepted() {
+    let o = paravol(&[
+        "render",
+        "--scene",
+        "simple",
+        "--size",
+        "16",
+        "--orbit-start",
+        "-17",
+        "--orbit-step",
+        "-2.5",
+        "--elevation",
+        "-90",
+        "--print-job",
+    ]);
+    let (stdout, stderr) = text(&o);
+    assert!(o.status.success(), "{stderr}");
+    for key in [
+        "start_deg = -17.0",
+        "step_deg = -2.5",
+        "elevation_deg = -90.0",
+    ] {
+        assert!(stdout.contains(key), "{key} not in {stdout}");
+    }
+}
+
 /// Existing job files keep loading: every `.toml` under deploy/ and docs/
 /// that is a job (has a `[dataset]` table) passes `paravol check`.
 #[test]

@@ -95,10 +95,10 @@ pub struct ViewArgs {
     #[arg(long)]
     pub frames: Option<u32>,
     /// Degrees between frames of the orbit [default: 1].
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub orbit_step: Option<f32>,
     /// Angle of the first frame, degrees [default: 0].
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub orbit_start: Option<f32>,
     /// Orbit axis [default: y].
     #[arg(long, value_enum)]
@@ -149,8 +149,9 @@ pub struct SamplingArgs {
     #[arg(long)]
     pub early_termination: Option<f32>,
     /// Quality setting: exact, preclassified (voxels classified once,
-    /// classified colour and opacity interpolated; faster), or fast
-    /// (preclassified, shaded through quantised normals) [default: exact].
+    /// classified colour and opacity interpolated; faster), or
+    /// quantised (preclassified, shaded through quantised normals)
+    /// [default: exact].
     #[arg(long, value_enum)]
     pub quality: Option<QualityArg>,
     /// Transfer function: a preset (simple, capsid, density, head, bone, soft, labels) or a TOML file.
