@@ -600,7 +600,18 @@ fn bench_cluster_reports_every_row_with_identical_frames() {
     for r in rows {
         assert_eq!(r["identical"], true, "{r}");
         assert!(r["ms_per_frame"]["median"].as_f64().unwrap() > 0.0);
+        // CPU accounting from /proc (a number, not null, on Linux; a
+        // 2-frame job may take less than one 10 ms tick).
+        for key in ["worker_cores", "coordinator_cores", "cpu_over_render"] {
+            assert!(r[key].as_f64().is_some_and(|x| x >= 0.0), "{key}: {r}");
+        }
     }
+    assert!(
+        report["single_process_cold_cpu_ms"]
+            .as_f64()
+            .is_some_and(|x| x >= 0.0),
+        "{report}"
+    );
     assert!(report["psnr_db"].as_f64().unwrap() > 30.0);
 }
 
