@@ -483,6 +483,14 @@ async fn demo(args: &DemoArgs, cluster: &LocalCluster) -> Result<()> {
                 }
             ));
         }
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        if (args.workers as usize) > cores {
+            output::line(&format!(
+                "  ({} workers share {cores} cores here, so a worker spends much of its time waiting for \
+                 peers that wait for a core: blocked time measures that, not the network; see docs/figures.md)",
+                args.workers
+            ));
+        }
     }
     output::line(&format!(
         "frames and animation.gif in {}",
