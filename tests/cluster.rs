@@ -600,6 +600,10 @@ fn bench_cluster_reports_every_row_with_identical_frames() {
     for r in rows {
         assert_eq!(r["identical"], true, "{r}");
         assert!(r["ms_per_frame"]["median"].as_f64().unwrap() > 0.0);
+        // One paired render-from-scratch run per cluster run.
+        let paired = &r["paired_time_over_render"];
+        assert_eq!(paired["n"], 1, "{r}");
+        assert!(paired["median"].as_f64().is_some_and(|x| x > 0.0), "{r}");
         // CPU accounting from /proc (a number, not null, on Linux; a
         // 2-frame job may take less than one 10 ms tick).
         for key in ["worker_cores", "coordinator_cores", "cpu_over_render"] {

@@ -83,6 +83,15 @@ struct Row {
     /// Worker plus coordinator CPU of the median run, over the CPU of
     /// `paravol render` of the job from scratch (median run).
     cpu_over_render: Option<f64>,
+    /// Paired ratios: each run's ms/frame over that of a `paravol render`
+    /// of the job from scratch (files included) run just before it, in
+    /// this process, while the cluster idles. Runs minutes apart on a VM
+    /// can differ by more than the 10% the 1-worker target allows; a pair
+    /// shares the machine's state, so this is the ratio the target reads.
+    paired_time_over_render: Spread,
+    /// The same pairs' CPU: worker plus coordinator CPU over the render's.
+    /// `None` where /proc is missing.
+    paired_cpu_over_render: Option<Spread>,
     /// Frame 0 of every run was byte-identical to the single-process PNG.
     identical: bool,
 }
@@ -243,6 +252,17 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
         std::env::temp_dir().join(format!("paravol-bench-render-{}", std::process::id())),
     );
     let out = &out.0;
+    // `paravol render` of the job from scratch, files included: ms/frame
+    // and the CPU it used (ms).
+    let render_job = || -> Result<(f64, Option<f64>)> {
+        let _ = std::fs::remove_dir_all(out);
+        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+        let t = Instant::now();
+        let cpu = cpu_ms(std::process::id());
+        super::render::render_in_core(&resolved, resolved.open_source()?, out, true, false)?;
+        let ms = per_frame(t);
+        Ok((ms, cpu.zip(cpu_ms(std::process::id())).map(|(a, b)| b - a)))
+    };
     let job_cache = usize::try_from(resolved.params.cache_bytes).unwrap_or(usize::MAX);
     for _ in 0..args.runs.max(1) {
         let t = Instant::now();
@@ -259,15 +279,9 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
             renderer.render(c, resolved.width, resolved.height)?;
         }
         renderer_cold.push(per_frame(t));
-        let _ = std::fs::remove_dir_all(out);
-        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-        let t = Instant::now();
-        let cpu = cpu_ms(std::process::id());
-        super::render::render_in_core(&resolved, resolved.open_source()?, out, true, false)?;
-        cold.push(per_frame(t));
-        if let (Some(a), Some(b)) = (cpu, cpu_ms(std::process::id())) {
-            cold_cpu.push(b - a);
-        }
+        let (ms, cpu) = render_job()?;
+        cold.push(ms);
+        cold_cpu.extend(cpu);
     }
     let cold_cpu = (!cold_cpu.is_empty()).then(|| Spread::of(&cold_cpu).median);
     let cold = Spread::of(&cold);
@@ -300,7 +314,9 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
                     let mut wall = Vec::new();
                     let mut all = Vec::new();
                     let mut identical = true;
+                    let (mut paired, mut paired_cpu) = (Vec::new(), Vec::new());
                     for _ in 0..args.runs.max(1) {
+                        let (render_ms, render_cpu) = render_job()?;
                         let before = pids.iter().map(|&p| cpu_ms(p)).collect::<Vec<_>>();
                         let started = Instant::now();
                         let (w, st, png) = one_job(&mut client, &text).await?;
@@ -316,6 +332,12 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
                             used(0..pids.len()),
                         );
                         identical &= png == first_png;
+                        paired.push(w / render_ms);
+                        if let (Some(c), Some(r)) = (cores.2, render_cpu)
+                            && r > 0.0
+                        {
+                            paired_cpu.push(c / r);
+                        }
                         wall.push(w);
                         all.push((w, st, cores));
                     }
@@ -340,6 +362,8 @@ pub fn run(args: &BenchClusterArgs) -> Result<()> {
                         worker_cores: *worker_cores,
                         coordinator_cores: *coordinator_cores,
                         cpu_over_render: cpu.zip(cold_cpu).map(|(c, r)| c / r),
+                        paired_time_over_render: Spread::of(&paired),
+                        paired_cpu_over_render: Spread::try_of(&paired_cpu),
                         identical,
                     };
                     tracing::info!(
@@ -468,7 +492,7 @@ fn print_table(args: &BenchClusterArgs, report: &Report) {
         report.psnr_db, report.max_abs_error
     ));
     output::line(&format!(
-        "{:>7} {:>7} {:<9} {:<10} {:>9} {:>15} {:>11} {:>12} {:>8} {:>9} {:>11} {:>8}",
+        "{:>7} {:>7} {:<9} {:<10} {:>9} {:>15} {:>11} {:>12} {:>8} {:>19} {:>11} {:>10}",
         "workers",
         "threads",
         "transport",
@@ -484,7 +508,7 @@ fn print_table(args: &BenchClusterArgs, report: &Report) {
     ));
     for r in &report.rows {
         output::line(&format!(
-            "{:>7} {:>7} {:<9} {:<10} {:>9.1} {:>15} {:>11.1} {:>12.1} {:>7.0}% {:>8.2}x {:>11} {:>8}",
+            "{:>7} {:>7} {:<9} {:<10} {:>9.1} {:>15} {:>11.1} {:>12.1} {:>7.0}% {:>19} {:>11} {:>10}",
             r.workers,
             r.threads_per_worker,
             r.transport,
@@ -494,20 +518,27 @@ fn print_table(args: &BenchClusterArgs, report: &Report) {
             r.cells_per_frame,
             r.kib_per_frame,
             100.0 * r.blocked_share,
-            r.ms_per_frame.median / report.single_process_cold_ms_per_frame.median,
+            format!(
+                "{:.2}x ({:.2}-{:.2})",
+                r.paired_time_over_render.median,
+                r.paired_time_over_render.min,
+                r.paired_time_over_render.max
+            ),
             match (r.worker_cores, r.coordinator_cores) {
                 (Some(w), Some(c)) => format!("{w:.2}+{c:.2}"),
                 _ => "-".into(),
             },
-            r.cpu_over_render.map_or("-".into(), |x| format!("{x:.2}x")),
+            r.paired_cpu_over_render
+                .map_or("-".into(), |x| format!("{:.2}x", x.median)),
         ));
     }
     output::line(
         "ms/frame: submission to last frame written, per frame (median run); \
          threads: render threads of each worker; \
-         blocked: workers' time waiting for cells over busy + blocked; time/render: ms/frame over paravol render of the job from scratch, files included; \
+         blocked: workers' time waiting for cells over busy + blocked; \
+         time/render: each run's ms/frame over that of a paravol render of the job from scratch (files included) run just before it, median (min-max) of the pairs; \
          cores w+c: CPU time of the workers and of the coordinator over the job's wall time (median run; near the core count the cluster is CPU-bound, and blocked time is then mostly waiting for peers that wait for a core); \
-         cpu/render: their CPU time over paravol render's for the same job",
+         cpu/render: their CPU time over that paravol render's, median of the pairs",
     );
     output::line(&format!(
         "frame 0 of every run {} byte-identical to the single-process render, so every row has its error",
