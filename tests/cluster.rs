@@ -573,7 +573,9 @@ fn the_demo_runs_and_prints_its_summary() {
 }
 
 /// `paravol bench cluster` runs end to end (tiny settings) and reports
-/// every row with frames identical to the single-process render.
+/// every row with frames identical to the single-process render. Its worker
+/// has two render threads, so its node runs on the pool (`runner.rs`),
+/// which the other cluster tests' one-thread workers do not.
 #[test]
 fn bench_cluster_reports_every_row_with_identical_frames() {
     let o = Command::new(exe())
@@ -589,6 +591,8 @@ fn bench_cluster_reports_every_row_with_identical_frames() {
             "1",
             "--workers",
             "1",
+            "--threads-per-worker",
+            "2",
         ])
         .env("PARAVOL_LOG", "warn")
         .output()
@@ -599,6 +603,7 @@ fn bench_cluster_reports_every_row_with_identical_frames() {
     assert_eq!(rows.len(), 6, "2 transports x 3 algorithms");
     for r in rows {
         assert_eq!(r["identical"], true, "{r}");
+        assert_eq!(r["threads_per_worker"], 2, "{r}");
         assert!(r["ms_per_frame"]["median"].as_f64().unwrap() > 0.0);
         // One paired render-from-scratch run per cluster run.
         let paired = &r["paired_time_over_render"];
