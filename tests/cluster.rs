@@ -574,8 +574,8 @@ fn the_demo_runs_and_prints_its_summary() {
 
 /// `paravol bench cluster` runs end to end (tiny settings) and reports
 /// every row with frames identical to the single-process render. Its worker
-/// has two render threads, so its node runs on the pool (`runner.rs`),
-/// which the other cluster tests' one-thread workers do not.
+/// has two render threads (batches handed to the pool), which the other
+/// cluster tests' one-thread workers do not exercise.
 #[test]
 fn bench_cluster_reports_every_row_with_identical_frames() {
     let o = Command::new(exe())

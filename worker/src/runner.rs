@@ -1,10 +1,7 @@
 //! The node driver: one thread per job epoch that owns the
 //! `schedule::Node` state machine, feeds it messages and loaded cells, and
 //! carries out its actions. Rendering and cell preparation run on rayon,
-//! never on the async runtime. With two or more render threads the node
-//! itself runs on one of them, so a batch's hand-over costs no thread
-//! wake-up for the node and the pool's threads are the only busy ones; a
-//! waiting node runs pending pool work (home-cell loads, [`next_event`]).
+//! never on the async runtime.
 //!
 //! It works on domain types only (no wire types): the adapter (`grpc`)
 //! converts what it emits.
@@ -138,30 +135,17 @@ impl Runner {
                 let failures = outputs.failures.clone();
                 let report = Arc::clone(&outputs.report);
                 let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                    let go = || {
-                        drive(
-                            epoch,
-                            plan,
-                            frame_numbers,
-                            me,
-                            source,
-                            outputs,
-                            rx,
-                            loader,
-                            Arc::clone(&thread_live),
-                        )
-                    };
-                    // With two or more render threads the node runs on one
-                    // of them: it marches its share of every batch instead
-                    // of sleeping on the batch's latch and being woken for
-                    // its bookkeeping, so the pool's threads are the only
-                    // busy ones. A one-thread pool keeps the node on this
-                    // thread (it marches inline; the pool loads cells).
-                    if rayon::current_num_threads() >= 2 {
-                        rayon::scope(|_| go())
-                    } else {
-                        go()
-                    }
+                    drive(
+                        epoch,
+                        plan,
+                        frame_numbers,
+                        me,
+                        source,
+                        outputs,
+                        rx,
+                        loader,
+                        Arc::clone(&thread_live),
+                    )
                 }));
                 let causes = match run {
                     Ok(Ok(())) => return,
@@ -287,7 +271,7 @@ fn drive(
             Err(mpsc::TryRecvError::Empty) if worked => None,
             Err(mpsc::TryRecvError::Empty) => {
                 let waited = Instant::now();
-                let ev = next_event(&rx, Duration::from_millis(100));
+                let ev = rx.recv_timeout(Duration::from_millis(100)).ok();
                 if !done {
                     lock(&live).blocked += waited.elapsed();
                 }
@@ -316,41 +300,6 @@ fn drive(
             next = rx.try_recv().ok();
         }
         let _ = delivered;
-    }
-}
-
-/// How long a node on a pool thread sleeps between looks for pool work
-/// while it waits for an event.
-const POOL_WAIT: Duration = Duration::from_micros(500);
-
-/// The next event, or `None` after `timeout` (or when the channel is
-/// closed, which the caller's next `try_recv` sees). On a pool thread (the
-/// node runs on rayon when the pool has two or more threads) the wait runs
-/// pending pool work, such as home-cell loads, so the pool keeps all its
-/// threads while the node waits; that work counts as the node's blocked
-/// time, as the wait it fills does.
-fn next_event(rx: &mpsc::Receiver<Inbound>, timeout: Duration) -> Option<Inbound> {
-    let deadline = Instant::now() + timeout;
-    loop {
-        match rx.try_recv() {
-            Ok(ev) => return Some(ev),
-            Err(mpsc::TryRecvError::Disconnected) => return None,
-            Err(mpsc::TryRecvError::Empty) => {}
-        }
-        let left = deadline.saturating_duration_since(Instant::now());
-        match rayon::yield_now() {
-            Some(rayon::Yield::Executed) if !left.is_zero() => {}
-            Some(rayon::Yield::Executed) => return None,
-            Some(rayon::Yield::Idle) => {
-                if left.is_zero() {
-                    return None;
-                }
-                if let Ok(ev) = rx.recv_timeout(left.min(POOL_WAIT)) {
-                    return Some(ev);
-                }
-            }
-            None => return rx.recv_timeout(left).ok(),
-        }
     }
 }
 
