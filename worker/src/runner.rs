@@ -418,6 +418,163 @@ mod tests {
         }
     }
 
+    /// Every frame's pixels, row by row.
+    type Frames = Vec<Vec<[f32; 4]>>;
+
+    /// `algorithm` on the simple scene, 24³ voxels in 8³ cells (27 cells),
+    /// 40×32 pixels in 8×8 tiles, four frames of an orbit, planned for
+    /// `nodes` nodes.
+    fn plan(algorithm: &str, nodes: u32) -> (Arc<JobPlan>, Arc<dyn CellSource>) {
+        let spec = paravol_common::job::JobSpec::from_toml(&format!(
+            r#"
+[dataset]
+scene = "simple"
+size = 24
+[image]
+width = 40
+height = 32
+[path]
+kind = "orbit"
+axis = "y"
+start_deg = 10.0
+step_deg = 30.0
+frames = 4
+distance = 2.5
+[execution]
+algorithm = "{algorithm}"
+tile_size = 8
+cell_size = 8
+frames_per_phase = 2
+"#
+        ))
+        .unwrap();
+        let job = spec.resolve(&paravol_common::job::ScenesOnly).unwrap();
+        let source = job.open_source().unwrap();
+        let ids: Vec<NodeId> = (0..nodes).map(NodeId).collect();
+        let plan = JobPlan::for_job(&job, source.as_ref(), &ids).unwrap();
+        (Arc::new(plan), source)
+    }
+
+    /// Runs the job on one runner per node, all in this process (their
+    /// node threads share rayon's global pool), their messages relayed in
+    /// memory, and returns the frames the tiles make. Fails, rather than hangs, when a node stops
+    /// making progress: every runner must finish within a minute and stop
+    /// within ten seconds.
+    fn run_in_process(algorithm: &str, nodes: u32) -> Frames {
+        let (plan, source) = plan(algorithm, nodes);
+        let (tiles_tx, mut tiles_rx) = tokio::sync::mpsc::unbounded_channel();
+        let (failures_tx, mut failures_rx) = tokio::sync::mpsc::unbounded_channel();
+        let mut runners = Vec::new();
+        let mut sends = Vec::new();
+        for n in 0..nodes {
+            let (sends_tx, sends_rx) = tokio::sync::mpsc::unbounded_channel();
+            let epoch = EpochId { job: 7, epoch: 1 };
+            let frames = (0..plan.cameras.len() as u32).collect();
+            runners.push(Runner::start(
+                epoch,
+                Arc::clone(&plan),
+                frames,
+                NodeId(n),
+                Arc::clone(&source),
+                Outputs {
+                    failures: failures_tx.clone(),
+                    sends: sends_tx,
+                    tiles: tiles_tx.clone(),
+                    report: Arc::new(tokio::sync::Notify::new()),
+                },
+            ));
+            sends.push(sends_rx);
+        }
+        let inbounds: Vec<_> = runners.iter().map(|r| r.inbound.clone()).collect();
+        for (n, mut rx) in sends.into_iter().enumerate() {
+            let inbounds = inbounds.clone();
+            std::thread::spawn(move || {
+                while let Some((to, msg)) = rx.blocking_recv() {
+                    let _ = inbounds[to.0 as usize].send(Inbound::Peer {
+                        from: NodeId(n as u32),
+                        msg,
+                    });
+                }
+            });
+        }
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while !runners.iter().all(|r| lock(&r.live).finished) {
+            if let Ok(f) = failures_rx.try_recv() {
+                panic!("{algorithm}: an epoch failed: {f:?}");
+            }
+            assert!(
+                Instant::now() < deadline,
+                "{algorithm} on {nodes} nodes: not finished after a minute"
+            );
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        for r in runners {
+            let stopping = Instant::now();
+            let _ = r.stop();
+            assert!(
+                stopping.elapsed() < Duration::from_secs(10),
+                "{algorithm}: a finished epoch took {:?} to stop",
+                stopping.elapsed()
+            );
+        }
+        assert!(failures_rx.try_recv().is_err());
+        let (w, h) = (plan.width as usize, plan.height as usize);
+        let mut frames = vec![vec![[f32::NAN; 4]; w * h]; plan.cameras.len()];
+        let mut seen = std::collections::HashSet::new();
+        while let Ok(t) = tiles_rx.try_recv() {
+            assert!(
+                seen.insert((t.frame, t.tile, t.stripes)),
+                "{algorithm}: tile {} of frame {} came twice",
+                t.tile,
+                t.frame
+            );
+            let layout = if t.stripes {
+                &plan.stripes
+            } else {
+                &plan.tiles
+            };
+            let r = layout.tiles[t.tile as usize];
+            assert_eq!(t.pixels.len(), (r.w * r.h) as usize);
+            for (row, line) in t.pixels.chunks_exact(r.w as usize).enumerate() {
+                let at = (r.y as usize + row) * w + r.x as usize;
+                frames[t.frame as usize][at..at + line.len()].copy_from_slice(line);
+            }
+        }
+        for (f, frame) in frames.iter().enumerate() {
+            assert!(
+                frame.iter().flatten().all(|c| !c.is_nan()),
+                "{algorithm}: frame {f} has pixels no tile covered"
+            );
+        }
+        frames
+    }
+
+    /// Several nodes of one job run side by side in one process, their
+    /// node threads sharing rayon's global pool: every node keeps answering
+    /// its peers while the others march, every epoch finishes and stops, and
+    /// the frames are those of one node alone, bit for bit. (A design that
+    /// ran each drive loop as a job of the shared pool failed this: a
+    /// waiting pool thread took up a second node's loop and froze the first
+    /// under it.)
+    #[test]
+    fn nodes_in_one_process_finish_stop_and_match_one_node() {
+        for algorithm in ["activeray", "cellflow", "rayfront"] {
+            let one = run_in_process(algorithm, 1);
+            for nodes in [2, 3] {
+                let many = run_in_process(algorithm, nodes);
+                let same = one
+                    .iter()
+                    .flatten()
+                    .zip(many.iter().flatten())
+                    .all(|(a, b)| a.map(f32::to_bits) == b.map(f32::to_bits));
+                assert!(
+                    same,
+                    "{algorithm}: {nodes} nodes gave other pixels than one node"
+                );
+            }
+        }
+    }
+
     #[test]
     fn the_cause_chain_lists_every_source_outermost_first() {
         let e = Outer(std::io::Error::other(
