@@ -457,9 +457,9 @@ frames_per_phase = 2
 
     /// Runs the job on one runner per node, all in this process (their
     /// node threads share rayon's global pool), their messages relayed in
-    /// memory, and returns the frames the tiles make. Fails, rather than hangs, when a node stops
-    /// making progress: every runner must finish within a minute and stop
-    /// within ten seconds.
+    /// memory, and returns the frames the tiles make. Fails, rather than
+    /// hangs, when a node stops making progress: every runner must finish
+    /// within a minute and stop within ten seconds.
     fn run_in_process(algorithm: &str, nodes: u32) -> Frames {
         let (plan, source) = plan(algorithm, nodes);
         let (tiles_tx, mut tiles_rx) = tokio::sync::mpsc::unbounded_channel();
