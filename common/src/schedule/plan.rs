@@ -122,9 +122,13 @@ impl TileAssignment {
     }
 
     /// Full-width horizontal stripes, `cyclicity` per node, dealt
-    /// cyclically (§3.2.2): stripe `s` goes to node `s mod N`.
+    /// cyclically (§3.2.2): stripe `s` goes to node `s mod N` (cut into
+    /// bands across the width when the rows are too few, see
+    /// [`TileAssignment::cyclic_stripes`]).
     pub fn stripes(width: u32, height: u32, nodes: &[NodeId], cyclicity: u32) -> TileAssignment {
-        TileAssignment::cyclic_stripes(height, nodes, cyclicity, |y0, h| (0, y0, width, h))
+        TileAssignment::cyclic_stripes(height, width, nodes, cyclicity, |y0, h, x0, w| {
+            (x0, y0, w, h)
+        })
     }
 
     /// Full-height vertical stripes, `cyclicity` per node, dealt
@@ -132,40 +136,75 @@ impl TileAssignment {
     /// seed's 3-D CellFlow for a rotation about the screen's vertical axis
     /// (§3.3, Figs 3.3–3.4): the stripes are parallel to the axis, so as
     /// the view turns, rays of a stripe move into the cells of its ring
-    /// neighbours' stripes and cells flow between neighbours.
+    /// neighbours' stripes and cells flow between neighbours. Cut into
+    /// bands across the height when the columns are too few (see
+    /// [`TileAssignment::cyclic_stripes`]).
     pub fn column_stripes(
         width: u32,
         height: u32,
         nodes: &[NodeId],
         cyclicity: u32,
     ) -> TileAssignment {
-        TileAssignment::cyclic_stripes(width, nodes, cyclicity, |x0, w| (x0, 0, w, height))
+        TileAssignment::cyclic_stripes(width, height, nodes, cyclicity, |x0, w, y0, h| {
+            (x0, y0, w, h)
+        })
     }
 
     /// Cuts `extent` pixels into `nodes × cyclicity` near-equal stripes
-    /// dealt cyclically; `rect(start, len)` places a stripe as (x, y, w, h).
+    /// dealt cyclically; `rect(start, len, band_start, band_len)` places a
+    /// stripe as (x, y, w, h), the band running along the stripe's length
+    /// (`cross` pixels).
+    ///
+    /// When `extent` has fewer pixels than `nodes × cyclicity`, the stripes
+    /// are one pixel wide and too few to balance the nodes (at 128 nodes on
+    /// a 256-pixel image a node would own two whole columns). Each is then
+    /// cut along its length into `B = ⌈BAND_PIECES × nodes × cyclicity /
+    /// extent⌉` bands (at most `cross`), so a node gets about
+    /// `BAND_PIECES × cyclicity` pieces. Band `b`'s stripes are dealt with
+    /// the ring turned by [`golden_shift`]: stripe `s` of band `b` goes to
+    /// node `(s + golden_shift(b, N)) mod N`. Within every band the node
+    /// after the owner of stripe `s` owns stripe `s + 1`, so CellFlow's
+    /// ring neighbours are the same in every band; and a node's pieces in
+    /// successive bands stand at columns spread evenly over the ring,
+    /// never on one straight (wrapped) line, as equal turns `b × N / B`
+    /// would put them, which an oblique edge of the subject can load
+    /// unevenly.
     fn cyclic_stripes(
         extent: u32,
+        cross: u32,
         nodes: &[NodeId],
         cyclicity: u32,
-        rect: impl Fn(u32, u32) -> (u32, u32, u32, u32),
+        rect: impl Fn(u32, u32, u32, u32) -> (u32, u32, u32, u32),
     ) -> TileAssignment {
-        let n_stripes = (nodes.len() as u32 * cyclicity.max(1)).clamp(1, extent.max(1));
-        let mut tiles = Vec::with_capacity(n_stripes as usize);
-        let mut owners = Vec::with_capacity(n_stripes as usize);
-        for s in 0..n_stripes {
-            let a = (u64::from(s) * u64::from(extent) / u64::from(n_stripes)) as u32;
-            let b = (u64::from(s + 1) * u64::from(extent) / u64::from(n_stripes)) as u32;
-            if b > a {
-                let (x, y, w, h) = rect(a, b - a);
-                tiles.push(TileRect {
-                    id: crate::tile::TileId(tiles.len() as u32),
-                    x,
-                    y,
-                    w,
-                    h,
-                });
-                owners.push(nodes[s as usize % nodes.len()]);
+        let n = nodes.len().max(1) as u64;
+        let wanted = n * u64::from(cyclicity.max(1));
+        let n_stripes = wanted.clamp(1, u64::from(extent.max(1)));
+        let bands = if wanted > n_stripes {
+            (BAND_PIECES * wanted).div_ceil(n_stripes)
+        } else {
+            1
+        }
+        .clamp(1, u64::from(cross.max(1)));
+        let mut tiles = Vec::with_capacity((n_stripes * bands) as usize);
+        let mut owners = Vec::with_capacity((n_stripes * bands) as usize);
+        for b in 0..bands {
+            let c0 = (b * u64::from(cross) / bands) as u32;
+            let c1 = ((b + 1) * u64::from(cross) / bands) as u32;
+            let shift = golden_shift(b, n);
+            for s in 0..n_stripes {
+                let a = (s * u64::from(extent) / n_stripes) as u32;
+                let e = ((s + 1) * u64::from(extent) / n_stripes) as u32;
+                if e > a && c1 > c0 {
+                    let (x, y, w, h) = rect(a, e - a, c0, c1 - c0);
+                    tiles.push(TileRect {
+                        id: crate::tile::TileId(tiles.len() as u32),
+                        x,
+                        y,
+                        w,
+                        h,
+                    });
+                    owners.push(nodes[((s + shift) % n) as usize]);
+                }
             }
         }
         TileAssignment { tiles, owners }
@@ -214,6 +253,25 @@ impl TileAssignment {
             owners,
         }
     }
+}
+
+/// Bands each one-pixel stripe is cut into, per stripe a node would have
+/// had beyond the pixels there are ([`TileAssignment::cyclic_stripes`]).
+/// Measured in the simulator at 128 nodes (`paravol sim run --nodes 128
+/// --algorithm cellflow`, docs/simulation.md): with 1, 2, 4 and 8 the
+/// nodes' mean busy time over the run was 0.62, 0.82, 0.83 and 0.79 of it
+/// on simple128, and 0.84, 0.85, 0.88 and 0.89 on capsid256; 8 cost
+/// simple128 more in per-region work than it gained in balance.
+const BAND_PIECES: u64 = 4;
+
+/// The turn of band `b`'s ring of stripes among `n` nodes: `⌊frac(b / φ)
+/// × n⌋`, in 64-bit fixed point so every platform deals alike. Successive
+/// turns of the golden ratio's sequence fill `0..n` evenly whatever the
+/// number of bands (a low-discrepancy sequence).
+fn golden_shift(b: u64, n: u64) -> u64 {
+    const INV_PHI: u128 = 0x9E37_79B9_7F4A_7C15;
+    let frac = (u128::from(b) * INV_PHI) & u128::from(u64::MAX);
+    ((frac * u128::from(n)) >> 64) as u64
 }
 
 /// Everything every node of a job agrees on.
@@ -452,6 +510,91 @@ mod tests {
             let (lo, hi) = (count.iter().min().copied().unwrap_or(0), count.iter().max().copied().unwrap_or(0));
             prop_assert!(hi - lo <= block, "counts {lo}..{hi}");
         }
+    }
+
+    /// One-pixel stripes too few for the nodes are cut into bands: every
+    /// node gets about `BAND_PIECES × cyclicity` pieces, and within each
+    /// band the owner of stripe `s + 1` is the ring successor of the owner
+    /// of stripe `s` (CellFlow's neighbours), for columns and for rows.
+    #[test]
+    fn narrow_stripes_are_banded_and_keep_the_ring() {
+        // Gapped ids: the ring goes by position.
+        let nodes: Vec<NodeId> = (0..128).map(|i| NodeId(3 * i + 1)).collect();
+        let pos = |id: NodeId| nodes.iter().position(|&x| x == id).unwrap();
+        for deal in [
+            TileAssignment::column_stripes(256, 200, &nodes, 4),
+            TileAssignment::stripes(200, 256, &nodes, 4),
+        ] {
+            // 256 one-pixel stripes, 8 bands of 25 pixels.
+            assert_eq!(deal.tiles.len(), 256 * 8);
+            for node in &nodes {
+                assert_eq!(deal.tiles_of(*node).len(), 16, "{node}");
+            }
+            for band in deal.tiles.chunks(256) {
+                assert!(band.iter().all(|r| r.w.min(r.h) == 1 && r.w.max(r.h) == 25));
+            }
+            for (i, pair) in deal
+                .owners
+                .chunks(256)
+                .flat_map(|b| b.windows(2))
+                .enumerate()
+            {
+                assert_eq!((pos(pair[0]) + 1) % 128, pos(pair[1]), "pair {i}");
+            }
+        }
+        // Enough pixels: whole stripes, dealt s mod N as before.
+        let deal = TileAssignment::column_stripes(256, 200, &nodes[..64], 4);
+        assert_eq!(deal.tiles.len(), 256);
+        assert!(deal.tiles.iter().all(|r| r.h == 200));
+        assert!((0..256).all(|s| deal.owners[s] == nodes[s % 64]));
+    }
+
+    /// A centred subject (a ball, each pixel weighted by its chord) loads
+    /// every node alike under CellFlow's column stripes, also where the
+    /// pixels are too few for whole stripes: the mean load over the largest
+    /// is at least 0.92 up to 128 nodes on a 256-pixel-wide image (0.935 at
+    /// 128). Whole one-pixel columns (the deal before bands) gave 0.896 at
+    /// 100 nodes and 0.876 at 128, and bands with equal turns `b × N / B`
+    /// 0.874 at 128.
+    #[test]
+    fn column_stripes_load_every_node_alike_for_a_centred_subject() {
+        let side = 256u32;
+        let (c, r) = (side as f64 / 2.0, 0.4 * side as f64);
+        let weight = |x: u32, y: u32| {
+            let (x, y) = (x as f64 + 0.5 - c, y as f64 + 0.5 - c);
+            let d2 = x * x + y * y;
+            if d2 < r * r {
+                2.0 * (r * r - d2).sqrt()
+            } else {
+                0.05
+            }
+        };
+        for n in [2u32, 3, 8, 16, 64, 100, 128] {
+            let nodes: Vec<NodeId> = (0..n).map(NodeId).collect();
+            let deal = TileAssignment::column_stripes(side, side, &nodes, 4);
+            let mut load = vec![0.0f64; n as usize];
+            for (rect, o) in deal.tiles.iter().zip(&deal.owners) {
+                load[o.0 as usize] += rect.pixels().map(|(x, y)| weight(x, y)).sum::<f64>();
+            }
+            let mean = load.iter().sum::<f64>() / f64::from(n);
+            let max = load.iter().copied().fold(0.0, f64::max);
+            assert!(
+                mean / max >= 0.92,
+                "{n} nodes: mean/max load {:.3}",
+                mean / max
+            );
+        }
+    }
+
+    /// The band turns are the golden ratio's sequence: the first are 0,
+    /// 0.618 n, 0.236 n, 0.854 n, always below n.
+    #[test]
+    fn golden_shift_spreads_the_turns() {
+        assert_eq!(
+            (0..5).map(|b| golden_shift(b, 1000)).collect::<Vec<_>>(),
+            [0, 618, 236, 854, 472]
+        );
+        assert!((0..10_000).all(|b| golden_shift(b, 7) < 7));
     }
 
     /// Issue 11: a centred subject (a ball, each tile weighted by its chord
