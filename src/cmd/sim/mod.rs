@@ -80,6 +80,14 @@ pub struct RunArgs {
     /// Cost model JSON from `paravol sim calibrate` (default: built in).
     #[arg(long)]
     pub calibration: Option<PathBuf>,
+    /// The seed's setting (Table 3.1), as `sim figures` runs its speedup
+    /// and load-balance scenarios: nearest sampling, no shading, cells
+    /// that travel raw (a copy, not a decompression). Without it: trilinear,
+    /// shaded, compressed cells, as paravol renders by default. Add the
+    /// figures' `--slowdown` (logged by `sim figures`) and cache to
+    /// reproduce one of their rows.
+    #[arg(long)]
+    pub seed_setting: bool,
     /// Print the full result as JSON.
     #[arg(long)]
     pub json: bool,
@@ -155,8 +163,12 @@ fn run_one(args: &RunArgs) -> Result<()> {
         step_deg: args.orbit_step,
         jump_every: args.jump_every,
         alpha: 0.01,
-        interp: Interp::Trilinear,
-        shading: true,
+        interp: if args.seed_setting {
+            Interp::Nearest
+        } else {
+            Interp::Trilinear
+        },
+        shading: !args.seed_setting,
         tile: args.tile,
         nodes: args.nodes,
         algorithm,
@@ -165,7 +177,7 @@ fn run_one(args: &RunArgs) -> Result<()> {
         cache_bytes: args.cache,
         network: args.network.clone(),
         slowdown: args.slowdown,
-        copy_cells: false,
+        copy_cells: args.seed_setting,
     };
     let started = Instant::now();
     let r = sc.run(&cost)?;
