@@ -259,6 +259,18 @@ fn project_padding(
     tests
 }
 
+/// [`project_padding`] for a caller outside the phase: adds to `cells` the
+/// non-empty cells that orthographic frame `frame` projects onto `rects`
+/// and returns the boxes tested (`paravol sim calibrate` times it).
+pub fn padding_box_tests(
+    plan: &JobPlan,
+    frame: u32,
+    rects: &[TileRect],
+    cells: &mut BTreeSet<CellId>,
+) -> u64 {
+    project_padding(plan, frame, rects, cells)
+}
+
 impl CellFlowPhase {
     /// Sets up the phase: its padding (prefetched during the previous phase
     /// when the path was smooth, else computed by the first polls), and the

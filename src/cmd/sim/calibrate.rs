@@ -61,9 +61,46 @@ fn measure_walk_ns() -> Result<f64> {
     Ok(t.elapsed().as_nanos() as f64 / steps.max(1) as f64)
 }
 
+/// Nanoseconds per box test of CellFlow's padding projection (a cell's or
+/// a cell column's box projected and matched against a node's stripes),
+/// measured on simple128 at 128 nodes, the seed's setting, where each node
+/// owns banded pieces of columns: every node's padding over three phases
+/// of 10 frames.
+fn measure_box_test_ns() -> Result<f64> {
+    use paravol_common::schedule::plan::{JobPlan, NodeId};
+    let sc = Scenario {
+        nodes: 128,
+        ..Scenario::seed("simple", 128, 8)
+    };
+    let job = sc.resolve()?;
+    let source = job.open_source()?;
+    let nodes: Vec<NodeId> = (0..sc.nodes).map(NodeId).collect();
+    let plan = JobPlan::for_job(&job, source.as_ref(), &nodes)?;
+    let mut tests = 0u64;
+    let t = Instant::now();
+    for &me in &nodes {
+        let rects: Vec<_> = plan
+            .stripes
+            .tiles_of(me)
+            .iter()
+            .map(|&s| plan.stripes.tiles[s as usize])
+            .collect();
+        let mut cells = std::collections::BTreeSet::new();
+        for f in 0..plan.frames.len() as u32 {
+            if f % 10 == 0 {
+                cells.clear();
+            }
+            tests +=
+                paravol_common::schedule::cellflow::padding_box_tests(&plan, f, &rects, &mut cells);
+        }
+    }
+    Ok(t.elapsed().as_nanos() as f64 / tests.max(1) as f64)
+}
+
 pub(super) fn calibrate(args: &CalibrateArgs) -> Result<()> {
     let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
     let walk_ns = pool.install(measure_walk_ns)?;
+    let box_test_ns = pool.install(measure_box_test_ns)?;
     // (scene, size, alpha, interp, shading)
     let configs = [
         ("capsid", 128, 0.01, Interp::Trilinear, true),
@@ -177,6 +214,11 @@ pub(super) fn calibrate(args: &CalibrateArgs) -> Result<()> {
         configs.len(),
         100.0 * error.median,
         100.0 * error.worst
+    ));
+    // Not a term of the model: the simulator charges CellFlow's box tests
+    // as planning-walk steps (`walked`), so this says how far that is off.
+    output::line(&format!(
+        "CellFlow padding: {box_test_ns:.1} ns per box test (simple128, 128 nodes; charged as a walk step, {walk_ns:.1} ns)"
     ));
     if let Some(path) = &args.write {
         std::fs::write(path, format!("{text}\n"))
