@@ -148,6 +148,23 @@ impl PaddingPlan {
 /// map below and the frame's rays round differently in the last bits).
 const MARGIN: f32 = 0.05;
 
+/// [`project_padding`] for a caller outside the phase: adds to `cells` the
+/// non-empty cells that orthographic frame `frame` projects onto `rects`
+/// and returns the boxes tested (`paravol sim calibrate` times it).
+pub fn padding_box_tests(
+    plan: &JobPlan,
+    frame: u32,
+    rects: &[TileRect],
+    cells: &mut BTreeSet<CellId>,
+) -> u64 {
+    debug_assert_eq!(
+        plan.frames[frame as usize].projection,
+        Projection::Orthographic,
+        "the padding is projected for orthographic frames only"
+    );
+    project_padding(plan, frame, rects, cells)
+}
+
 /// An orthographic frame's map from voxel space to pixel coordinates (the
 /// ray of pixel (x, y) passes through (x + 0.5, y + 0.5)), the inverse of
 /// `FrameGeometry`'s pixel rays.
@@ -257,18 +274,6 @@ fn project_padding(
         }
     }
     tests
-}
-
-/// [`project_padding`] for a caller outside the phase: adds to `cells` the
-/// non-empty cells that orthographic frame `frame` projects onto `rects`
-/// and returns the boxes tested (`paravol sim calibrate` times it).
-pub fn padding_box_tests(
-    plan: &JobPlan,
-    frame: u32,
-    rects: &[TileRect],
-    cells: &mut BTreeSet<CellId>,
-) -> u64 {
-    project_padding(plan, frame, rects, cells)
 }
 
 impl CellFlowPhase {
@@ -466,7 +471,8 @@ impl CellFlowPhase {
 }
 
 /// The nodes before and after `me` on the ring of stripes, which are dealt
-/// by position in `nodes` (stripe s to `nodes[s % n]`). Node ids are any
+/// by position in `nodes` (stripe s to `nodes[s % n]`, or, in band b of
+/// banded stripes, to `nodes[(s + turn_b) % n]`: the same ring). Node ids are any
 /// u32 (the coordinator never reuses one), so the ring is by position, not
 /// by id; a node outside `nodes` is its own neighbour.
 fn ring_neighbours(nodes: &[NodeId], me: NodeId) -> (NodeId, NodeId) {

@@ -164,11 +164,12 @@ impl TileAssignment {
     /// the ring turned by [`golden_shift`]: stripe `s` of band `b` goes to
     /// node `(s + golden_shift(b, N)) mod N`. Within every band the node
     /// after the owner of stripe `s` owns stripe `s + 1`, so CellFlow's
-    /// ring neighbours are the same in every band; and a node's pieces in
-    /// successive bands stand at columns spread evenly over the ring,
-    /// never on one straight (wrapped) line, as equal turns `b × N / B`
-    /// would put them, which an oblique edge of the subject can load
-    /// unevenly.
+    /// ring neighbours are the same in every band. The turns are a
+    /// low-discrepancy sequence: over the bands, a node's pieces spread
+    /// over the whole ring, where equal turns `b × N / B` would put them on
+    /// one wrapped diagonal of the image, which an oblique edge of the
+    /// subject can load unevenly. At most [`MAX_STRIPE_REGIONS`] regions
+    /// (fewer bands where that would be passed).
     fn cyclic_stripes(
         extent: u32,
         cross: u32,
@@ -184,7 +185,8 @@ impl TileAssignment {
         } else {
             1
         }
-        .clamp(1, u64::from(cross.max(1)));
+        .clamp(1, u64::from(cross.max(1)))
+        .min((MAX_STRIPE_REGIONS / n_stripes).max(1));
         let mut tiles = Vec::with_capacity((n_stripes * bands) as usize);
         let mut owners = Vec::with_capacity((n_stripes * bands) as usize);
         for b in 0..bands {
@@ -253,25 +255,6 @@ impl TileAssignment {
             owners,
         }
     }
-}
-
-/// Bands each one-pixel stripe is cut into, per stripe a node would have
-/// had beyond the pixels there are ([`TileAssignment::cyclic_stripes`]).
-/// Measured in the simulator at 128 nodes (`paravol sim run --nodes 128
-/// --algorithm cellflow`, docs/simulation.md): with 1, 2, 4 and 8 the
-/// nodes' mean busy time over the run was 0.62, 0.82, 0.83 and 0.79 of it
-/// on simple128, and 0.84, 0.85, 0.88 and 0.89 on capsid256; 8 cost
-/// simple128 more in per-region work than it gained in balance.
-const BAND_PIECES: u64 = 4;
-
-/// The turn of band `b`'s ring of stripes among `n` nodes: `⌊frac(b / φ)
-/// × n⌋`, in 64-bit fixed point so every platform deals alike. Successive
-/// turns of the golden ratio's sequence fill `0..n` evenly whatever the
-/// number of bands (a low-discrepancy sequence).
-fn golden_shift(b: u64, n: u64) -> u64 {
-    const INV_PHI: u128 = 0x9E37_79B9_7F4A_7C15;
-    let frac = (u128::from(b) * INV_PHI) & u128::from(u64::MAX);
-    ((frac * u128::from(n)) >> 64) as u64
 }
 
 /// Everything every node of a job agrees on.
@@ -459,6 +442,32 @@ impl JobPlan {
     }
 }
 
+/// The most regions [`TileAssignment::cyclic_stripes`] makes: bands stop
+/// short of it, so a job's cyclicity (bounded on the wire) and image size
+/// cannot make a layout of millions of regions.
+pub const MAX_STRIPE_REGIONS: u64 = 1 << 16;
+
+/// Bands each one-pixel stripe is cut into, per stripe a node would have
+/// had beyond the pixels there are ([`TileAssignment::cyclic_stripes`]).
+/// Measured in the simulator at 128 nodes (`paravol sim run --nodes 128
+/// --algorithm cellflow`, docs/simulation.md): with 1, 2, 4 and 8 the
+/// nodes' mean busy time over the run was 0.62, 0.82, 0.83 and 0.79 of it
+/// on simple128, and 0.84, 0.85, 0.88 and 0.89 on capsid256 (1, 2 and 8
+/// with the turn rounded to 0.618 n); with 8, simple128's nodes spent more
+/// on padding, whose cells and box tests grow as a node's pieces spread,
+/// than they gained in balance.
+const BAND_PIECES: u64 = 4;
+
+/// The turn of band `b`'s ring of stripes among `n` nodes: `⌊frac(b / φ)
+/// × n⌋`, in 64-bit fixed point so every platform deals alike. Successive
+/// turns of the golden ratio's sequence fill `0..n` evenly whatever the
+/// number of bands (a low-discrepancy sequence).
+fn golden_shift(b: u64, n: u64) -> u64 {
+    const INV_PHI: u128 = 0x9E37_79B9_7F4A_7C15;
+    let frac = (u128::from(b) * INV_PHI) & u128::from(u64::MAX);
+    ((frac * u128::from(n)) >> 64) as u64
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -584,6 +593,22 @@ mod tests {
                 mean / max
             );
         }
+    }
+
+    /// However many nodes and however large the cyclicity a peer sends,
+    /// the stripes make at most `MAX_STRIPE_REGIONS` regions, and still
+    /// cover every pixel once.
+    #[test]
+    fn stripe_regions_are_bounded() {
+        let nodes: Vec<NodeId> = (0..4096).map(NodeId).collect();
+        let deal = TileAssignment::column_stripes(4096, 4096, &nodes, 100_000);
+        assert!(deal.tiles.len() as u64 <= MAX_STRIPE_REGIONS);
+        let pixels: u64 = deal
+            .tiles
+            .iter()
+            .map(|r| u64::from(r.w) * u64::from(r.h))
+            .sum();
+        assert_eq!(pixels, 4096 * 4096);
     }
 
     /// The band turns are the golden ratio's sequence: the first are 0,

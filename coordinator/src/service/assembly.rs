@@ -103,7 +103,7 @@ pub fn check_budget(width: u32, height: u32, in_flight: u32, budget: u64) -> Res
 pub struct Layout {
     /// Square tiles (ActiveRay, RayFront, baselines).
     pub tiles: Vec<TileRect>,
-    /// Full-width stripes (CellFlow).
+    /// CellFlow's stripes: rows or columns, or pieces of them (bands).
     pub stripes: Vec<TileRect>,
 }
 

@@ -64,8 +64,8 @@ fn measure_walk_ns() -> Result<f64> {
 /// Nanoseconds per box test of CellFlow's padding projection (a cell's or
 /// a cell column's box projected and matched against a node's stripes),
 /// measured on simple128 at 128 nodes, the seed's setting, where each node
-/// owns banded pieces of columns: every node's padding over three phases
-/// of 10 frames.
+/// owns banded pieces of columns: every node's padding, phase by phase
+/// (the seed's frames per phase).
 fn measure_box_test_ns() -> Result<f64> {
     use paravol_common::schedule::plan::{JobPlan, NodeId};
     let sc = Scenario {
@@ -87,7 +87,7 @@ fn measure_box_test_ns() -> Result<f64> {
             .collect();
         let mut cells = std::collections::BTreeSet::new();
         for f in 0..plan.frames.len() as u32 {
-            if f % 10 == 0 {
+            if f % sc.frames_per_phase.max(1) == 0 {
                 cells.clear();
             }
             tests +=

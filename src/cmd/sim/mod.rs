@@ -84,8 +84,8 @@ pub struct RunArgs {
     /// and load-balance scenarios: nearest sampling, no shading, cells
     /// that travel raw (a copy, not a decompression). Without it: trilinear,
     /// shaded, compressed cells, as paravol renders by default. Add the
-    /// figures' `--slowdown` (logged by `sim figures`) and cache to
-    /// reproduce one of their rows.
+    /// figures' `--slowdown` (logged by `sim figures`), `--network t3d`
+    /// and cache to reproduce one of their rows.
     #[arg(long)]
     pub seed_setting: bool,
     /// Print the full result as JSON.
@@ -154,6 +154,7 @@ fn run_one(args: &RunArgs) -> Result<()> {
     if args.nodes == 0 || args.nodes > 4096 {
         bail!("--nodes {} must be between 1 and 4096", args.nodes);
     }
+    let seed = Scenario::seed(&args.scene, args.size, args.cell);
     let sc = Scenario {
         scene: args.scene.clone(),
         size: args.size,
@@ -164,11 +165,15 @@ fn run_one(args: &RunArgs) -> Result<()> {
         jump_every: args.jump_every,
         alpha: 0.01,
         interp: if args.seed_setting {
-            Interp::Nearest
+            seed.interp
         } else {
             Interp::Trilinear
         },
-        shading: !args.seed_setting,
+        shading: if args.seed_setting {
+            seed.shading
+        } else {
+            true
+        },
         tile: args.tile,
         nodes: args.nodes,
         algorithm,
@@ -177,7 +182,11 @@ fn run_one(args: &RunArgs) -> Result<()> {
         cache_bytes: args.cache,
         network: args.network.clone(),
         slowdown: args.slowdown,
-        copy_cells: args.seed_setting,
+        copy_cells: if args.seed_setting {
+            seed.copy_cells
+        } else {
+            false
+        },
     };
     let started = Instant::now();
     let r = sc.run(&cost)?;
