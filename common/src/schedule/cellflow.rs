@@ -400,6 +400,7 @@ impl CellFlowPhase {
             .filter(|_| orthographic)
             .map(|f| Projector::new(plan, f));
         let cs = plan.grid.cell_size() as f32;
+        let regions = RegionLookup::new(&plan.stripes.tiles);
         self.to_fetch = next
             .cells
             .iter()
@@ -408,13 +409,7 @@ impl CellFlowPhase {
                 let holder = projector.as_ref().and_then(|p| {
                     let centre = (plan.grid.coords(id).as_vec3() + 0.5) * cs;
                     let (x, y) = p.screen(centre);
-                    let (x, y) = (x.floor(), y.floor());
-                    let stripe = plan.stripes.tiles.iter().position(|r| {
-                        x >= r.x as f32
-                            && x < (r.x + r.w) as f32
-                            && y >= r.y as f32
-                            && y < (r.y + r.h) as f32
-                    })?;
+                    let stripe = regions.find(x.floor(), y.floor())?;
                     let owner = plan.stripes.owners[stripe];
                     (owner != ctx.me && (owner == left || owner == right)).then_some(owner)
                 });
@@ -470,6 +465,71 @@ impl CellFlowPhase {
     }
 }
 
+/// Which of a layout's regions holds a pixel, found in O(log regions) when
+/// the regions form a grid (every distinct left edge with every distinct
+/// top edge, as the stripes and their bands do), else by a scan. Either way
+/// the answer is the region whose pixels hold the point, as a scan over all
+/// of them would find it: a planning step asks it once per next-phase cell,
+/// and a layout has up to `MAX_STRIPE_REGIONS` regions.
+struct RegionLookup<'a> {
+    rects: &'a [TileRect],
+    /// Distinct left edges, distinct top edges, and the region at each
+    /// (left, top) pair, row-major; empty when the regions are no grid.
+    xs: Vec<u32>,
+    ys: Vec<u32>,
+    at: Vec<usize>,
+}
+
+impl<'a> RegionLookup<'a> {
+    fn new(rects: &'a [TileRect]) -> RegionLookup<'a> {
+        let mut xs: Vec<u32> = rects.iter().map(|r| r.x).collect();
+        let mut ys: Vec<u32> = rects.iter().map(|r| r.y).collect();
+        xs.sort_unstable();
+        xs.dedup();
+        ys.sort_unstable();
+        ys.dedup();
+        let mut at = vec![usize::MAX; xs.len() * ys.len()];
+        let grid = at.len() == rects.len()
+            && rects.iter().enumerate().all(|(i, r)| {
+                let (Ok(ix), Ok(iy)) = (xs.binary_search(&r.x), ys.binary_search(&r.y)) else {
+                    return false;
+                };
+                let slot = &mut at[iy * xs.len() + ix];
+                let free = *slot == usize::MAX;
+                *slot = i;
+                free
+            });
+        if !grid {
+            return RegionLookup {
+                rects,
+                xs: Vec::new(),
+                ys: Vec::new(),
+                at: Vec::new(),
+            };
+        }
+        RegionLookup { rects, xs, ys, at }
+    }
+
+    /// The region holding pixel coordinates (`x`, `y`), already floored.
+    fn find(&self, x: f32, y: f32) -> Option<usize> {
+        let holds = |r: &TileRect| {
+            x >= r.x as f32 && x < (r.x + r.w) as f32 && y >= r.y as f32 && y < (r.y + r.h) as f32
+        };
+        if !self.at.is_empty() && x >= 0.0 && y >= 0.0 {
+            // Saturating casts: a point past u32 is in no region.
+            let ix = self.xs.partition_point(|&e| e as f32 <= x).checked_sub(1);
+            let iy = self.ys.partition_point(|&e| e as f32 <= y).checked_sub(1);
+            if let (Some(ix), Some(iy)) = (ix, iy) {
+                let i = self.at[iy * self.xs.len() + ix];
+                if holds(&self.rects[i]) {
+                    return Some(i);
+                }
+            }
+        }
+        self.rects.iter().position(holds)
+    }
+}
+
 /// The nodes before and after `me` on the ring of stripes, which are dealt
 /// by position in `nodes` (stripe s to `nodes[s % n]`, or, in band b of
 /// banded stripes, to `nodes[(s + turn_b) % n]`: the same ring). Node ids are any
@@ -486,6 +546,39 @@ fn ring_neighbours(nodes: &[NodeId], me: NodeId) -> (NodeId, NodeId) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The grid look-up finds the region a scan finds, for whole stripes,
+    /// banded stripes and square tiles, at points inside, on edges and
+    /// outside the image.
+    #[test]
+    fn region_lookup_agrees_with_a_scan() {
+        use crate::schedule::plan::TileAssignment;
+        use crate::tile::TileGrid;
+        let nodes: Vec<NodeId> = (0..8).map(NodeId).collect();
+        for layout in [
+            TileAssignment::column_stripes(30, 22, &nodes, 4),
+            TileAssignment::column_stripes(64, 22, &nodes, 4),
+            TileAssignment::stripes(30, 22, &nodes, 4),
+            TileAssignment::balanced(&TileGrid::new(30, 22, 8), &nodes, 1),
+        ] {
+            let lookup = RegionLookup::new(&layout.tiles);
+            assert!(!lookup.at.is_empty(), "these layouts are grids");
+            for y in -3..26 {
+                for x in -3..68 {
+                    let (x, y) = (x as f32, y as f32);
+                    let scan = layout.tiles.iter().position(|r| {
+                        x >= r.x as f32
+                            && x < (r.x + r.w) as f32
+                            && y >= r.y as f32
+                            && y < (r.y + r.h) as f32
+                    });
+                    assert_eq!(lookup.find(x, y), scan, "({x}, {y})");
+                }
+            }
+            assert_eq!(lookup.find(f32::NAN, 1.0), None);
+            assert_eq!(lookup.find(1e12, 1.0), None);
+        }
+    }
 
     #[test]
     fn ring_neighbours_go_by_position_not_by_id() {

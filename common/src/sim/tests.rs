@@ -134,9 +134,17 @@ fn assert_frames(result: &SimResult, want: &[Image], what: &str) {
 
 /// Every algorithm × nodes {1,2,3,4,8} × tile sizes × cache budgets from a
 /// few cells (below one frame's working set) to the whole volume × both
-/// projections renders the single-process frames bit for bit.
+/// projections renders the single-process frames bit for bit. At 8 nodes
+/// the 30-pixel-wide image has fewer columns than CellFlow's 32 stripes, so
+/// its stripes are cut into bands: banded deals are checked too.
 #[test]
 fn oracle_every_algorithm_matches_the_single_process_render() {
+    let eight: Vec<NodeId> = (0..8).map(NodeId).collect();
+    let banded = crate::schedule::plan::TileAssignment::column_stripes(30, 22, &eight, 4);
+    assert!(
+        banded.tiles.iter().any(|r| r.h < 22),
+        "8 nodes deal banded stripes"
+    );
     let src = source(40, 8);
     let tf = tf(0.05);
     let s = settings(0.97);
