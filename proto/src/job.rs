@@ -19,7 +19,7 @@ use paravol_common::camera::{Camera, Projection};
 use paravol_common::job::{
     DatasetOpener, DatasetRef, MAX_CACHE_BYTES, MAX_CELL_SIZE, MAX_CELLS, MAX_FRAMES,
     MAX_FRAMES_PER_PHASE, MAX_IMAGE_SIDE, MAX_NAME_CHARS, MAX_PREFETCH_WINDOW, MAX_SCENE_SIZE,
-    MAX_TILE_SIZE, ResolvedJob,
+    MAX_TILE_SIZE, MAX_TILES_PER_NODE, ResolvedJob,
 };
 use paravol_common::render::sample::Interp;
 use paravol_common::render::shading::Shading;
@@ -138,6 +138,7 @@ pub fn job_to_wire(job: &ResolvedJob) -> Result<pb::ResolvedJob, WireError> {
             prefetch_window: p.prefetch_window,
             cache_bytes: p.cache_bytes,
             tile_block: p.tile_block,
+            tiles_per_node: p.tiles_per_node,
             stripe_cyclicity: p.stripe_cyclicity,
             rays_per_chunk: p.rays_per_chunk,
             jump_degrees: p.jump_degrees.to_bits(),
@@ -442,6 +443,12 @@ fn params_from_wire(p: Option<pb::AlgoParams>) -> Result<AlgoParams, WireError> 
         )?,
         cache_bytes: p.cache_bytes,
         tile_block: within("params.tile_block", p.tile_block, 1, MAX_FRAMES)?,
+        tiles_per_node: within(
+            "params.tiles_per_node",
+            p.tiles_per_node,
+            0,
+            MAX_TILES_PER_NODE,
+        )?,
         stripe_cyclicity: within("params.stripe_cyclicity", p.stripe_cyclicity, 1, MAX_FRAMES)?,
         rays_per_chunk: within("params.rays_per_chunk", p.rays_per_chunk, 1, MAX_FRAMES)?,
         jump_degrees: jump[0],

@@ -18,7 +18,8 @@ use super::toml_error::shape_error;
 use super::{
     ByteSize, DEFAULT_SCENE_SIZE, JobError, MAX_CACHE_BYTES, MAX_CELL_SIZE, MAX_CELLS, MAX_FRAMES,
     MAX_FRAMES_PER_PHASE, MAX_IMAGE_SIDE, MAX_NAME_CHARS, MAX_PREFETCH_WINDOW, MAX_SCENE_SIZE,
-    MAX_SPEC_BYTES, MAX_TILE_SIZE, MAX_ZOOM, dims_text, invalid, prepared_cell_bytes_for,
+    MAX_SPEC_BYTES, MAX_TILE_SIZE, MAX_TILES_PER_NODE, MAX_ZOOM, dims_text, invalid,
+    prepared_cell_bytes_for,
 };
 use crate::camera::{CameraError, ViewPath};
 use crate::cell::{APRON, DEFAULT_CELL_SIZE};
@@ -70,6 +71,12 @@ impl JobSpec {
         }
         let ex = &self.execution;
         check_range("execution.tile_size", ex.tile_size, 1, MAX_TILE_SIZE)?;
+        check_range(
+            "execution.tiles_per_node",
+            ex.tiles_per_node,
+            0,
+            MAX_TILES_PER_NODE,
+        )?;
         if let Some(cell) = ex.cell_size {
             check_range("execution.cell_size", cell, 1, MAX_CELL_SIZE)?;
         }

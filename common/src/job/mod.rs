@@ -97,6 +97,9 @@ pub const DEFAULT_SCENE_SIZE: u32 = 256;
 pub const DEFAULT_IMAGE_SIDE: u32 = 256;
 /// Largest tile edge, pixels.
 pub const MAX_TILE_SIZE: u32 = 1024;
+/// Largest `execution.tiles_per_node` (a layout's regions are bounded
+/// anyway, by `schedule::plan::MAX_REGIONS`).
+pub const MAX_TILES_PER_NODE: u32 = 1024;
 /// Largest cell edge a job may ask for, voxels.
 pub const MAX_CELL_SIZE: u32 = 256;
 /// Most cells a job's grid may have (a 4096³ volume in 16³ cells).

@@ -353,6 +353,7 @@ impl JobSpec {
             frames_per_phase: self.execution.frames_per_phase,
             prefetch_window: self.execution.prefetch_window,
             cache_bytes: self.execution.cache_per_worker.0,
+            tiles_per_node: self.execution.tiles_per_node,
             ..AlgoParams::default()
         };
         let job = ResolvedJob {

@@ -228,6 +228,10 @@ pub struct ExecutionSpec {
     pub algorithm: SchedulerKind,
     /// Tile edge in pixels; default 16.
     pub tile_size: u32,
+    /// The fewest tiles a worker should be dealt: with many workers the
+    /// tile edge is halved (down to one pixel) until each has this many;
+    /// default 32, 0 deals `tile_size` tiles as they are.
+    pub tiles_per_node: u32,
     /// Cell edge in voxels for scenes (default 16); a store keeps its own,
     /// and a different value here is an error.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -258,6 +262,7 @@ impl Default for ExecutionSpec {
         ExecutionSpec {
             algorithm: SchedulerKind::Auto,
             tile_size: DEFAULT_TILE_SIZE,
+            tiles_per_node: params.tiles_per_node,
             cell_size: None,
             cache_per_worker: ByteSize(DEFAULT_CACHE_BYTES),
             frames_per_phase: params.frames_per_phase,

@@ -329,6 +329,7 @@ fn to_toml_round_trips() {
         [execution]
         algorithm = "auto"
         tile_size = 16
+        tiles_per_node = 32
         cache_per_worker = "256MiB"
         frames_per_phase = 10
         prefetch_window = 4
@@ -619,6 +620,10 @@ fn rejects_out_of_range_numbers() {
         expect![[r#"execution.frames_per_phase: 1001 must be between 1 and 1000"#]],
     );
     check(
+        &with("[execution]\ntiles_per_node = 1025"),
+        expect![[r#"execution.tiles_per_node: 1025 must be between 0 and 1024"#]],
+    );
+    check(
         &with("[execution]\nprefetch_window = 1025"),
         expect![[r#"execution.prefetch_window: 1025 must be between 0 and 1024"#]],
     );
@@ -886,7 +891,7 @@ fn rejects_unknown_fields_naming_the_key() {
     check(
         &format!("{BASE}[execution]\ncellsize = 3\n"),
         expect![
-            "execution.cellsize: unknown field `cellsize`, expected one of `algorithm`, `tile_size`, `cell_size`, `cache_per_worker`, `frames_per_phase`, `prefetch_window`, `transport`, `out_of_core` (line 13, column 1)"
+            "execution.cellsize: unknown field `cellsize`, expected one of `algorithm`, `tile_size`, `tiles_per_node`, `cell_size`, `cache_per_worker`, `frames_per_phase`, `prefetch_window`, `transport`, `out_of_core` (line 13, column 1)"
         ],
     );
     check(

@@ -470,7 +470,7 @@ impl CellFlowPhase {
 /// top edge, as the stripes and their bands do), else by a scan. Either way
 /// the answer is the region whose pixels hold the point, as a scan over all
 /// of them would find it: a planning step asks it once per next-phase cell,
-/// and a layout has up to `MAX_STRIPE_REGIONS` regions.
+/// and a layout has up to `MAX_REGIONS` regions.
 struct RegionLookup<'a> {
     rects: &'a [TileRect],
     /// Distinct left edges, distinct top edges, and the region at each

@@ -168,7 +168,7 @@ impl TileAssignment {
     /// low-discrepancy sequence: over the bands, a node's pieces spread
     /// over the whole ring, where equal turns `b × N / B` would put them on
     /// one wrapped diagonal of the image, which an oblique edge of the
-    /// subject can load unevenly. At most [`MAX_STRIPE_REGIONS`] regions
+    /// subject can load unevenly. At most [`MAX_REGIONS`] regions
     /// (fewer bands where that would be passed).
     fn cyclic_stripes(
         extent: u32,
@@ -186,7 +186,7 @@ impl TileAssignment {
             1
         }
         .clamp(1, u64::from(cross.max(1)))
-        .min((MAX_STRIPE_REGIONS / n_stripes).max(1));
+        .min((MAX_REGIONS / n_stripes).max(1));
         let mut tiles = Vec::with_capacity((n_stripes * bands) as usize);
         let mut owners = Vec::with_capacity((n_stripes * bands) as usize);
         for b in 0..bands {
@@ -280,7 +280,8 @@ pub struct JobPlan {
     pub width: u32,
     /// Image height.
     pub height: u32,
-    /// Tile edge.
+    /// The edge of the square tiles dealt: the job's tile edge, halved
+    /// while the nodes would have too few ([`dealt_tile_size`]).
     pub tile_size: u32,
     /// The nodes, in order.
     pub nodes: Vec<NodeId>,
@@ -368,7 +369,9 @@ impl JobPlan {
                 FrameGeometry::new(c, width, height, grid.dims(), spacing, settings.step_voxels)
             })
             .collect::<Result<Vec<_>, _>>()?;
-        let tile_grid = TileGrid::new(width, height, tile_size.max(1));
+        let tile_size =
+            dealt_tile_size(width, height, tile_size, nodes.len(), params.tiles_per_node);
+        let tile_grid = TileGrid::new(width, height, tile_size);
         let tiles = TileAssignment::balanced(&tile_grid, nodes, params.tile_block);
         let stripes = TileAssignment::stripes_for(
             StripeAxis::of_path(cameras),
@@ -389,7 +392,7 @@ impl JobPlan {
             frames,
             width,
             height,
-            tile_size: tile_size.max(1),
+            tile_size,
             nodes: nodes.to_vec(),
             homes,
             params,
@@ -442,10 +445,34 @@ impl JobPlan {
     }
 }
 
-/// The most regions [`TileAssignment::cyclic_stripes`] makes: bands stop
-/// short of it, so a job's cyclicity (bounded on the wire) and image size
+/// The edge of the square tiles a plan deals to `nodes` nodes: the job's
+/// `tile_size` (at least 1), halved down to one pixel while the image has
+/// fewer than `per_node` tiles a node and the halved tiles number at most
+/// [`MAX_REGIONS`]. With two tiles a node (128 nodes, a 128² image
+/// in 8-pixel tiles) one busy tile decides a node's time; the job's tile
+/// edge is the coarsest the deal uses, never a finer one it is cut back
+/// from. `per_node` 0 or 1 keeps the job's edge.
+pub fn dealt_tile_size(
+    width: u32,
+    height: u32,
+    tile_size: u32,
+    nodes: usize,
+    per_node: u32,
+) -> u32 {
+    let tiles = |t: u32| u64::from(width.div_ceil(t)) * u64::from(height.div_ceil(t));
+    let wanted = u64::from(per_node).saturating_mul(nodes as u64);
+    let mut t = tile_size.max(1);
+    while t > 1 && tiles(t) < wanted && tiles(t / 2) <= MAX_REGIONS {
+        t /= 2;
+    }
+    t
+}
+
+/// The most regions a layout makes: [`TileAssignment::cyclic_stripes`]'s
+/// bands and [`dealt_tile_size`]'s halvings stop short of it, so a job's
+/// cyclicity or tiles per node (bounded on the wire) and its image size
 /// cannot make a layout of millions of regions.
-pub const MAX_STRIPE_REGIONS: u64 = 1 << 16;
+pub const MAX_REGIONS: u64 = 1 << 16;
 
 /// Bands each one-pixel stripe is cut into, per stripe a node would have
 /// had beyond the pixels there are ([`TileAssignment::cyclic_stripes`]).
@@ -518,6 +545,36 @@ mod tests {
             }
             let (lo, hi) = (count.iter().min().copied().unwrap_or(0), count.iter().max().copied().unwrap_or(0));
             prop_assert!(hi - lo <= block, "counts {lo}..{hi}");
+        }
+    }
+
+    /// The dealt tile edge is the job's, halved while the nodes would have
+    /// fewer than `per_node` tiles each, never below one pixel nor past
+    /// `MAX_REGIONS` tiles; 0 and 1 keep it.
+    #[test]
+    fn tiles_are_halved_until_every_node_has_enough() {
+        // (width, height, tile, nodes, per node) -> edge
+        for (case, edge) in [
+            ((128, 128, 8, 128, 16), 2), // 256 tiles, then 1024, then 4096
+            ((256, 256, 8, 128, 16), 4), // 1024, then 4096: 32 a node
+            ((256, 256, 8, 64, 16), 8),  // 1024: 16 a node already
+            ((256, 256, 16, 4, 16), 16),
+            ((128, 128, 8, 128, 0), 8),
+            ((128, 128, 8, 128, 1), 8),
+            ((30, 20, 7, 8, 16), 1), // odd edges: 7, 3, 1
+            ((4, 4, 8, 100, 16), 1), // one pixel is the floor
+            ((100, 60, 0, 1, 16), 1),
+            ((4096, 4096, 64, 1024, 1024), 16), // 65,536 tiles; 8 would make 262,144
+        ] {
+            let (w, h, t, n, k) = case;
+            assert_eq!(dealt_tile_size(w, h, t, n, k), edge, "{case:?}");
+        }
+        // The halved tiles still cover every pixel once and deal evenly.
+        let nodes: Vec<NodeId> = (0..128).map(NodeId).collect();
+        let t = dealt_tile_size(128, 128, 8, nodes.len(), 16);
+        let deal = TileAssignment::balanced(&TileGrid::new(128, 128, t), &nodes, 1);
+        for node in &nodes {
+            assert_eq!(deal.tiles_of(*node).len(), 32, "{node}");
         }
     }
 
@@ -596,13 +653,13 @@ mod tests {
     }
 
     /// However many nodes and however large the cyclicity a peer sends,
-    /// the stripes make at most `MAX_STRIPE_REGIONS` regions, and still
+    /// the stripes make at most `MAX_REGIONS` regions, and still
     /// cover every pixel once.
     #[test]
     fn stripe_regions_are_bounded() {
         let nodes: Vec<NodeId> = (0..4096).map(NodeId).collect();
         let deal = TileAssignment::column_stripes(4096, 4096, &nodes, 100_000);
-        assert!(deal.tiles.len() as u64 <= MAX_STRIPE_REGIONS);
+        assert!(deal.tiles.len() as u64 <= MAX_REGIONS);
         let pixels: u64 = deal
             .tiles
             .iter()
@@ -711,7 +768,15 @@ frames_per_phase = 2
         assert_eq!(plan.tiles, by_parts.tiles);
         assert_eq!(plan.stripes, by_parts.stripes);
         assert_eq!(plan.empty, by_parts.empty);
-        assert_eq!((plan.width, plan.height, plan.tile_size), (30, 20, 8));
+        // 12 tiles of 8 pixels are 6 a node, below the default 32: the
+        // plan deals 2-pixel tiles (150, 75 a node; 4-pixel tiles would be
+        // 40); 0 keeps the job's edge.
+        assert_eq!((plan.width, plan.height, plan.tile_size), (30, 20, 2));
+        assert_eq!(plan.tiles.tiles.len(), 150);
+        let mut exact = job.clone();
+        exact.params.tiles_per_node = 0;
+        let exact = JobPlan::for_job(&exact, source.as_ref(), &nodes).unwrap();
+        assert_eq!((exact.tile_size, exact.tiles.tiles.len()), (8, 12));
         assert_eq!(plan.cameras, job.cameras);
         assert!(plan.phases.iter().all(|p| p.frames.len() <= 2));
 

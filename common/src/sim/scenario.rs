@@ -72,6 +72,9 @@ pub struct Scenario {
     pub shading: bool,
     /// Tile edge, pixels.
     pub tile: u32,
+    /// The fewest tiles a node is dealt (`execution.tiles_per_node`: the
+    /// edge is halved until each node has this many; 0 keeps `tile`).
+    pub tiles_per_node: u32,
     /// Nodes.
     pub nodes: u32,
     /// Algorithm.
@@ -108,6 +111,7 @@ impl Scenario {
             interp: Interp::Nearest,
             shading: false,
             tile: 8,
+            tiles_per_node: crate::schedule::params::DEFAULT_TILES_PER_NODE,
             nodes: 1,
             algorithm: SchedulerKind::RayFront,
             frames_per_phase: 10,
@@ -218,6 +222,7 @@ impl Scenario {
             execution: ExecutionSpec {
                 algorithm: self.algorithm,
                 tile_size: self.tile,
+                tiles_per_node: self.tiles_per_node,
                 cell_size: Some(self.cell),
                 cache_per_worker: ByteSize(self.cache_bytes),
                 frames_per_phase: self.frames_per_phase,

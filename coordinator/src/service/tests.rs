@@ -33,6 +33,8 @@ frames = {frames}
 [execution]
 algorithm = "activeray"
 tile_size = {TILE}
+# The tiles these tests send are the job's 8-pixel tiles as they are.
+tiles_per_node = 0
 cell_size = 8
 "#
     )

@@ -434,6 +434,8 @@ fn fig_traversal(
         nodes: 8,
         slowdown,
         tile: 32,
+        // The figure's 32-pixel tiles as they are (4 a node).
+        tiles_per_node: 0,
         frames_per_phase: 1,
         prefetch: 2,
         ..Scenario::seed("simple", 128, 8)
@@ -732,6 +734,8 @@ fn fig_loadbalance(
             .map(|(a, t)| Scenario {
                 algorithm: a,
                 tile: t,
+                // The tile size is what the figure varies.
+                tiles_per_node: 0,
                 cache_bytes: cache,
                 ..base.clone()
             })

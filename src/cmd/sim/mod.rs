@@ -71,6 +71,10 @@ pub struct RunArgs {
     /// Tile edge in pixels.
     #[arg(long, default_value_t = 8)]
     pub tile: u32,
+    /// The fewest tiles a node is dealt: the tile edge is halved until each
+    /// node has this many (0: keep --tile).
+    #[arg(long, default_value_t = paravol_common::schedule::params::DEFAULT_TILES_PER_NODE)]
+    pub tiles_per_node: u32,
     /// Network preset: t3d, gige, fast-ethernet, ethernet-bus.
     #[arg(long, default_value = "gige")]
     pub network: String,
@@ -175,6 +179,7 @@ fn run_one(args: &RunArgs) -> Result<()> {
             true
         },
         tile: args.tile,
+        tiles_per_node: args.tiles_per_node,
         nodes: args.nodes,
         algorithm,
         frames_per_phase: args.frames_per_phase,
