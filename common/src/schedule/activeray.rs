@@ -36,25 +36,41 @@ use crate::schedule::{
 /// batches while fewer rays than this are runnable.
 const SET_UP_AHEAD: usize = 4096;
 
+/// Frames whose rays are live beyond the oldest unfinished one. While the
+/// oldest frame's last rays wait for cells, the next frame's rays march, so
+/// a node with few rays a frame (many nodes, small images) is not blocked
+/// at every frame's tail; the oldest frame's rays always go first.
+const FRAMES_AHEAD: usize = 2;
+
+/// The rays of one frame of the phase.
+#[derive(Debug)]
+struct FrameRays {
+    /// Index of the frame in the phase.
+    frame_i: usize,
+    params: (f32, Option<FrameShading>),
+    rays: Vec<OwnedRay>,
+    runnable: VecDeque<(u32, Option<CellId>)>,
+    waiting: IdMap<CellId, Vec<u32>>,
+    left: usize,
+    pass_left: usize,
+    /// The next of the node's tiles whose rays to set up.
+    setup_tile: usize,
+    /// What a ray of the frame cost so far.
+    cost: RayCost,
+}
+
 /// The ActiveRay state of one phase on one node.
 #[derive(Debug)]
 pub struct ActiveRayPhase {
     frames: Vec<u32>,
-    frame_i: usize,
+    /// The next frame (index in the phase) to open.
+    next_frame: usize,
     tiles: Vec<u32>,
     sink: TileSink,
-    rays: Vec<OwnedRay>,
-    runnable: VecDeque<(u32, Option<CellId>)>,
-    waiting: IdMap<CellId, Vec<u32>>,
+    /// The open frames, oldest first (at most `1 + FRAMES_AHEAD`).
+    live: VecDeque<FrameRays>,
     /// Cells pinned until the rays their arrival reactivated have run.
     reactivated: IdMap<CellId, u32>,
-    left: usize,
-    pass_left: usize,
-    /// The next of the frame's tiles whose rays to set up.
-    setup_tile: usize,
-    frame: Option<(f32, Option<FrameShading>)>,
-    /// What a ray of the frame cost so far.
-    cost: RayCost,
 }
 
 impl ActiveRayPhase {
@@ -71,76 +87,106 @@ impl ActiveRayPhase {
         );
         ActiveRayPhase {
             frames: phase.frames.clone(),
-            frame_i: 0,
+            next_frame: 0,
             tiles,
             sink,
-            rays: Vec::new(),
-            runnable: VecDeque::new(),
-            waiting: IdMap::default(),
+            live: VecDeque::new(),
             reactivated: IdMap::default(),
-            left: 0,
-            pass_left: 0,
-            setup_tile: 0,
-            frame: None,
-            cost: RayCost::default(),
         }
     }
 
-    /// Cells arrived: their waiting rays become active again, and the cell
-    /// stays pinned until each of them has run (so every arrival lets its
-    /// rays advance, however small the cache: no livelock).
+    /// Cells arrived: their waiting rays (of every open frame) become
+    /// active again, and the cell stays pinned until each of them has run
+    /// (so every arrival lets its rays advance, however small the cache: no
+    /// livelock).
     pub fn cells_arrived(
         &mut self,
         cells: &[CellId],
         manager: &mut crate::schedule::cells::CellManager,
     ) {
         for id in cells {
-            if let Some(rays) = self.waiting.remove(id) {
-                *self.reactivated.entry(*id).or_default() += rays.len() as u32;
+            let mut woken = 0u32;
+            for f in &mut self.live {
+                if let Some(rays) = f.waiting.remove(id) {
+                    woken += rays.len() as u32;
+                    f.runnable.extend(rays.into_iter().map(|r| (r, Some(*id))));
+                }
+            }
+            if woken > 0 {
+                *self.reactivated.entry(*id).or_default() += woken;
                 manager.pin(*id);
-                self.runnable
-                    .extend(rays.into_iter().map(|r| (r, Some(*id))));
             }
         }
     }
 
+    /// Opens the next frame of the phase (its rays are set up by later
+    /// polls, in bounded batches).
+    fn open_frame(&mut self, ctx: &mut Ctx<'_>) {
+        if !self.live.is_empty() {
+            ctx.stats.frames_opened_early += 1;
+        }
+        let f = self.frames[self.next_frame];
+        self.live.push_back(FrameRays {
+            frame_i: self.next_frame,
+            params: frame_params(ctx.plan, f),
+            rays: Vec::new(),
+            runnable: VecDeque::new(),
+            waiting: IdMap::default(),
+            left: 0,
+            pass_left: 0,
+            setup_tile: 0,
+            cost: RayCost::default(),
+        });
+        self.next_frame += 1;
+        ctx.stats.ray_list_passes += 1;
+    }
+
     /// Advances batches of rays on rayon ([`advance_batch`], sized by
     /// [`batch_len`]) until the poll budget is spent or no ray can
-    /// move, or sets up a bounded batch of the frame's tiles.
+    /// move, or sets up a bounded batch of a frame's tiles. The oldest
+    /// open frame's rays go first; the next frame opens when no open
+    /// frame's ray can move and every open frame is set up.
     pub fn poll(&mut self, ctx: &mut Ctx<'_>, out: &mut Vec<Action>) -> PhasePoll {
-        let plan = ctx.plan;
-        if self.frame.is_none() {
-            if self.frame_i >= self.frames.len() {
+        // Retire finished frames, oldest first.
+        while let Some(f) = self.live.front()
+            && f.left == 0
+            && f.setup_tile >= self.tiles.len()
+        {
+            let total = ctx.cells.stats.requested_remote;
+            let before: u64 = ctx.stats.fetched_per_frame.iter().sum();
+            ctx.stats.fetched_per_frame.push(total - before);
+            self.live.pop_front();
+        }
+        if self.live.is_empty() {
+            if self.next_frame >= self.frames.len() {
                 return PhasePoll::Finished;
             }
-            let f = self.frames[self.frame_i];
-            self.frame = Some(frame_params(plan, f));
-            self.rays.clear();
-            self.runnable.clear();
-            self.left = 0;
-            self.pass_left = 0;
-            self.setup_tile = 0;
-            self.waiting.clear();
-            self.cost = RayCost::default();
-            ctx.stats.ray_list_passes += 1;
+            self.open_frame(ctx);
         }
-        if self.setup_tile < self.tiles.len() && self.runnable.len() < SET_UP_AHEAD {
+        let plan = ctx.plan;
+        let runnable: usize = self.live.iter().map(|f| f.runnable.len()).sum();
+        if let Some(f) = self
+            .live
+            .iter_mut()
+            .find(|f| f.setup_tile < self.tiles.len())
+            && runnable < SET_UP_AHEAD
+        {
             // Set up the rays of a bounded batch of tiles; the ray list
             // starts with them while later tiles wait their turn.
-            let f = self.frames[self.frame_i];
+            let frame = self.frames[f.frame_i];
             let budget = ctx.budget.max(1);
             let mut regions = Vec::new();
             let mut est = 0u64;
-            let first = self.setup_tile;
-            while self.setup_tile < self.tiles.len() && (regions.is_empty() || est < budget) {
-                let t = self.tiles[self.setup_tile];
+            let first = f.setup_tile;
+            while f.setup_tile < self.tiles.len() && (regions.is_empty() || est < budget) {
+                let t = self.tiles[f.setup_tile];
                 est += RAY_UNITS * plan.tiles.tiles[t as usize].n_pixels() as u64;
                 regions.push(t);
-                self.setup_tile += 1;
+                f.setup_tile += 1;
             }
             let mut rays = frame_rays_from(
                 plan,
-                (f, self.frame_i),
+                (frame, f.frame_i),
                 first,
                 &regions,
                 (false, None),
@@ -148,100 +194,107 @@ impl ActiveRayPhase {
                 out,
             );
             let n = rays.len();
-            let base = self.rays.len() as u32;
-            self.rays.append(&mut rays);
-            self.runnable
+            let base = f.rays.len() as u32;
+            f.rays.append(&mut rays);
+            f.runnable
                 .extend((base..base + n as u32).map(|r| (r, None)));
-            self.left += n;
-            self.pass_left += n;
+            f.left += n;
+            f.pass_left += n;
             return PhasePoll::Worked(Work {
                 rays: n as u64,
                 ..Work::default()
             });
         }
-        if self.left == 0 && self.setup_tile >= self.tiles.len() {
-            let total = ctx.cells.stats.requested_remote;
-            let before: u64 = ctx.stats.fetched_per_frame.iter().sum();
-            ctx.stats.fetched_per_frame.push(total - before);
-            self.frame = None;
-            self.frame_i += 1;
-            return self.poll(ctx, out);
-        }
-        let Some((dt, shade)) = self.frame else {
-            return PhasePoll::Blocked;
-        };
-        let params = kernel_params(plan, dt, shade);
-        let mut march = MarchStats::default();
         let bg = glam::Vec3::from(plan.settings.background);
-        let mut done_any = false;
         let budget = ctx.budget.max(1);
-        while march.samples + march.segments < budget {
-            let n = batch_len(ctx, budget - march.samples - march.segments, &self.cost);
-            let mut picked: Vec<(u32, Option<CellId>)> =
-                Vec::with_capacity(n.min(self.runnable.len()));
-            while picked.len() < n {
-                let Some(next) = self.runnable.pop_front() else {
-                    break;
-                };
-                if self.pass_left == 0 {
-                    ctx.stats.ray_list_passes += 1;
-                    self.pass_left = self.runnable.len() + 1;
+        let mut march = MarchStats::default();
+        let mut done_any = false;
+        for f in &mut self.live {
+            let (dt, shade) = f.params;
+            let params = kernel_params(plan, dt, shade);
+            while march.samples + march.segments < budget {
+                let n = batch_len(ctx, budget - march.samples - march.segments, &f.cost);
+                let mut picked: Vec<(u32, Option<CellId>)> =
+                    Vec::with_capacity(n.min(f.runnable.len()));
+                while picked.len() < n {
+                    let Some(next) = f.runnable.pop_front() else {
+                        break;
+                    };
+                    if f.pass_left == 0 {
+                        ctx.stats.ray_list_passes += 1;
+                        f.pass_left = f.runnable.len() + 1;
+                    }
+                    f.pass_left -= 1;
+                    picked.push(next);
                 }
-                self.pass_left -= 1;
-                picked.push(next);
+                if picked.is_empty() {
+                    break;
+                }
+                done_any = true;
+                let mut batch: Vec<OwnedRay> =
+                    picked.iter().map(|&(r, _)| f.rays[r as usize]).collect();
+                let outcomes = advance_batch(
+                    ctx.cells,
+                    ctx.traversal,
+                    &params,
+                    &mut batch,
+                    &mut f.cost,
+                    &mut march,
+                );
+                for ((&(r, woken_by), ray), outcome) in picked.iter().zip(batch).zip(outcomes) {
+                    f.rays[r as usize] = ray;
+                    if let Some(cell) = woken_by
+                        && let Some(count) = self.reactivated.get_mut(&cell)
+                    {
+                        *count -= 1;
+                        if *count == 0 {
+                            self.reactivated.remove(&cell);
+                            ctx.cells.unpin(cell);
+                        }
+                    }
+                    match outcome {
+                        RayOutcome::Finished => {
+                            f.left -= 1;
+                            self.sink.finish(
+                                ray.slot as usize,
+                                ray.pixel as usize,
+                                ray.state.pixel(bg),
+                                out,
+                            );
+                        }
+                        RayOutcome::Needs(cell) => {
+                            ctx.stats.postponed_rays += 1;
+                            f.waiting.entry(cell).or_default().push(r);
+                            // Asked once however many rays wait; a tracked
+                            // request for a cell held only as a serving
+                            // copy elsewhere may be answered at once.
+                            ctx.cells.request(cell, true, out);
+                        }
+                    }
+                }
             }
-            if picked.is_empty() {
+            if march.samples + march.segments >= budget {
                 break;
             }
-            done_any = true;
-            let mut batch: Vec<OwnedRay> =
-                picked.iter().map(|&(r, _)| self.rays[r as usize]).collect();
-            let outcomes = advance_batch(
-                ctx.cells,
-                ctx.traversal,
-                &params,
-                &mut batch,
-                &mut self.cost,
-                &mut march,
-            );
-            for ((&(r, woken_by), ray), outcome) in picked.iter().zip(batch).zip(outcomes) {
-                self.rays[r as usize] = ray;
-                if let Some(cell) = woken_by
-                    && let Some(count) = self.reactivated.get_mut(&cell)
-                {
-                    *count -= 1;
-                    if *count == 0 {
-                        self.reactivated.remove(&cell);
-                        ctx.cells.unpin(cell);
-                    }
-                }
-                match outcome {
-                    RayOutcome::Finished => {
-                        self.left -= 1;
-                        self.sink.finish(
-                            ray.slot as usize,
-                            ray.pixel as usize,
-                            ray.state.pixel(bg),
-                            out,
-                        );
-                    }
-                    RayOutcome::Needs(cell) => {
-                        ctx.stats.postponed_rays += 1;
-                        self.waiting.entry(cell).or_default().push(r);
-                        ctx.cells.request(cell, true, out);
-                        // A tracked request for a cell held only as a
-                        // serving copy elsewhere may be answered at once;
-                        // nothing to do here.
-                    }
-                }
-            }
         }
-        if !done_any {
-            return PhasePoll::Blocked;
+        if done_any {
+            return PhasePoll::Worked(Work {
+                march,
+                ..Work::default()
+            });
         }
-        PhasePoll::Worked(Work {
-            march,
-            ..Work::default()
-        })
+        let finished_front = self
+            .live
+            .front()
+            .is_some_and(|f| f.left == 0 && f.setup_tile >= self.tiles.len());
+        if finished_front {
+            return self.poll(ctx, out);
+        }
+        if self.live.len() <= FRAMES_AHEAD && self.next_frame < self.frames.len() {
+            // Every open frame's rays wait for cells: open the next frame.
+            self.open_frame(ctx);
+            return self.poll(ctx, out);
+        }
+        PhasePoll::Blocked
     }
 }

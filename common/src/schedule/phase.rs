@@ -89,8 +89,13 @@ pub struct NodeStats {
     /// Cells fetched on demand inside a phase (CellFlow: must be 0 on a
     /// smooth path).
     pub demand_fetches: u64,
-    /// Cells fetched per frame (ActiveRay, which renders frame by frame).
+    /// Cells fetched per frame (ActiveRay, which renders frame by frame):
+    /// the requests made until the frame's last ray finished.
     pub fetched_per_frame: Vec<u64>,
+    /// Frames ActiveRay opened while an older frame's rays were still
+    /// waiting for cells (its look-ahead).
+    #[serde(default)]
+    pub frames_opened_early: u64,
     /// Algorithm of each phase.
     pub algorithms: Vec<SchedulerKind>,
 }

@@ -166,12 +166,19 @@ fn oracle_every_algorithm_matches_the_single_process_render() {
         let want = truth(&src, &tf, &s, &cams, w, h);
         for kind in kinds {
             for nodes in [1u32, 2, 3, 4, 8] {
-                for (tile, budget_cells) in [(8u32, 3u64), (5, 25), (16, non_empty + 5)] {
+                // The job's tiles as they are (0), or halved until each node
+                // has the default tiles per node (1-pixel tiles from 2 nodes).
+                for (tile, budget_cells, per_node) in [
+                    (8u32, 3u64, 0u32),
+                    (5, 25, AlgoParams::default().tiles_per_node),
+                    (16, non_empty + 5, 0),
+                ] {
                     let params = AlgoParams {
                         kind,
                         frames_per_phase: 2,
                         cache_bytes: budget_cells * per,
                         prefetch_window: 2,
+                        tiles_per_node: per_node,
                         ..AlgoParams::default()
                     };
                     let check = kind == SchedulerKind::ActiveRay && nodes <= 4;
@@ -348,6 +355,44 @@ proptest! {
             prop_assert!(a.bits() == b.bits());
         }
     }
+}
+
+/// ActiveRay looks ahead: on a network slow enough that a frame's last
+/// rays wait for cells, a node opens the next frame of the phase and
+/// marches its rays meanwhile, and the frames are still the single-process
+/// ones.
+#[test]
+fn activeray_opens_the_next_frame_while_rays_wait() {
+    let src = source(32, 8);
+    let tf = tf(0.05);
+    let s = settings(0.97);
+    let cams = orbit(&src, Projection::Orthographic, 6, 3.0);
+    let want = truth(&src, &tf, &s, &cams, 24, 24);
+    let params = AlgoParams {
+        kind: SchedulerKind::ActiveRay,
+        frames_per_phase: 6,
+        ..AlgoParams::default()
+    };
+    let slow = SimConfig {
+        network: NetworkConfig {
+            medium: Medium::Switched,
+            bandwidth_bytes_per_s: 1e9,
+            latency_ns: 20_000_000,
+            startup_ns: 0,
+        },
+        ..config(false)
+    };
+    let r = run(&src, &tf, &s, &cams, (24, 24), 8, 4, params, &slow);
+    assert_frames(&r, &want, "activeray look-ahead, 4 nodes");
+    let early: Vec<u64> = r
+        .per_node
+        .iter()
+        .map(|n| n.stats.frames_opened_early)
+        .collect();
+    assert!(
+        early.iter().filter(|&&e| e > 0).count() >= 2,
+        "nodes opening a frame early on a 20 ms network: {early:?}"
+    );
 }
 
 /// CellFlow on a smooth path fetches nothing inside a phase; on a jumpy
