@@ -52,8 +52,11 @@ pub struct Summary {
     pub width: u32,
     /// Image height, pixels.
     pub height: u32,
-    /// Tile edge, pixels.
+    /// Tile edge, pixels (the most a worker is dealt).
     pub tile_size: u32,
+    /// The fewest tiles a worker should get: the edge is halved until each
+    /// has this many (0: never).
+    pub tiles_per_node: u32,
     /// Cell edge, voxels.
     pub cell_size: u32,
     /// Cells of the grid.
@@ -96,6 +99,7 @@ impl Summary {
             width: job.width,
             height: job.height,
             tile_size: job.tile_size,
+            tiles_per_node: job.params.tiles_per_node,
             cell_size: job.cell_size,
             cells,
             algorithm: format!("{:?}", job.params.kind),
@@ -116,7 +120,14 @@ impl Summary {
             format!("dims: {x}x{y}x{z} voxels, spacing {:?}", self.spacing),
             format!("frames: {}", self.frames),
             format!("image: {}x{}", self.width, self.height),
-            format!("tiles: {}² px", self.tile_size),
+            if self.tiles_per_node == 0 {
+                format!("tiles: {}² px", self.tile_size)
+            } else {
+                format!(
+                    "tiles: {}² px, halved until each worker has {}",
+                    self.tile_size, self.tiles_per_node
+                )
+            },
             format!("cells: {} of {}³ voxels", self.cells, self.cell_size),
             format!("algorithm: {}", self.algorithm),
             format!("cache per worker: {}", ByteSize(self.cache_bytes)),

@@ -422,8 +422,9 @@ mod tests {
     type Frames = Vec<Vec<[f32; 4]>>;
 
     /// `algorithm` on the simple scene, 24³ voxels in 8³ cells (27 cells),
-    /// 40×32 pixels in 8×8 tiles, four frames of an orbit, planned for
-    /// `nodes` nodes.
+    /// 40×32 pixels in 8×8 tiles (20, so the plan deals them halved:
+    /// `tiles_per_node`), four frames of an orbit, planned for `nodes`
+    /// nodes.
     fn plan(algorithm: &str, nodes: u32) -> (Arc<JobPlan>, Arc<dyn CellSource>) {
         let spec = paravol_common::job::JobSpec::from_toml(&format!(
             r#"

@@ -57,6 +57,8 @@ struct FrameRays {
     setup_tile: usize,
     /// What a ray of the frame cost so far.
     cost: RayCost,
+    /// Remote cells its rays asked for.
+    fetched: u64,
 }
 
 /// The ActiveRay state of one phase on one node.
@@ -136,6 +138,7 @@ impl ActiveRayPhase {
             pass_left: 0,
             setup_tile: 0,
             cost: RayCost::default(),
+            fetched: 0,
         });
         self.next_frame += 1;
         ctx.stats.ray_list_passes += 1;
@@ -152,9 +155,7 @@ impl ActiveRayPhase {
             && f.left == 0
             && f.setup_tile >= self.tiles.len()
         {
-            let total = ctx.cells.stats.requested_remote;
-            let before: u64 = ctx.stats.fetched_per_frame.iter().sum();
-            ctx.stats.fetched_per_frame.push(total - before);
+            ctx.stats.fetched_per_frame.push(f.fetched);
             self.live.pop_front();
         }
         if self.live.is_empty() {
@@ -164,13 +165,19 @@ impl ActiveRayPhase {
             self.open_frame(ctx);
         }
         let plan = ctx.plan;
+        // The frame being set up (only the newest can be part set up)
+        // gets its next batch while few rays are runnable, and only once
+        // every older frame's runnable rays have run: the oldest go first.
         let runnable: usize = self.live.iter().map(|f| f.runnable.len()).sum();
-        if let Some(f) = self
+        let setting_up = self
             .live
-            .iter_mut()
-            .find(|f| f.setup_tile < self.tiles.len())
+            .iter()
+            .position(|f| f.setup_tile < self.tiles.len())
+            .filter(|&i| self.live.iter().take(i).all(|f| f.runnable.is_empty()));
+        if let Some(i) = setting_up
             && runnable < SET_UP_AHEAD
         {
+            let f = &mut self.live[i];
             // Set up the rays of a bounded batch of tiles; the ray list
             // starts with them while later tiles wait their turn.
             let frame = self.frames[f.frame_i];
@@ -268,7 +275,9 @@ impl ActiveRayPhase {
                             // Asked once however many rays wait; a tracked
                             // request for a cell held only as a serving
                             // copy elsewhere may be answered at once.
+                            let before = ctx.cells.stats.requested_remote;
                             ctx.cells.request(cell, true, out);
+                            f.fetched += ctx.cells.stats.requested_remote - before;
                         }
                     }
                 }

@@ -62,13 +62,13 @@ impl SchedulerKind {
 }
 
 /// The default of [`AlgoParams::tiles_per_node`]. Measured in the simulator
-/// (`paravol sim run --seed-setting --tile <t>`, ms per frame,
-/// docs/simulation.md): at 128 nodes capsid256's ActiveRay frame was
+/// (`paravol sim run --seed-setting --tile <t> --tiles-per-node 0`, ms per
+/// frame, docs/simulation.md): at 128 nodes capsid256's ActiveRay frame was
 /// fastest with 4-pixel tiles and simple128's with 2-pixel ones (32 a node
 /// each; capsid256's 2-pixel tiles took 4.7x as long, every node then
 /// needing most of the volume); at 64 nodes simple128 took 20.3 ms with
 /// 2-pixel tiles (64 a node) against 24.2 with 4, and capsid256 210.3 with
-/// 4-pixel tiles (32 a node) against 207.2 with 8.
+/// 4-pixel tiles (64 a node) against 207.2 with 8 (16 a node).
 pub const DEFAULT_TILES_PER_NODE: u32 = 32;
 
 /// Parameters of the algorithms.
@@ -87,8 +87,8 @@ pub struct AlgoParams {
     pub tile_block: u32,
     /// The fewest square tiles a node should be dealt: the plan halves the
     /// job's tile edge (down to one pixel) while the image has fewer tiles
-    /// than this many per node (`plan::dealt_tile_size`). 0 or 1 deals the
-    /// job's tiles as they are.
+    /// than this many per node (`plan::dealt_tile_size`). 0 deals the job's
+    /// tiles as they are.
     pub tiles_per_node: u32,
     /// CellFlow stripes per node.
     pub stripe_cyclicity: u32,

@@ -89,8 +89,8 @@ pub struct NodeStats {
     /// Cells fetched on demand inside a phase (CellFlow: must be 0 on a
     /// smooth path).
     pub demand_fetches: u64,
-    /// Cells fetched per frame (ActiveRay, which renders frame by frame):
-    /// the requests made until the frame's last ray finished.
+    /// Remote cells asked for by each frame's rays (ActiveRay), in the
+    /// order the frames finished (oldest first).
     pub fetched_per_frame: Vec<u64>,
     /// Frames ActiveRay opened while an older frame's rays were still
     /// waiting for cells (its look-ahead).

@@ -451,7 +451,7 @@ impl JobPlan {
 /// [`MAX_REGIONS`]. With two tiles a node (128 nodes, a 128² image
 /// in 8-pixel tiles) one busy tile decides a node's time; the job's tile
 /// edge is the coarsest the deal uses, never a finer one it is cut back
-/// from. `per_node` 0 or 1 keeps the job's edge.
+/// from. `per_node` 0 keeps the job's edge.
 pub fn dealt_tile_size(
     width: u32,
     height: u32,
@@ -550,7 +550,8 @@ mod tests {
 
     /// The dealt tile edge is the job's, halved while the nodes would have
     /// fewer than `per_node` tiles each, never below one pixel nor past
-    /// `MAX_REGIONS` tiles; 0 and 1 keep it.
+    /// `MAX_REGIONS` tiles; 0 keeps it, and 1 halves only while there are
+    /// fewer tiles than nodes.
     #[test]
     fn tiles_are_halved_until_every_node_has_enough() {
         // (width, height, tile, nodes, per node) -> edge
@@ -560,9 +561,10 @@ mod tests {
             ((256, 256, 8, 64, 16), 8),  // 1024: 16 a node already
             ((256, 256, 16, 4, 16), 16),
             ((128, 128, 8, 128, 0), 8),
-            ((128, 128, 8, 128, 1), 8),
-            ((30, 20, 7, 8, 16), 1), // odd edges: 7, 3, 1
-            ((4, 4, 8, 100, 16), 1), // one pixel is the floor
+            ((128, 128, 8, 128, 1), 8), // 256 tiles for 128 nodes
+            ((16, 16, 8, 128, 1), 1),   // 4 tiles, then 16, then 64, then 256
+            ((30, 20, 7, 8, 16), 1),    // odd edges: 7, 3, 1
+            ((4, 4, 8, 100, 16), 1),    // one pixel is the floor
             ((100, 60, 0, 1, 16), 1),
             ((4096, 4096, 64, 1024, 1024), 16), // 65,536 tiles; 8 would make 262,144
         ] {

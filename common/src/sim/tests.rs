@@ -167,7 +167,8 @@ fn oracle_every_algorithm_matches_the_single_process_render() {
         for kind in kinds {
             for nodes in [1u32, 2, 3, 4, 8] {
                 // The job's tiles as they are (0), or halved until each node
-                // has the default tiles per node (1-pixel tiles from 2 nodes).
+                // has the default tiles per node (5-pixel tiles become
+                // 2-pixel ones up to 4 nodes and 1-pixel ones at 8).
                 for (tile, budget_cells, per_node) in [
                     (8u32, 3u64, 0u32),
                     (5, 25, AlgoParams::default().tiles_per_node),
@@ -197,7 +198,7 @@ fn oracle_every_algorithm_matches_the_single_process_render() {
                         &r,
                         &want,
                         &format!(
-                            "{kind:?} {projection:?} nodes {nodes} tile {tile} cache {budget_cells} cells"
+                            "{kind:?} {projection:?} nodes {nodes} tile {tile} tiles per node {per_node} cache {budget_cells} cells"
                         ),
                     );
                     runs += 1;
@@ -380,8 +381,9 @@ fn activeray_opens_the_next_frame_while_rays_wait() {
             latency_ns: 20_000_000,
             startup_ns: 0,
         },
-        ..config(false)
+        ..config(true)
     };
+    // `slow` checks the directory's invariants after every event.
     let r = run(&src, &tf, &s, &cams, (24, 24), 8, 4, params, &slow);
     assert_frames(&r, &want, "activeray look-ahead, 4 nodes");
     let early: Vec<u64> = r
