@@ -466,11 +466,13 @@ impl CellFlowPhase {
 }
 
 /// Which of a layout's regions holds a pixel, found in O(log regions) when
-/// the regions form a grid (every distinct left edge with every distinct
-/// top edge, as the stripes and their bands do), else by a scan. Either way
-/// the answer is the region whose pixels hold the point, as a scan over all
-/// of them would find it: a planning step asks it once per next-phase cell,
-/// and a layout has up to `MAX_REGIONS` regions.
+/// the regions form a grid (one region at every pair of a distinct left
+/// edge and a distinct top edge, each reaching the next edge, as the
+/// stripes and their bands do), else by a scan. Either way the answer is
+/// the region whose pixels hold the point, as a scan over all of them would
+/// find it: a planning step asks it once per next-phase cell, also for
+/// cells that project off the image, and a layout has up to `MAX_REGIONS`
+/// regions.
 struct RegionLookup<'a> {
     rects: &'a [TileRect],
     /// Distinct left edges, distinct top edges, and the region at each
@@ -494,10 +496,16 @@ impl<'a> RegionLookup<'a> {
                 let (Ok(ix), Ok(iy)) = (xs.binary_search(&r.x), ys.binary_search(&r.y)) else {
                     return false;
                 };
+                // Each region reaches the next edge of its row and column,
+                // so the one at the edges below a point is the only
+                // candidate.
+                let reaches = |edges: &[u32], i: usize, start: u32, len: u32| {
+                    edges.get(i + 1).is_none_or(|&next| start + len == next)
+                };
                 let slot = &mut at[iy * xs.len() + ix];
                 let free = *slot == usize::MAX;
                 *slot = i;
-                free
+                free && reaches(&xs, ix, r.x, r.w) && reaches(&ys, iy, r.y, r.h)
             });
         if !grid {
             return RegionLookup {
@@ -515,18 +523,15 @@ impl<'a> RegionLookup<'a> {
         let holds = |r: &TileRect| {
             x >= r.x as f32 && x < (r.x + r.w) as f32 && y >= r.y as f32 && y < (r.y + r.h) as f32
         };
-        if !self.at.is_empty() && x >= 0.0 && y >= 0.0 {
-            // Saturating casts: a point past u32 is in no region.
-            let ix = self.xs.partition_point(|&e| e as f32 <= x).checked_sub(1);
-            let iy = self.ys.partition_point(|&e| e as f32 <= y).checked_sub(1);
-            if let (Some(ix), Some(iy)) = (ix, iy) {
-                let i = self.at[iy * self.xs.len() + ix];
-                if holds(&self.rects[i]) {
-                    return Some(i);
-                }
-            }
+        if self.at.is_empty() {
+            return self.rects.iter().position(holds);
         }
-        self.rects.iter().position(holds)
+        // In a grid only the region at the edges below the point can hold
+        // it (a NaN, a negative point or one past the last edge: none).
+        let ix = self.xs.partition_point(|&e| e as f32 <= x).checked_sub(1)?;
+        let iy = self.ys.partition_point(|&e| e as f32 <= y).checked_sub(1)?;
+        let i = self.at[iy * self.xs.len() + ix];
+        holds(&self.rects[i]).then_some(i)
     }
 }
 
@@ -578,6 +583,21 @@ mod tests {
             assert_eq!(lookup.find(f32::NAN, 1.0), None);
             assert_eq!(lookup.find(1e12, 1.0), None);
         }
+        // Regions that are no grid (a gap between columns) go by the scan.
+        let r = |id, x, w| TileRect {
+            id: crate::tile::TileId(id),
+            x,
+            y: 0,
+            w,
+            h: 4,
+        };
+        let gapped = [r(0, 0, 2), r(1, 3, 2)];
+        let lookup = RegionLookup::new(&gapped);
+        assert!(lookup.at.is_empty(), "a gap is no grid");
+        assert_eq!(
+            [0.0, 2.0, 3.0, 5.0].map(|x| lookup.find(x, 1.0)),
+            [Some(0), None, Some(1), None]
+        );
     }
 
     #[test]
