@@ -164,6 +164,9 @@ fn values_a_job_file_could_not_hold_are_refused_with_the_field() {
     refused("params.frames_per_phase", |j| {
         params(j).frames_per_phase = 0
     });
+    refused("params.tiles_per_node", |j| {
+        params(j).tiles_per_node = paravol_common::job::MAX_TILES_PER_NODE + 1
+    });
     refused("dataset.size", |j| {
         j.dataset = Some(pb::resolved_job::Dataset::Scene(pb::SceneRef {
             name: "capsid".into(),
